@@ -9,8 +9,12 @@ Measured by an extra subscriber on the same host (one wall clock):
 - added latency = overhead + compute + estimate transport, per sample: what the pipeline adds to the
   network's own delay (the wait for the next tick, at most one period by design, is reported apart);
 - tick lateness (estimate ``late_ns``) p50 / p99;
-- the floor: a plain loopback TCP socket's one-way latency at the same rate (the path above has four such
-  hops: console → router → shaper → router → estimator, then one more to the subscriber).
+- the floors at the same rate: a plain loopback TCP socket's one-way latency (the added latency crosses six:
+  console → router → shaper → router → subscriber, estimator → router → subscriber), and one bare Zenoh
+  hop, client → router → client with Python at both ends (it crosses three).
+
+The estimator runs on a CPU of its own, the other services on the rest (``--pin``, default with ≥ 2 CPUs);
+this measuring process may run anywhere (on a saturated CPU its receive times would be late, not the pipeline).
 """
 
 from __future__ import annotations
@@ -74,6 +78,52 @@ def raw_tcp_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]:
     return out
 
 
+
+def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]:
+    """The Zenoh floor: one-way latency of ``size``-byte puts from a client process through a ``tikf router``
+    to a client subscriber in this process at ``rate_hz`` — one of the three such hops on the measured path
+    (console → shaper, shaper → estimator, estimator → monitor), with no service work around it."""
+    from tikf_services.config import ServiceConfig
+    from tikf_services.demo import free_port
+    from tikf_services.runtime import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--session", "floor", "--listen", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    code = ("import time,zenoh,json\n"
+            "c=zenoh.Config();c.insert_json5('mode','\"client\"');c.insert_json5('scouting/multicast/enabled','false')\n"
+            f"c.insert_json5('connect/endpoints', json.dumps([{ep!r}]))\n"
+            "s=zenoh.open(c)\n"
+            "p=s.declare_publisher('tikf/floor/hop',congestion_control=zenoh.CongestionControl.BLOCK,"
+            "priority=zenoh.Priority.REAL_TIME,express=True)\n"
+            f"pad=b'x'*{size - 8}\ntime.sleep(1.0)\n"
+            f"for i in range({n}):\n"
+            "    p.put(time.time_ns().to_bytes(8,'little')+pad)\n"
+            f"    time.sleep({1.0 / rate_hz})\n"
+            "time.sleep(0.5)\ns.close()\n")
+    out: list[float] = []
+    s = sub = child = None
+    try:
+        s = open_session(ServiceConfig(session="floor", connect=[ep], connect_timeout_s=20))
+        sub = s.declare_subscriber("tikf/floor/hop", lambda smp: out.append(
+            (time.time_ns() - int.from_bytes(smp.payload.to_bytes()[:8], "little")) / 1e6))
+        child = subprocess.Popen([sys.executable, "-c", code])
+        child.wait(n / rate_hz + 30)
+    finally:
+        if child is not None and child.poll() is None:
+            child.kill()
+        if sub is not None:
+            sub.undeclare()
+        if s is not None:
+            s.close()
+        router.send_signal(signal.SIGTERM)
+        try:
+            router.wait(5)
+        except subprocess.TimeoutExpired:
+            os.killpg(router.pid, signal.SIGKILL)
+    return out[:n]
+
+
 def main(argv=None) -> int:
     from tikf_services import wire
     from tikf_services.config import ServiceConfig
@@ -90,6 +140,9 @@ def main(argv=None) -> int:
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="client: every message through "
                    "the router (the secured topology); peer: the services connect to each other directly, the "
                    "router only introduces them (lower latency, but the router's ACL does not apply)")
+    p.add_argument("--pin", action=argparse.BooleanOptionalAction, default=None, help="the estimator on a CPU of "
+                   "its own (--cpus), the other services on the rest, this process anywhere (default: with 2 or more "
+                   "CPUs)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.model is not None and not Path(a.model).is_file():
@@ -100,6 +153,12 @@ def main(argv=None) -> int:
         p.error("--duration-s and --rate-hz must be positive")
     rt = a.rt_priority if a.rt_priority is not None else (20 if os.geteuid() == 0 else 0)
     rt_args = (lambda extra: ["--rt-priority", str(rt + extra)] if rt else [])  # noqa: E731
+    cpus = sorted(os.sched_getaffinity(0))
+    pin = a.pin if a.pin is not None else len(cpus) >= 2
+    if pin and len(cpus) < 2:
+        p.error(f"--pin needs 2 CPUs or more; this process may use {len(cpus)}")
+    own, rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
+    cpu_args = (lambda c: ["--cpus", ",".join(map(str, c))] if c else [])  # noqa: E731
     ep = f"tcp/127.0.0.1:{free_port()}"
     session = "bench"
     common = ["--session", session, "--connect", ep]
@@ -107,10 +166,10 @@ def main(argv=None) -> int:
     run = lambda name, *args: subprocess.Popen([sys.executable, "-m", "tikf.cli", name, *args],  # noqa: E731
                                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                                start_new_session=True)
-    procs = [run("router", "--session", session, "--listen", ep, *rt_args(3))]
+    procs = [run("router", "--session", session, "--listen", ep, *rt_args(3), *cpu_args(rest))]
     est_args = ["--model", a.model] if a.model else []
-    procs += [run("network-shaper", *common, *peer(), *rt_args(1)),
-              run("patient-estimator", *common, *peer(), *est_args, *rt_args(0))]
+    procs += [run("network-shaper", *common, *peer(), *rt_args(1), *cpu_args(rest)),
+              run("patient-estimator", *common, *peer(), *est_args, *rt_args(0), *cpu_args(own))]
     s = open_session(ServiceConfig(session=session, connect=[ep], connect_timeout_s=20,
                                    **({"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_port()}"]}
                                       if a.mode == "peer" else {})))
@@ -155,7 +214,7 @@ def main(argv=None) -> int:
         time.sleep(3.0)
         lead = "3" if a.mode == "peer" else "1"  # peers: time to meet each other
         procs.append(run("surgeon-console", *common, *peer(), "--duration-s", str(a.duration_s), "--rate-hz",
-                         str(a.rate_hz), "--lead-s", lead, *rt_args(2)))
+                         str(a.rate_hz), "--lead-s", lead, *rt_args(2), *cpu_args(rest)))
         # until the trial's end is announced (or far too late), then the shaper's last delayed packets and
         # every service's final stats
         deadline = time.monotonic() + a.duration_s + 60.0
@@ -182,7 +241,9 @@ def main(argv=None) -> int:
     for t, b in got["est"]:
         m = msgpack.unpackb(b)
         est.append((m["step"], t - m["publish_time_ns"], m["compute_ns"], m["late_ns"], m["publish_time_ns"]))
-    floor_ms = raw_tcp_one_way_ms(a.rate_hz, int(min(a.duration_s, 20) * a.rate_hz))
+    n_floor = int(min(a.duration_s, 20) * a.rate_hz)
+    floor_ms = raw_tcp_one_way_ms(a.rate_hz, n_floor)
+    hop_ms = zenoh_hop_one_way_ms(a.rate_hz, n_floor)
     raw_ms = [(t - pub) / 1e6 for pub, t in raw_pub.values()]
     net_ms = [v / 1e6 for v in net.values()]
     est_ms = [e[1] / 1e6 for e in est]
@@ -203,6 +264,7 @@ def main(argv=None) -> int:
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rate_hz": a.rate_hz,
            "duration_s": a.duration_s, "samples": len(raw_pub), "estimates": len(est), "delivered": len(net),
            "condition": "delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults)", "rt_priority": rt,
+           "cpus": {"patient-estimator": own or "any", "others": rest or "any"},
            "model": a.model or "built-in",
            "console_rate_hz": rate(pubs), "estimate_rate_hz": rate(est_pub),
            "console_skipped": con.get("skipped", 0), "estimator_skipped": esn.get("skipped", 0),
@@ -215,7 +277,8 @@ def main(argv=None) -> int:
                                                    if res[k] is not None else None)
     for name, xs in (("console_to_subscriber_ms", raw_ms), ("feedback_path_overhead_ms", net_ms),
                      ("estimate_transport_ms", est_ms), ("estimator_compute_ms", comp_ms),
-                     ("added_latency_ms", added), ("tick_lateness_ms", late_ms), ("raw_tcp_one_way_ms", floor_ms)):
+                     ("added_latency_ms", added), ("tick_lateness_ms", late_ms), ("raw_tcp_one_way_ms", floor_ms),
+                     ("zenoh_hop_one_way_ms", hop_ms)):
         res[name] = {"p50": pct(xs, 50), "p99": pct(xs, 99), "max": pct(xs, 100)}
     if a.json:
         print(json.dumps(res, indent=1))
@@ -224,7 +287,8 @@ def main(argv=None) -> int:
           f"{res['delivered']} delivered, {res['estimates']} estimates ({res['condition']})")
     print(f"{'':<30} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9}")
     for k in ("console_to_subscriber_ms", "feedback_path_overhead_ms", "estimator_compute_ms",
-              "estimate_transport_ms", "added_latency_ms", "tick_lateness_ms", "raw_tcp_one_way_ms"):
+              "estimate_transport_ms", "added_latency_ms", "tick_lateness_ms", "raw_tcp_one_way_ms",
+              "zenoh_hop_one_way_ms"):
         r = res[k]
         print(f"{k:<30} {r['p50']:9.3f} {r['p99']:9.3f} {r['max']:9.3f}")
     if res["console_rate_hz"] is None or res["estimate_rate_hz"] is None:
@@ -233,7 +297,8 @@ def main(argv=None) -> int:
     print(f"rates: console {res['console_rate_hz']:.3f} Hz ({res['console_rate_error_percent']:+.3f} %), estimates "
           f"{res['estimate_rate_hz']:.3f} Hz ({res['estimate_rate_error_percent']:+.3f} %); ticks within 1 ms "
           f"{100 * res['ticks_within_1ms']:.2f} %; skipped: console {res['console_skipped']}, estimator "
-          f"{res['estimator_skipped']}; lost beyond injected: {lost}; SCHED_FIFO {rt or 'off'}")
+          f"{res['estimator_skipped']}; lost beyond injected: {lost}; SCHED_FIFO {rt or 'off'}; CPUs: estimator "
+          f"{own or 'any'}, others {rest or 'any'}")
     return 0
 
 

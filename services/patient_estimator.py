@@ -19,7 +19,7 @@ from pydantic import Field
 
 from tikf.data.columns import column_slice
 from tikf.evaluate import output_column
-from tikf.filters import LIVE, Arrays, warm_up
+from tikf.filters import LIVE, Arrays, Arrivals, warm_up
 from tikf.model import StateSpaceModel, default_model
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
@@ -42,14 +42,13 @@ class EstimatorConfig(ServiceConfig):
 
 
 class EstimatorCore:
-    """The estimator without Zenoh: feed it messages (any thread), call :meth:`tick` from the loop."""
+    """The estimator without Zenoh: feed it decoded messages and call :meth:`tick`, both from the loop's thread."""
 
     def __init__(self, cfg: EstimatorConfig, model: StateSpaceModel, counters):
         self.cfg = cfg
         self.model = model
         self.ar = Arrays.of(model)
         self.counters = counters
-        self.inbox: deque = deque(maxlen=1_000_000)
         self.trial: wire.TrialControl | None = None
         self.pending: wire.TrialControl | None = None
         self.filter = None
@@ -59,8 +58,12 @@ class EstimatorCore:
         sl = column_slice(out)
         self._psm_cols = np.arange(sl.start, sl.stop) - 38
         self.arm = out.split(".")[0].split("_")[1]
+        # what arrived since the last tick, as whole wire rows (the filter reads its columns)
+        self.arrivals = Arrivals(self._mtm_cols, self._psm_cols, width=38)
+        self.done = True
+        self.last_mtm: tuple[int, object] | None = None
 
-    # messages (Zenoh callback threads) -------------------------------------------------------------
+    # messages ---------------------------------------------------------------------------------
     def on_control(self, msg: wire.TrialControl) -> None:
         if msg.event == "start":
             if msg.arm != self.arm:
@@ -78,12 +81,29 @@ class EstimatorCore:
             if cur is not None and (cur.trial, cur.run, cur.start_time_ns) == (msg.trial, msg.run, msg.start_time_ns):
                 return  # the console repeats its announcement during a trial (and may once more at its end)
             self.pending = msg
-        else:
-            self.inbox.append(("end", msg.run, None))
+        # an "end" changes nothing here: the loop ends the trial after its last sample's tick
 
     def on_sample(self, kind: int, msg) -> None:
-        """kind 0: master, 1: PSM."""
-        self.inbox.append((kind, msg.seq, msg.mtm if kind == 0 else msg.psm))
+        """kind 0: master, 1: PSM. Counted as received, or rejected as a duplicate or beyond the trial; held
+        for the next tick while the trial runs (after its end only counted). Before any trial: ignored."""
+        if self.trial is None:
+            return
+        seq = msg.seq
+        seen = self.seen[kind]
+        name = "mtm" if kind == 0 else "psm"
+        if seq >= self.trial.n_samples or seq in seen:
+            self.counters.inc(f"rejected_{'future' if seq >= self.trial.n_samples else 'duplicate'}_{name}")
+            return
+        seen.add(seq)
+        self.counters.inc(f"received_{name}")
+        if self.done:
+            return
+        if kind == 0:
+            self.arrivals.add(0, seq, msg.mtm)
+            if self.last_mtm is None or seq > self.last_mtm[0]:
+                self.last_mtm = (seq, msg.mtm)
+        else:
+            self.arrivals.add(1, seq, msg.psm)
 
     # the loop ----------------------------------------------------------------------------------
     def begin(self, msg: wire.TrialControl, first_step: int = 0) -> None:
@@ -101,83 +121,37 @@ class EstimatorCore:
         self.first_step = first_step
         self.seen = {0: set(), 1: set()}
         self.done = False
-        self.inbox.clear()
-        self.last_mtm: tuple[int, np.ndarray] | None = None
+        self.arrivals.clear()
+        self.last_mtm = None
 
-    def _join(self, z_s, z_v, in_s, in_v) -> bool:
+    def _join(self) -> bool:
         """Start the filter from the newest measurement when joining a running trial."""
-        if not z_s:
+        (in_s, in_v), (z_s, z_v) = self.arrivals.held(0), self.arrivals.held(1)
+        if not z_s.size:
             return False
         j = int(np.argmax(z_s))
-        step = z_s[j]
-        rows = dict(zip(in_s, in_v, strict=True))
-        raw = rows.get(step)
-        if raw is None:
-            older = [s for s in in_s if s <= step]
-            raw = rows[max(older)] if older else (self.last_mtm[1] if self.last_mtm else None)
-        if raw is None:
+        step = int(z_s[j])
+        older = np.flatnonzero(in_s <= step)
+        if older.size:
+            raw = in_v[older[np.argmax(in_s[older])]]
+        elif self.last_mtm is not None:
+            raw = np.asarray(self.last_mtm[1], dtype=np.float64)[self._mtm_cols]
+        else:
             return False
         self.filter.start(step, raw, z_v[j])
         self.started = True
         self.counters.inc("joined_mid_trial")
         return True
 
-    def _drain(self):
-        """Take what arrived: (master steps, rows, PSM steps, positions) as the arrays the filter takes;
-        count received / rejected."""
-        n = self.trial.n_samples if self.trial is not None else 0
-        in_s, in_v, z_s, z_v = [], [], [], []
-        seen_m, seen_z = self.seen[0], self.seen[1]
-        inbox = self.inbox
-        bad = None
-        while inbox:
-            kind, seq, vals = inbox.popleft()
-            if kind == "end":
-                continue
-            seen = seen_m if kind == 0 else seen_z
-            if seq >= n or seq in seen:
-                bad = bad or []
-                bad.append((kind, seq >= n))
-                continue
-            seen.add(seq)
-            if kind == 0:
-                in_s.append(seq)
-                in_v.append(vals)
-            else:
-                z_s.append(seq)
-                z_v.append(vals)
-        c = self.counters
-        if in_s:
-            c.inc("received_mtm", len(in_s))
-        if z_s:
-            c.inc("received_psm", len(z_s))
-        for kind, future in bad or ():
-            c.inc(f"rejected_{'future' if future else 'duplicate'}_{'mtm' if kind == 0 else 'psm'}")
-        m, p = self._mtm_cols.size, self._psm_cols.size
-        # one conversion per tick: the rows as arrays, then the columns the model reads
-        # (column fancy-indexing of several rows gives a Fortran-ordered array: make it C, the kernels' layout)
-        in_arr = np.ascontiguousarray(np.array(in_v, dtype=np.float64)[:, self._mtm_cols]) if in_v else \
-            np.empty((0, m))
-        z_arr = np.ascontiguousarray(np.array(z_v, dtype=np.float64)[:, self._psm_cols]) if z_v else \
-            np.empty((0, p))
-        return np.array(in_s, dtype=np.int64), in_arr, np.array(z_s, dtype=np.int64), z_arr
-
-    def tick_drain(self) -> None:
-        """Between trials: count (and drop) what still arrives for the trial that ended."""
-        if self.trial is not None and self.pending is None and self.inbox:
-            self._drain()
-
     def tick(self, k: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """Apply what arrived and advance to sample k; returns (pos, var, age_steps, compute_ns)."""
+        """Apply what arrived and advance to sample k; returns (pos, var, age_steps, compute_ns) — pos and var
+        are the filter's buffers, valid until the next tick."""
         t = time.thread_time_ns()  # CPU time: the work itself, not preemption by others
-        in_s, in_v, z_s, z_v = self._drain()
-        if in_s.size:
-            i = int(in_s.argmax())
-            if self.last_mtm is None or in_s[i] > self.last_mtm[0]:
-                self.last_mtm = (int(in_s[i]), in_v[i])
-        if not self.started and not self._join(list(z_s), list(z_v), list(in_s), list(in_v)):
+        if not self.started and not self._join():
+            self.arrivals.clear()
             return None, None, None, time.thread_time_ns() - t
-        pos, var, age = self.filter.advance(max(k, self.filter.k), in_s, in_v, z_s, z_v)
+        pos, var, age = self.filter.advance_rows(max(k, self.filter.k), self.arrivals)
+        self.arrivals.clear()
         return pos, var, age, time.thread_time_ns() - t
 
 
@@ -259,8 +233,7 @@ class Lane:
 
     def finish(self) -> None:
         trial = self.trial
-        self.core.done = True
-        self.core.tick_drain()  # count what arrived after the last tick
+        self.core.done = True  # what arrives from now on is only counted
         self.svc.maybe_publish_stats(force=True)
         log.info("%s: trial %s run %d done at sample %d, %d ticks skipped", self.cfg.session, trial.trial,
                  trial.run, self.k, self.skipped)
@@ -312,7 +285,7 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
         other = lanes[0].svc.counters
 
         def pump() -> None:
-            """Hand what arrived to the lanes: samples to their inboxes, trial starts to ``starts`` — for at most
+            """Hand what arrived to the lanes: samples to their cores, trial starts to ``starts`` — for at most
             PUMP_BUDGET_S per stream, so that a flood (hostile or not) delays the ticks by no more than that."""
             for sub, cls, kind, stream in subs:
                 end = time.perf_counter() + PUMP_BUDGET_S
@@ -352,11 +325,10 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
                     heapq.heappush(heap, (lanes[i].begin(), i))
                     scheduled.add(i)
             now = time.monotonic_ns()
-            if now >= next_sweep:  # idle lanes: count late arrivals, keep their stats flowing
+            if now >= next_sweep:  # idle lanes: keep their stats (late arrivals counted) flowing
                 next_sweep = now + 100_000_000
                 for i, lane in enumerate(lanes):
                     if i not in scheduled:
-                        lane.core.tick_drain()
                         lane.svc.maybe_publish_stats()
             if not heap or heap[0][0] + batch_ns > now:
                 wait_ns = heap[0][0] + batch_ns - now if heap else 10**9

@@ -98,6 +98,8 @@ def open_session(cfg: ServiceConfig, stop: Stopper | None = None):
     """Open the Zenoh session, retrying the router for ``connect_timeout_s`` (it may start after us)."""
     import zenoh
 
+    if cfg.cpus:
+        log.info("pinned to %s", set_affinity(cfg.cpus))  # before Zenoh starts its threads: they inherit it
     deadline = time.monotonic() + cfg.connect_timeout_s
     while True:
         try:
@@ -107,6 +109,26 @@ def open_session(cfg: ServiceConfig, stop: Stopper | None = None):
                 raise TikfError(f"cannot open a Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
                                 f"listen {cfg.listen}): {e}") from None
             time.sleep(0.2)
+
+
+def set_affinity(cpus: list[int]) -> str:
+    """Pin the calling thread, and the threads it starts from now on, to ``cpus`` (empty: leave it alone).
+    Returns what was done; a CPU this process may not use is a TikfError naming the flag (nothing changed)."""
+    if not cpus:
+        return "any CPU"
+    want, before = set(cpus), os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, want)
+        got = os.sched_getaffinity(0)
+    except OSError:  # none of them exists or is allowed here (a container's cpuset, say)
+        got = set()
+    if got != want:  # the kernel keeps only the allowed ones
+        os.sched_setaffinity(0, before)
+        n = os.cpu_count() or 1
+        raise TikfError(f"--cpus {','.join(map(str, cpus))}: CPU {','.join(map(str, sorted(want - got)))} is not "
+                        f"available to this process (this machine has CPUs 0–{n - 1}; a container's cpuset may "
+                        "allow fewer)")
+    return f"CPUs {','.join(map(str, sorted(want)))}"
 
 
 def set_realtime(priority: int) -> str:

@@ -249,3 +249,50 @@ def test_advance_equals_tick_then_estimate(name):
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
         assert got[2] == want[2]
+
+
+@pytest.mark.parametrize("name", ["tikf", "paper", "zoh"])
+def test_advance_rows_equals_advance(name):
+    """``advance_rows`` on whole 38-value wire rows (the live estimator's path: one buffer copy, the columns read
+    inside the kernel) gives exactly ``advance`` on the model's columns — with master and PSM rows interleaved,
+    several per tick, out of order, and more rows than the buffers first hold."""
+    from tikf.filters import LIVE, Arrivals
+
+    model = _model(delta=(True, False, True))
+    ar, raw, Z = _trial(model, N=150)
+    rng = np.random.default_rng(7)
+    in_cols = np.array([30, 2, 17, 5])[:ar.B.shape[1]]  # where the model's columns sit in a wire row
+    z_cols = np.array([9, 0, 37])
+    wide_in, wide_z = rng.standard_normal((len(Z), 38)), rng.standard_normal((len(Z), 38))
+    wide_in[:, in_cols], wide_z[:, z_cols] = raw, Z
+    zev = _events(len(Z), Condition(delay_ms=70, jitter_ms=30, loss=0.2), seed=3)
+    a, b = LIVE[name](model, history=16), LIVE[name](model, history=16)
+    a.start(0, raw[0], Z[0])
+    b.start(0, raw[0], Z[0])
+    arr = Arrivals(in_cols, z_cols, width=38, capacity=2)
+    for k in range(3, len(Z), 3):  # three master rows per tick, with the PSM rows between them
+        js = zev[0][zev[1] == k]
+        ins = np.array([k - 1, k - 2, k], np.int64)
+        order = [(0, int(i)) for i in ins] + [(1, int(j)) for j in js]
+        order = [order[i] for i in rng.permutation(len(order))]
+        for kind, step in order:
+            arr.add(kind, step, (wide_in if kind == 0 else wide_z)[step].tolist())
+        ins = np.array([s for kd, s in order if kd == 0], np.int64)  # in arrival order (the paper's filter
+        js = np.array([s for kd, s in order if kd == 1], np.int64)  # uses the last PSM row to arrive)
+        want = b.advance(k, ins, raw[ins], js, Z[js] if js.size else np.zeros((0, 3)))
+        got = a.advance_rows(k, arr)
+        arr.clear()
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[2] == want[2]
+    assert arr.buf.shape[0] >= 3, "the buffer did not grow past its first capacity"
+
+
+def test_arrivals_refuse_columns_outside_a_row():
+    """Columns beyond the wire row's width are refused when the buffers are made, not read out of bounds."""
+    from tikf.filters import Arrivals
+
+    with pytest.raises(ValueError, match="outside a 38-value row"):
+        Arrivals([0, 38], [1])
+    with pytest.raises(ValueError, match="outside"):
+        Arrivals([0], [-1])

@@ -129,6 +129,39 @@ def test_set_realtime_applies_sched_fifo_or_says_how_to_fix_it(monkeypatch):
         set_realtime(7)
 
 
+
+def test_cpus_pins_the_service_and_the_threads_it_starts_or_names_the_bad_cpu():
+    """``--cpus`` pins the calling thread and the threads it starts afterwards (as Zenoh's are); a CPU the
+    process may not use is a clear error naming the flag and the machine's CPUs, and changes nothing."""
+    import os
+    import threading
+
+    from tikf.errors import TikfError
+    from tikf_services.runtime import set_affinity
+
+    allowed = sorted(os.sched_getaffinity(0))
+    assert set_affinity([]) == "any CPU"
+    seen = {}
+
+    def worker():  # a thread of its own, so that the test process keeps its affinity
+        seen["msg"] = set_affinity([allowed[-1]])
+        child = threading.Thread(target=lambda: seen.setdefault("child", os.sched_getaffinity(0)))
+        child.start()
+        child.join()
+        seen["self"] = os.sched_getaffinity(0)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"msg": f"CPUs {allowed[-1]}", "self": {allowed[-1]}, "child": {allowed[-1]}}
+    assert sorted(os.sched_getaffinity(0)) == allowed
+    bad = (os.cpu_count() or 1) + 3
+    with pytest.raises(TikfError, match=rf"--cpus {allowed[0]},{bad}: CPU {bad} is not available to this process "
+                                        r"\(this machine has CPUs 0–"):
+        set_affinity([allowed[0], bad])
+    assert sorted(os.sched_getaffinity(0)) == allowed, "a refused pinning changed the affinity"
+
+
 def test_fixed_rate_catches_up_after_a_short_stall_and_skips_after_a_long_one():
     """With ``catch_up_ns``, ticks delayed by a stall shorter than it all run (late, told so); a longer stall
     skips ahead and counts the skipped ticks."""

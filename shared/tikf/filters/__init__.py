@@ -66,6 +66,61 @@ def _tick_then_estimate(self, step, in_steps, in_vals, z_steps, z_vals):
     return self.estimate()
 
 
+class Arrivals:
+    """What arrived since the last tick: whole wire rows (``width`` values) of the master (kind 0) and the PSM
+    (kind 1) by sample step. :meth:`add` only keeps a reference; :meth:`pack` copies everything added into
+    one reused buffer (rows of kind, step, values; doubled when full) in a single copy per tick, from which
+    the compiled tick reads the model's columns ``in_cols`` (master) and ``z_cols`` (PSM)."""
+
+    def __init__(self, in_cols, z_cols, width: int = 38, capacity: int = 16):
+        self.in_cols = np.ascontiguousarray(in_cols, dtype=np.int64)
+        self.z_cols = np.ascontiguousarray(z_cols, dtype=np.int64)
+        for cols in (self.in_cols, self.z_cols):
+            if cols.size and not (0 <= cols.min() and cols.max() < width):
+                raise ValueError(f"columns {cols.tolist()} outside a {width}-value row")
+        self.width = width
+        self._added: list[tuple] = []
+        self._alloc(capacity)
+        self.n = 0  # rows packed
+
+    def _alloc(self, cap: int) -> None:
+        self.buf = np.zeros((cap, 2 + self.width))
+        # the kernel's scratch: each kind's steps and read columns
+        self.in_steps, self.in_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.in_cols.size))
+        self.z_steps, self.z_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.z_cols.size))
+
+    def add(self, kind: int, step: int, row) -> None:
+        """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM."""
+        self._added.append((kind, step, *row))
+
+    def pack(self) -> None:
+        """Copy the rows added since the last :meth:`clear` into ``buf``; ``n`` is their number. A row of
+        another length raises ValueError."""
+        n = len(self._added)
+        if n > self.buf.shape[0]:
+            self._alloc(max(n, 2 * self.buf.shape[0]))
+        if n:
+            self.buf[:n] = self._added
+        self.n = n
+
+    def clear(self) -> None:
+        self._added.clear()
+        self.n = 0
+
+    def held(self, kind: int) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, the read columns of the rows) of ``kind`` added since the last clear, as new arrays."""
+        self.pack()
+        b = self.buf[:self.n]
+        b = b[b[:, 0] == kind]
+        return b[:, 1].astype(np.int64), np.ascontiguousarray(b[:, 2:][:, self.z_cols if kind else self.in_cols])
+
+
+def _advance_rows_via_advance(self, step: int, arr: Arrivals):
+    """``advance_rows`` for the filters without a combined kernel: select the columns, then :meth:`advance`."""
+    (ins, rows), (zst, zs) = arr.held(0), arr.held(1)
+    return self.advance(step, ins, rows, zst, zs)
+
+
 def run_offline(ar: Arrays, raw: np.ndarray, Z: np.ndarray, z_events: tuple[np.ndarray, np.ndarray],
                 in_events: tuple[np.ndarray, np.ndarray] | None = None, history: int = 64,
                 which=FILTERS) -> dict[str, dict]:
@@ -122,6 +177,7 @@ class TikfFilter:
         self._Cp = np.linalg.pinv(a.C)
         self._y = np.zeros(p)
         self._v = np.zeros(p)
+        self._ya, self._va = np.zeros(p), np.zeros(p)  # advance_rows' results
         self._m, self._p = m, p
         self.started = False
 
@@ -155,6 +211,14 @@ class TikfFilter:
         c = np.ascontiguousarray  # a no-op on C arrays; another layout would compile another kernel mid-trial
         age = K.packed_advance(self._sf, self._si, int(step), c(in_steps), c(in_vals), c(z_steps), c(z_vals), y, v)
         return y, v, int(age)
+
+    def advance_rows(self, step: int, arr: Arrivals) -> tuple[np.ndarray, np.ndarray, int]:
+        """:meth:`advance` with what ``arr`` holds (it is not cleared); the position and variance returned
+        are this filter's buffers, overwritten by the next call."""
+        arr.pack()
+        age = K.packed_advance_rows(self._sf, self._si, int(step), arr.buf, arr.n, arr.in_cols, arr.z_cols,
+                                    arr.in_steps, arr.in_tmp, arr.z_steps, arr.z_tmp, self._ya, self._va)
+        return self._ya, self._va, int(age)
 
     @property
     def k(self) -> int:
@@ -216,6 +280,7 @@ class PaperFilter:
             K.paper_tick(a.A, a.B, a.C, a.Q, a.Rd, self.x, self.P, u, self.z, *self._scratch)
 
     advance = _tick_then_estimate
+    advance_rows = _advance_rows_via_advance
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, int]:
         K._out(self.ar.C, self.x, self.P, self._y, self._v)
@@ -248,6 +313,7 @@ class ZohFilter:
         self.k = max(self.k, int(step))
 
     advance = _tick_then_estimate
+    advance_rows = _advance_rows_via_advance
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, int]:
         return self.z.copy(), self._zero.copy(), self.k - self.newest
@@ -266,3 +332,7 @@ def warm_up(name: str, model: StateSpaceModel) -> None:
     m, p = a.B.shape[1], a.C.shape[0]
     f.start(0, np.zeros(m), np.zeros(p))
     f.advance(2, np.array([1], np.int64), np.zeros((1, m)), np.array([1], np.int64), np.zeros((1, p)))
+    arr = Arrivals(np.arange(m), np.arange(p), width=max(m, p, 1))
+    arr.add(0, 3, np.zeros(arr.width))
+    arr.add(1, 3, np.zeros(arr.width))
+    f.advance_rows(4, arr)

@@ -497,3 +497,30 @@ def packed_advance(sf, si, k_new, in_steps, in_vals, z_steps, z_vals, y, pv):
     s = st[ST_K] % H
     _out(C, xs[s], Ps[s], y, pv)
     return st[ST_K] - st[ST_NEWEST]
+
+
+@njit(cache=True)
+def packed_advance_rows(sf, si, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_steps, z_tmp, y, pv):
+    """:func:`packed_advance` on whole wire rows: the first ``n`` rows of ``buf`` are (kind, step, values…),
+    kind 0 a master row, 1 a PSM row; the model reads columns ``in_cols`` / ``z_cols`` of the values
+    (gathered into the scratch ``in_steps``/``in_tmp`` and ``z_steps``/``z_tmp``, at least ``n`` rows each)."""
+    n_in = 0
+    n_z = 0
+    for e in range(n):
+        if buf[e, 0] == 0.0:
+            in_steps[n_in] = np.int64(buf[e, 1])
+            for c in range(in_cols.shape[0]):
+                in_tmp[n_in, c] = buf[e, 2 + in_cols[c]]
+            n_in += 1
+        else:
+            z_steps[n_z] = np.int64(buf[e, 1])
+            for c in range(z_cols.shape[0]):
+                z_tmp[n_z, c] = buf[e, 2 + z_cols[c]]
+            n_z += 1
+    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
+    _tikf_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps[:n_in], in_tmp[:n_in],
+               z_steps[:n_z], z_tmp[:n_z], u, AP, Pc)
+    H = xs.shape[0]
+    s = st[ST_K] % H
+    _out(C, xs[s], Ps[s], y, pv)
+    return st[ST_K] - st[ST_NEWEST]
