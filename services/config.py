@@ -39,9 +39,9 @@ class ServiceConfig(BaseModel):
     log_level: str = Field("info", pattern=r"^(debug|info|warning|error)$")
     rt_priority: int = Field(0, ge=0, le=99, description="run the service's real-time loop under SCHED_FIFO at "
                              "this priority (1–99; 0: normal scheduling). Needs root or CAP_SYS_NICE")
-    cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field([], description="pin the service — its process and the Zenoh threads it starts — to "
-                            "these CPUs, e.g. 1 or 0,1 (default: any); an estimator on a core of its own keeps "
-                            "its caches warm")
+    cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
+        [], description="pin the service — its process and the Zenoh threads it starts — to these CPUs, e.g. 1 or "
+        "0,1 (default: any); an estimator on a core of its own keeps its caches warm")
 
 
 def _is_list(annotation) -> bool:
