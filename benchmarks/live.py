@@ -79,7 +79,7 @@ def raw_tcp_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]:
 
 
 
-def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]:
+def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: str | None = None) -> list[float]:
     """The Zenoh floor: one-way latency of ``size``-byte puts from a client process through a ``tikf router``
     to a client subscriber in this process at ``rate_hz`` — one of the three such hops on the measured path
     (console → shaper, shaper → estimator, estimator → monitor), with no service work around it."""
@@ -88,10 +88,12 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--session", "floor", "--listen", ep],
+    zc = ["--zenoh-config", zenoh_config] if zenoh_config else []
+    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--session", "floor", "--listen", ep, *zc],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     code = ("import time,zenoh,json\n"
-            "c=zenoh.Config();c.insert_json5('mode','\"client\"');c.insert_json5('scouting/multicast/enabled','false')\n"
+            f"c=zenoh.Config.from_file({zenoh_config!r}) if {zenoh_config!r} else zenoh.Config()\n"
+            "c.insert_json5('mode','\"client\"');c.insert_json5('scouting/multicast/enabled','false')\n"
             f"c.insert_json5('connect/endpoints', json.dumps([{ep!r}]))\n"
             "s=zenoh.open(c)\n"
             "p=s.declare_publisher('tikf/floor/hop',congestion_control=zenoh.CongestionControl.BLOCK,"
@@ -104,7 +106,7 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]
     out: list[float] = []
     s = sub = child = None
     try:
-        s = open_session(ServiceConfig(session="floor", connect=[ep], connect_timeout_s=20))
+        s = open_session(ServiceConfig(session="floor", connect=[ep], connect_timeout_s=20, zenoh_config=zenoh_config))
         sub = s.declare_subscriber("tikf/floor/hop", lambda smp: out.append(
             (time.time_ns() - int.from_bytes(smp.payload.to_bytes()[:8], "little")) / 1e6))
         child = subprocess.Popen([sys.executable, "-c", code])
@@ -143,8 +145,13 @@ def main(argv=None) -> int:
     p.add_argument("--pin", action=argparse.BooleanOptionalAction, default=None, help="the estimator on a CPU of "
                    "its own (--cpus), the other services on the rest, this process anywhere (default: with 2 or more "
                    "CPUs)")
+    p.add_argument("--zenoh-config", default=None, help="a Zenoh JSON5 file for the router, every service and the "
+                   "measuring sessions (e.g. deploy/zenoh-lowlatency.json5)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    if a.zenoh_config is not None and not Path(a.zenoh_config).is_file():
+        p.error(f"--zenoh-config {a.zenoh_config}: no such file")
+    zcfg = str(Path(a.zenoh_config).resolve()) if a.zenoh_config else None
     if a.model is not None and not Path(a.model).is_file():
         p.error(f"--model {a.model}: no such file (make one with `tikf sysid --rate-hz R --out M.json`)")
     if not 0 <= (a.rt_priority or 0) <= 96:
@@ -161,16 +168,17 @@ def main(argv=None) -> int:
     cpu_args = (lambda c: ["--cpus", ",".join(map(str, c))] if c else [])  # noqa: E731
     ep = f"tcp/127.0.0.1:{free_port()}"
     session = "bench"
-    common = ["--session", session, "--connect", ep]
+    zc = ["--zenoh-config", zcfg] if zcfg else []
+    common = ["--session", session, "--connect", ep, *zc]
     peer = (lambda: ["--mode", "peer", "--listen", f"tcp/127.0.0.1:{free_port()}"]) if a.mode == "peer" else list
     run = lambda name, *args: subprocess.Popen([sys.executable, "-m", "tikf.cli", name, *args],  # noqa: E731
                                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                                start_new_session=True)
-    procs = [run("router", "--session", session, "--listen", ep, *rt_args(3), *cpu_args(rest))]
+    procs = [run("router", "--session", session, "--listen", ep, *zc, *rt_args(3), *cpu_args(rest))]
     est_args = ["--model", a.model] if a.model else []
     procs += [run("network-shaper", *common, *peer(), *rt_args(1), *cpu_args(rest)),
               run("patient-estimator", *common, *peer(), *est_args, *rt_args(0), *cpu_args(own))]
-    s = open_session(ServiceConfig(session=session, connect=[ep], connect_timeout_s=20,
+    s = open_session(ServiceConfig(session=session, connect=[ep], connect_timeout_s=20, zenoh_config=zcfg,
                                    **({"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_port()}"]}
                                       if a.mode == "peer" else {})))
     lock = threading.Lock()
@@ -243,7 +251,7 @@ def main(argv=None) -> int:
         est.append((m["step"], t - m["publish_time_ns"], m["compute_ns"], m["late_ns"], m["publish_time_ns"]))
     n_floor = int(min(a.duration_s, 20) * a.rate_hz)
     floor_ms = raw_tcp_one_way_ms(a.rate_hz, n_floor)
-    hop_ms = zenoh_hop_one_way_ms(a.rate_hz, n_floor)
+    hop_ms = zenoh_hop_one_way_ms(a.rate_hz, n_floor, zenoh_config=zcfg)
     raw_ms = [(t - pub) / 1e6 for pub, t in raw_pub.values()]
     net_ms = [v / 1e6 for v in net.values()]
     est_ms = [e[1] / 1e6 for e in est]
@@ -265,7 +273,7 @@ def main(argv=None) -> int:
            "duration_s": a.duration_s, "samples": len(raw_pub), "estimates": len(est), "delivered": len(net),
            "condition": "delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults)", "rt_priority": rt,
            "cpus": {"patient-estimator": own or "any", "others": rest or "any"},
-           "model": a.model or "built-in",
+           "model": a.model or "built-in", "zenoh_config": a.zenoh_config or "default",
            "console_rate_hz": rate(pubs), "estimate_rate_hz": rate(est_pub),
            "console_skipped": con.get("skipped", 0), "estimator_skipped": esn.get("skipped", 0),
            "trial_samples": n_sched, "trial_ended": bool(ended),

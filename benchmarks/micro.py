@@ -2,7 +2,8 @@
 
 - a Zenoh put through a local router, alone (200 µs apart) and in a burst (back to back);
 - one full garbage collection of what a service process holds after start (numba, scipy, Zenoh, pydantic);
-- one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate).
+- one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate);
+- how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns).
 """
 
 from __future__ import annotations
@@ -113,8 +114,24 @@ def tick_us(n: int = 3000) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
+def timer_late_us(n: int = 150) -> float:
+    """Median lateness of ``threading.Event.wait(7 ms)``, one every 33 ms (an idle machine, as at 30 Hz)."""
+    import threading
+
+    import numpy as np
+
+    ev, late = threading.Event(), []
+    for _ in range(n):
+        t = time.monotonic_ns()
+        ev.wait(0.007)
+        late.append(time.monotonic_ns() - t - 7_000_000)
+        time.sleep(0.026)
+    return float(np.median(late)) / 1e3
+
+
 def main() -> int:
-    res = {**put_costs(), "full_gc_ms": gc_pause_ms(), "estimator_tick_us": tick_us()}
+    res = {**put_costs(), "full_gc_ms": gc_pause_ms(), "estimator_tick_us": tick_us(),
+           "timer_wake_late_us": timer_late_us()}
     print(f"micro costs — {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     for k, v in res.items():
         print(f"  {k:<20} {v:8.2f}")

@@ -24,7 +24,7 @@ from tikf.evaluate import run_seed
 from tikf.network import Condition, GilbertElliott, LinkModel
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.runtime import Service, Stopper, log, set_realtime
+from tikf_services.runtime import Service, Stopper, WakeLateness, log, set_realtime
 
 FEEDBACK, COMMAND = 0, 1
 
@@ -40,6 +40,9 @@ class ShaperConfig(ServiceConfig):
     ge_loss_good: float = Field(0.0, ge=0, le=1, description="Gilbert–Elliott 1-k")
     reorder: float = Field(0.0, ge=0, le=1, description="probability that a packet goes without delay")
     seed: int = Field(0, description="base seed (as tikf reproduce --seed)")
+    wake_early_us: float = Field(500.0, ge=0, le=5_000, description="at most this much early, the loop wakes before a "
+                                 "release by as much as its wake-ups have been late (learnt) and waits out the "
+                                 "rest on the clock; 0: sleep until the release")
 
     def condition(self) -> Condition:
         ge = None
@@ -123,8 +126,8 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
 
         start_paths(0, 1)
 
-        def release(direction, msg):
-            out[direction].put(wire.encode(msg))
+        def release(direction, payload):
+            out[direction].put(payload)
             svc.counters.inc(f"forwarded_{names[direction]}")
 
         def on_packet(direction, msg, recv_mono):
@@ -134,8 +137,9 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
             if lost:
                 svc.counters.inc(f"dropped_{names[direction]}")
                 return
-            msg = msg.model_copy(update={"injected_delay_ns": delay})
-            queue.push(recv_mono + delay, release, direction, msg)
+            # encoded now, while it waits: the release itself only puts
+            payload = wire.encode(msg.model_copy(update={"injected_delay_ns": delay}))
+            queue.push(recv_mono + delay, release, direction, payload)
 
         def on_control(msg, _recv):
             if msg.event == "end":
@@ -184,6 +188,7 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
         log.info("network-shaper: profile %s, feedback %s, command %s, seed %d, %s", cfg.profile,
                  cond[FEEDBACK].name, cond[COMMAND].name, cfg.seed, sched)
         next_gauges = 0
+        wake = WakeLateness(int(cfg.wake_early_us * 1e3))
         while not svc.stop.is_set():
             end = time.perf_counter() + 0.001  # a flood delays the releases by at most this per round
             while inbox and time.perf_counter() < end:
@@ -197,16 +202,23 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
             if now >= next_gauges:
                 next_gauges = now + 100_000_000
                 svc.gauges["queued"] = float(len(queue))
+                svc.gauges["wake_early_us"] = wake.ns / 1e3
                 svc.gauges["feedback_delay_ms"] = cond[FEEDBACK].delay_ms
                 svc.gauges["feedback_loss"] = cond[FEEDBACK].mean_loss
                 svc.maybe_publish_stats()
             if inbox:
                 continue
             due = queue.next_due()
-            wait = 0.1 if due is None else (due - time.monotonic_ns()) / 1e9
-            if wait > 0 and not inbox:
-                bell.wait(min(wait, 0.1))
+            now = time.monotonic_ns()
+            wait_ns = 10**8 if due is None else due - now
+            if wait_ns > wake.ns and not inbox:
+                sleep_ns = min(wait_ns - wake.ns, 10**8)
+                rang = bell.wait(sleep_ns / 1e9)
+                if not rang and due is not None and sleep_ns == wait_ns - wake.ns:  # woke by the timer, for a release
+                    wake.observe(time.monotonic_ns() - (now + sleep_ns))
                 bell.clear()
+            elif wait_ns > 0:
+                time.sleep(0)  # the last stretch before a release (the wake-ups' scatter): on the clock
         return 0
     finally:
         svc.stop.set()

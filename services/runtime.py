@@ -224,6 +224,20 @@ class Service:
             self.session.close()
 
 
+class WakeLateness:
+    """How late this thread's timed waits return, learnt as they happen (a running mean, between 0 and
+    ``cap_ns``): a loop waits until ``due - ns`` and spends the rest on the clock, so its releases are on time
+    while the spin stays as short as the wake-ups' scatter (a timer wake-up comes ~0.2 ms late on a VM)."""
+
+    def __init__(self, cap_ns: int, gain: float = 0.125):
+        self.cap_ns, self.gain = int(cap_ns), gain
+        self.ns = 0
+
+    def observe(self, late_ns: int) -> None:
+        """A timed wait meant to end at some time ended ``late_ns`` after it (negative: before)."""
+        self.ns = int(min(self.cap_ns, max(0, self.ns + self.gain * (late_ns - self.ns))))
+
+
 def ticks_to_skip(late_ns: int, period_ns: int, catch_up_ns: int = 0) -> int:
     """How many ticks a loop running ``late_ns`` behind skips: none while it is at most one period (or at most
     ``catch_up_ns``) late — those ticks run at once, late — otherwise every whole period it is behind."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 
 from tikf.errors import ConfigError
@@ -185,3 +186,24 @@ def test_fixed_rate_catches_up_after_a_short_stall_and_skips_after_a_long_one():
             assert ks == list(range(10)) and seen[3][1] == 2_500 and seen[4][1] == 1_500
         else:
             assert ks[:3] == [0, 1, 2] and ks[3] == 14 and len(ks) == 10  # 14.5 periods in: sample 14
+
+
+def test_wake_lateness_learns_the_mean_lateness_within_its_bounds():
+    """The shaper's early-wake estimate follows how late timed waits return (to their mean), never goes below
+    zero (waits that return early) nor above its cap (a long stall)."""
+    from tikf_services.runtime import WakeLateness
+
+    w = WakeLateness(cap_ns=500_000)
+    rng = np.random.default_rng(0)
+    for late in rng.normal(180_000, 30_000, 400):
+        w.observe(int(late))
+    assert 150_000 < w.ns < 210_000
+    for _ in range(100):
+        w.observe(-50_000)
+    assert w.ns == 0
+    for _ in range(100):
+        w.observe(10_000_000)
+    assert w.ns == 500_000
+    off = WakeLateness(cap_ns=0)
+    off.observe(200_000)
+    assert off.ns == 0, "--wake-early-us 0 must keep sleeping until the release"
