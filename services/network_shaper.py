@@ -40,6 +40,9 @@ class ShaperConfig(ServiceConfig):
     ge_loss_good: float = Field(0.0, ge=0, le=1, description="Gilbert–Elliott 1-k")
     reorder: float = Field(0.0, ge=0, le=1, description="probability that a packet goes without delay")
     seed: int = Field(0, description="base seed (as tikf reproduce --seed)")
+    max_queued: int = Field(65_536, ge=1, le=10_000_000, description="messages waiting to be decoded at most; "
+                            "beyond, new ones are counted (dropped_overflow) and dropped, so a flood faster than "
+                            "the loop cannot grow the memory without bound")
     wake_early_us: float = Field(500.0, ge=0, le=5_000, description="at most this much early, the loop wakes before a "
                                  "release by as much as its wake-ups have been late (learnt) and waits out the "
                                  "rest on the clock; 0: sleep until the release")
@@ -173,6 +176,9 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
 
         def doorbell(i):  # the callback only queues and rings: the loop does the work, in its own thread
             def cb(smp):
+                if len(inbox) >= cfg.max_queued:
+                    svc.counters.inc("dropped_overflow")
+                    return
                 inbox.append((i, smp, time.monotonic_ns()))
                 bell.set()
             return cb

@@ -58,3 +58,36 @@ def test_monitor_report_is_reachable_from_the_host():
     cfg = _resolved("monitor")
     vols = COMPOSE["services"]["monitor"]["volumes"]
     assert any(v.endswith(":" + cfg["report_dir"]) for v in vols)
+
+
+def test_lowlatency_zenoh_file_loads_and_two_sessions_talk_with_it():
+    """deploy/zenoh-lowlatency.json5 is a valid Zenoh file that turns the low-latency transport on (QoS off), and
+    a router and a client both using it deliver a put — both ends of a link must agree, so it is tried on both."""
+    import time
+
+    from tikf_services.config import ServiceConfig, to_zenoh
+    from tikf_services.demo import free_port
+    from tikf_services.runtime import open_session
+
+    path = str(ROOT / "deploy" / "zenoh-lowlatency.json5")
+    zc = to_zenoh(ServiceConfig(zenoh_config=path))
+    assert json.loads(zc.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(zc.get_json("transport/unicast/qos/enabled")) is False
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[], zenoh_config=path))
+    client = sub = None
+    try:
+        got = []
+        sub = router.declare_subscriber("tikf/ll/x", lambda s: got.append(s.payload.to_bytes()))
+        client = open_session(ServiceConfig(connect=[ep], zenoh_config=path))
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            client.put("tikf/ll/x", b"hello")
+            time.sleep(0.1)
+        assert got and got[0] == b"hello"
+    finally:
+        if sub is not None:
+            sub.undeclare()
+        if client is not None:
+            client.close()
+        router.close()

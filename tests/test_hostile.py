@@ -152,3 +152,56 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     assert report["accuracy"]["fit_percent"] > 99.0
     assert abs(report["accuracy"]["fit_percent"] - off.runs[0].fit["tikf"]) <= 0.5
     assert report["accounting"]["unaccounted"] == 0
+
+
+def test_shaper_queue_is_bounded_under_a_flood():
+    """A burst faster than the network-shaper decodes fills its queue only up to ``max_queued``: the rest is
+    counted (dropped_overflow) and dropped, and the shaper still forwards what comes after the flood."""
+    from tikf_services.config import ServiceConfig
+    from tikf_services.network_shaper import ShaperConfig, run
+    from tikf_services.runtime import Stopper, open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[]))
+    cfg = ShaperConfig(session=SESSION, connect=[ep], delay_ms=0, jitter_ms=0, loss=0, max_queued=20,
+                       stats_period_s=0.2, connect_timeout_s=5)
+    stop = Stopper(install=False)
+    th = threading.Thread(target=run, args=(cfg, stop), daemon=True)
+    stats, forwarded, subs, up = {}, [], [], threading.Event()
+
+    def on_stats(smp):
+        stats.update(wire.decode(wire.ServiceStats, smp.payload.to_bytes()).counters)
+        up.set()
+
+    try:
+        subs.append(router.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/network-shaper"), on_stats))
+        subs.append(router.declare_subscriber(wire.key(SESSION, wire.PSM_NET), lambda s: forwarded.append(1)))
+        th.start()
+        assert up.wait(10), "the shaper never published its stats"
+        now = time.time_ns()
+        row = [0.0] * 38
+        flood = [wire.encode(wire.PsmSample(session=SESSION, seq=k, sample_time_ns=0, publish_time_ns=now, psm=row))
+                 for k in range(20_000)]
+        pub = router.declare_publisher(wire.key(SESSION, wire.PSM_RAW))
+        for b in flood:
+            pub.put(b)
+        deadline = time.monotonic() + 15
+        while stats.get("received_psm", 0) + stats.get("dropped_overflow", 0) < len(flood) and \
+                time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert stats.get("dropped_overflow", 0) > 0, f"no overflow counted: {stats}"
+        assert stats["received_psm"] + stats["dropped_overflow"] == len(flood), stats
+        before = len(forwarded)
+        pub.put(wire.encode(wire.PsmSample(session=SESSION, seq=20_001, sample_time_ns=0, publish_time_ns=now,
+                                           psm=row)))
+        deadline = time.monotonic() + 5
+        while len(forwarded) == before and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(forwarded) == before + 1, "the shaper stopped forwarding after the flood"
+        assert th.is_alive()
+    finally:
+        stop.set()
+        th.join(10)
+        for s in subs:
+            s.undeclare()
+        router.close()
