@@ -374,8 +374,8 @@ def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers:
 LIVE = {
     "live": ("live.py", ["--duration-s", "60"], ["--duration-s", "10"], 60.0),
     "khz": ("khz.py", ["--duration-s", "60"], ["--duration-s", "10"], 90.0),
-    "sessions": ("sessions.py", ["--counts", "50,100,200,300", "--seconds", "20"],
-                 ["--counts", "10,50", "--seconds", "5"], 140.0),
+    "sessions": ("sessions.py", ["--counts", "50,100,200,300,400", "--seconds", "20"],
+                 ["--counts", "10,50", "--seconds", "5"], 200.0),
 }
 
 
