@@ -3,8 +3,9 @@
 Identifies a 1 kHz model first (``tikf sysid --rate-hz 1000 --families arx`` on the synthetic dataset, into a
 temporary folder; its time is not counted), then runs ``benchmarks/live.py --rate-hz 1000`` with it: router,
 network-shaper, patient-estimator and surgeon-console as processes, their real-time loops under SCHED_FIFO
-where permitted, the estimator on a CPU of its own (live.py's ``--pin``). Targets: mean rate within 0.1 %, ≥ 99 % of ticks within 1 ms of schedule, estimator compute
-per tick p99 under 100 µs, zero lost messages beyond the injected ones.
+where permitted, the estimator on a CPU of its own (live.py's ``--pin``). Targets: mean rate within 0.1 %,
+≥ 99 % of ticks within 1 ms of schedule, estimator compute per tick p99 under 100 µs, zero lost messages
+beyond the injected ones.
 """
 
 from __future__ import annotations

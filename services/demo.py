@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -214,6 +215,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from tikf_services.config import resolve
 
+    # Ctrl-C stops every child even when started where SIGINT is ignored (a shell's background job inherits that)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         cfg = resolve(DemoConfig, args, env={})
         return run(cfg)

@@ -182,7 +182,9 @@ def test_shaper_queue_is_bounded_under_a_flood():
         row = [0.0] * 38
         flood = [wire.encode(wire.PsmSample(session=SESSION, seq=k, sample_time_ns=0, publish_time_ns=now, psm=row))
                  for k in range(20_000)]
-        pub = router.declare_publisher(wire.key(SESSION, wire.PSM_RAW))
+        # BLOCK: Zenoh itself drops nothing of the burst, so every message is received or counted as overflow
+        pub = router.declare_publisher(wire.key(SESSION, wire.PSM_RAW),
+                                       congestion_control=zenoh.CongestionControl.BLOCK)
         for b in flood:
             pub.put(b)
         deadline = time.monotonic() + 15
