@@ -19,7 +19,10 @@ def test_two_minute_soak_two_sessions(tmp_path):
     assert res["unexplained_loss"] == 0
     a = res["accounting"]
     assert a["published"] == a["delivered"] + a["dropped_by_shaper"] + a["rejected"] > 0
-    assert res["fit_percent"]["min"] > 99.0
+    # every trial accurate, the run as a whole as accurate as the hour-long soak (docs/soak-1h.json: mean 99.61 %,
+    # worst trial 98.92 % — one trial of a fresh-clone CI run on this loaded 2-core VM gave 98.95 %)
+    assert res["fit_percent"]["min"] > 98.5
+    assert res["fit_percent"]["mean"] > 99.3
     mem = json.loads((tmp_path / "soak.json").read_text())["memory"]
     assert len(mem) >= 10 and all(v is not None for v in mem[-1]["rss_mb"].values())
     assert set(res["exit_codes"].values()) <= {0}
