@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -85,7 +84,7 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
     (console → shaper, shaper → estimator, estimator → monitor), with no service work around it."""
     from tikf_services.config import ServiceConfig
     from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session
+    from tikf_services.runtime import open_session, stop_processes
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     zc = ["--zenoh-config", zenoh_config] if zenoh_config else []
@@ -118,11 +117,7 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
             sub.undeclare()
         if s is not None:
             s.close()
-        router.send_signal(signal.SIGTERM)
-        try:
-            router.wait(5)
-        except subprocess.TimeoutExpired:
-            os.killpg(router.pid, signal.SIGKILL)
+        stop_processes({"router": router}, 5.0)
     return out[:n]
 
 
@@ -130,7 +125,7 @@ def main(argv=None) -> int:
     from tikf_services import wire
     from tikf_services.config import ServiceConfig
     from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session
+    from tikf_services.runtime import open_session, stop_processes
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration-s", type=float, default=60.0)
@@ -233,13 +228,7 @@ def main(argv=None) -> int:
         for x in subs:
             x.undeclare()
         s.close()
-        for pr in procs:
-            pr.send_signal(signal.SIGTERM)
-        for pr in procs:
-            try:
-                pr.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(pr.pid, signal.SIGKILL)
+        stop_processes(dict(enumerate(procs)), 5.0)
     for t, b in got["raw"]:
         m = msgpack.unpackb(b)
         raw_pub[m["seq"]] = (m["publish_time_ns"], t)

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -50,7 +49,7 @@ def one(n: int, seconds: float) -> dict:
     from tikf_services import wire
     from tikf_services.config import ServiceConfig
     from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session
+    from tikf_services.runtime import open_session, stop_processes
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     names = [f"s{i}" for i in range(n)]
@@ -135,13 +134,7 @@ def one(n: int, seconds: float) -> dict:
     finally:
         sub.undeclare()
         s.close()
-        for p in (est, router):
-            os.killpg(p.pid, signal.SIGTERM)
-        for p in (est, router):
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+        stop_processes({"estimator": est, "router": router}, 5.0)
     lat = np.asarray(late, dtype=float) / 1e6
     per = np.array([counts.get(nm, 0) for nm in names]) / seconds
     return {"sessions": n, "estimates": int(lat.size),

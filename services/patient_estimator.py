@@ -41,6 +41,11 @@ class EstimatorConfig(ServiceConfig):
                                    "1 for several — a lone put wakes Zenoh's sender, one in a burst is far cheaper)")
 
 
+# counter names by kind (0 master, 1 PSM): made once, not per message
+_RECEIVED = ("received_mtm", "received_psm")
+_REJECTED = (("rejected_duplicate_mtm", "rejected_future_mtm"), ("rejected_duplicate_psm", "rejected_future_psm"))
+
+
 class EstimatorCore:
     """The estimator without Zenoh: feed it decoded messages and call :meth:`tick`, both from the loop's thread."""
 
@@ -90,12 +95,11 @@ class EstimatorCore:
             return
         seq = msg.seq
         seen = self.seen[kind]
-        name = "mtm" if kind == 0 else "psm"
         if seq >= self.trial.n_samples or seq in seen:
-            self.counters.inc(f"rejected_{'future' if seq >= self.trial.n_samples else 'duplicate'}_{name}")
+            self.counters.inc(_REJECTED[kind][seq >= self.trial.n_samples])
             return
         seen.add(seq)
-        self.counters.inc(f"received_{name}")
+        self.counters.inc(_RECEIVED[kind])
         if self.done:
             return
         if kind == 0:

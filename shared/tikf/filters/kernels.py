@@ -491,8 +491,8 @@ def packed_tick(sf, si, k_new, in_steps, in_vals, z_steps, z_vals):
 def packed_advance(sf, si, k_new, in_steps, in_vals, z_steps, z_vals, y, pv):
     """:func:`packed_tick`, then y = C x, pv = diag(C P Cᵀ) at the new step; returns the age of the newest
     measurement in steps (one compiled call per live tick)."""
-    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, _u, _AP, _Pc, fl, st = _views(sf, si)
-    tikf_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_steps, z_vals)
+    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
+    _tikf_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_steps, z_vals, u, AP, Pc)
     H = xs.shape[0]
     s = st[ST_K] % H
     _out(C, xs[s], Ps[s], y, pv)
@@ -517,10 +517,4 @@ def packed_advance_rows(sf, si, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp
             for c in range(z_cols.shape[0]):
                 z_tmp[n_z, c] = buf[e, 2 + z_cols[c]]
             n_z += 1
-    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
-    _tikf_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps[:n_in], in_tmp[:n_in],
-               z_steps[:n_z], z_tmp[:n_z], u, AP, Pc)
-    H = xs.shape[0]
-    s = st[ST_K] % H
-    _out(C, xs[s], Ps[s], y, pv)
-    return st[ST_K] - st[ST_NEWEST]
+    return packed_advance(sf, si, k_new, in_steps[:n_in], in_tmp[:n_in], z_steps[:n_z], z_tmp[:n_z], y, pv)
