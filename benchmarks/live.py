@@ -144,9 +144,18 @@ def main(argv=None) -> int:
                    "measuring sessions (e.g. deploy/zenoh-lowlatency.json5)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    if a.zenoh_config is not None and not Path(a.zenoh_config).is_file():
-        p.error(f"--zenoh-config {a.zenoh_config}: no such file")
-    zcfg = str(Path(a.zenoh_config).resolve()) if a.zenoh_config else None
+    zcfg = None
+    if a.zenoh_config is not None:
+        from tikf.errors import ConfigError
+        from tikf_services.config import to_zenoh
+
+        if not Path(a.zenoh_config).is_file():
+            p.error(f"--zenoh-config {a.zenoh_config}: no such file")
+        zcfg = str(Path(a.zenoh_config).resolve())
+        try:
+            to_zenoh(ServiceConfig(zenoh_config=zcfg))  # every process would refuse it: say so once, first
+        except ConfigError as e:
+            p.error(str(e))
     if a.model is not None and not Path(a.model).is_file():
         p.error(f"--model {a.model}: no such file (make one with `tikf sysid --rate-hz R --out M.json`)")
     if not 0 <= (a.rt_priority or 0) <= 96:

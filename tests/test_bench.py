@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from tikf.metrics import error_mm, fit_percent
 from tikf.model import default_model, from_arrays
 from tikf.network import Condition, LinkModel, delivery_ticks, load_conditions
 
+ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-9
 
 
@@ -138,3 +140,23 @@ def test_scores_are_the_metrics_bit_for_bit():
     den = np.linalg.norm(flat - flat.mean(axis=0), axis=0)
     for yhat in (flat, flat + 1e-3):
         assert _scores(flat, den, yhat) == (fit_percent(flat, yhat), *error_mm(flat, yhat))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--zenoh-config", "/nonexistent/z.json5"], "--zenoh-config /nonexistent/z.json5: no such file"),
+    (["--zenoh-config", "BAD"], "--zenoh-config"),
+    (["--model", "/nonexistent/m.json"], "--model /nonexistent/m.json: no such file"),
+    (["--rt-priority", "200"], "--rt-priority 200"),
+    (["--duration-s", "0"], "--duration-s"),
+])
+def test_live_benchmark_refuses_bad_flags(args, needle, tmp_path):
+    """benchmarks/live.py refuses a missing or malformed file and out-of-range numbers with one line naming the
+    flag, before it starts any process, and never with a traceback."""
+    if args[:2] == ["--zenoh-config", "BAD"]:
+        bad = tmp_path / "bad.json5"
+        bad.write_text("{ transport: { unicast: { lowlatency: 'maybe' } } }")
+        args = ["--zenoh-config", str(bad)]
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "live.py"), *args], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2
+    assert needle in p.stderr and "Traceback" not in p.stderr
