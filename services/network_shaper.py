@@ -16,12 +16,11 @@ import threading
 import time
 from collections import deque
 
-import numpy as np
 import zenoh
 from pydantic import Field, ValidationError
 
 from tikf.evaluate import run_seed
-from tikf.network import Condition, GilbertElliott, LinkModel
+from tikf.network import Condition, GilbertElliott, LinkDraws
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.runtime import Service, Stopper, WakeLateness, log, set_realtime
@@ -43,6 +42,11 @@ class ShaperConfig(ServiceConfig):
     max_queued: int = Field(65_536, ge=1, le=10_000_000, description="messages waiting to be decoded at most; "
                             "beyond, new ones are counted (dropped_overflow) and dropped, so a flood faster than "
                             "the loop cannot grow the memory without bound")
+    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a sample whose sequence number puts it "
+                                "more than this ahead of the trial's clock (its start time and rate as announced, "
+                                "read on this host's clock) is counted (rejected_future) and not forwarded")
+    max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="a sample more than this behind the "
+                                 "trial's clock is counted (rejected_stale) and not forwarded")
     wake_early_us: float = Field(500.0, ge=0, le=5_000, description="at most this much early, the loop wakes before a "
                                  "release by as much as its wake-ups have been late (learnt) and waits out the "
                                  "rest on the clock; 0: sleep until the release")
@@ -54,29 +58,6 @@ class ShaperConfig(ServiceConfig):
                                 loss_bad=self.ge_loss_bad, loss_good=self.ge_loss_good)
         return Condition(delay_ms=self.delay_ms, jitter_ms=self.jitter_ms, loss=self.loss, ge=ge,
                          reorder=self.reorder)
-
-
-class Path:
-    """One direction's impairment for one trial: draws per sample index, extended packet by packet."""
-
-    def __init__(self, condition: Condition, seed: int, n: int):
-        self.model = LinkModel(condition, seed)
-        self.lost, self.delay_ns = self.model.packets(n)
-
-    def draw(self, seq: int) -> tuple[bool, int]:
-        while seq >= len(self.lost):  # beyond the announced length: keep drawing per packet
-            lost, d = self.model.packet()
-            self.lost = np.append(self.lost, lost)
-            self.delay_ns = np.append(self.delay_ns, d)
-        return bool(self.lost[seq]), int(self.delay_ns[seq])
-
-    def set_condition(self, condition: Condition, from_seq: int) -> None:
-        """From ``from_seq`` on, draw from the new condition."""
-        self.model.set_condition(condition)
-        n = max(0, len(self.lost) - from_seq)
-        lost, d = self.model.packets(n)
-        self.lost = np.concatenate([self.lost[:from_seq], lost])
-        self.delay_ns = np.concatenate([self.delay_ns[:from_seq], d])
 
 
 class Releases:
@@ -111,8 +92,9 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
     the bell (no polling: an idle shaper costs nothing)."""
     svc = Service("network-shaper", cfg, stop, session=session)
     cond = {FEEDBACK: cfg.condition(), COMMAND: cfg.condition() if cfg.profile == "teleop" else Condition()}
-    paths: dict[int, Path] = {}
-    state = {"run": 0, "n": 1, "max_seq": {FEEDBACK: -1, COMMAND: -1}}
+    paths: dict[int, LinkDraws] = {}
+    state = {"run": 0, "trial": None, "max_seq": {FEEDBACK: -1, COMMAND: -1}}
+    window = {"start_ns": 0, "period_ns": 1, "ahead": 0, "behind": 0}  # the trial clock, in samples
     queue = Releases()
     subs = []
     try:
@@ -121,21 +103,41 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
         out = {FEEDBACK: svc.session.declare_publisher(svc.key(wire.PSM_NET), **opts),
                COMMAND: svc.session.declare_publisher(svc.key(wire.MTM_NET), **opts)}
         names = {FEEDBACK: "psm", COMMAND: "mtm"}
+        where = {FEEDBACK: wire.PSM_RAW, COMMAND: wire.MTM_RAW}
 
-        def start_paths(run_no: int, n: int) -> None:
-            state["run"], state["n"] = run_no, n
+        def start_paths(msg: wire.TrialControl) -> None:
+            """The trial's clock and its draws. How far a sequence number may be from the clock is set here, in
+            samples, from this service's bounds in ms; the draws never go further (LinkDraws' own bounds)."""
+            period_ns = int(round(1e9 / msg.rate_hz))
+            ahead = int(cfg.max_ahead_ms * 1e6 // period_ns) + 1
+            behind = int(cfg.max_behind_ms * 1e6 // period_ns) + 1
+            window.update(start_ns=msg.start_time_ns, period_ns=period_ns, ahead=ahead, behind=behind)
+            state["run"] = msg.run
+            state["max_seq"] = {FEEDBACK: -1, COMMAND: -1}
             for d in (FEEDBACK, COMMAND):
-                paths[d] = Path(cond[d], run_seed(cfg.seed, 0, run_no, 0, d), n)
-
-        start_paths(0, 1)
+                paths[d] = LinkDraws(cond[d], run_seed(cfg.seed, 0, msg.run, 0, d),
+                                     max_ahead_samples=ahead + behind + 1, keep_samples=behind + 1)
 
         def release(direction, payload):
             out[direction].put(payload)
             svc.counters.inc(f"forwarded_{names[direction]}")
 
         def on_packet(direction, msg, recv_mono):
-            svc.counters.inc(f"received_{names[direction]}")
-            lost, delay = paths[direction].draw(msg.seq)
+            name = names[direction]
+            if state["trial"] is None:  # no trial announced yet: no seeds to draw its fate from
+                svc.counters.inc(f"skipped_no_trial_{name}")
+                return
+            # the sample's place against the trial clock (this host's): O(1), whatever number it carries
+            expected = (time.time_ns() - window["start_ns"]) // window["period_ns"]
+            if msg.seq > expected + window["ahead"]:
+                svc.reject("future", where[direction], f"seq {msg.seq}, trial clock at {expected}")
+                return
+            fate = paths[direction].draw(msg.seq) if msg.seq >= expected - window["behind"] else None
+            if fate is None:
+                svc.reject("stale", where[direction], f"seq {msg.seq}, trial clock at {expected}")
+                return
+            svc.counters.inc(f"received_{name}")
+            lost, delay = fate
             state["max_seq"][direction] = max(state["max_seq"][direction], msg.seq)
             if lost:
                 svc.counters.inc(f"dropped_{names[direction]}")
@@ -146,14 +148,16 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
 
         def on_control(msg, _recv):
             if msg.event == "end":
+                if FEEDBACK not in paths:
+                    return
                 # the last packets of the trial are still queued for up to the largest delay: report after them
-                queue.push(time.monotonic_ns() + int(paths[FEEDBACK].delay_ns.max(initial=0)) + 1_000_000,
+                queue.push(time.monotonic_ns() + paths[FEEDBACK].max_delay_ns() + 1_000_000,
                            lambda: svc.maybe_publish_stats(force=True))
                 return
             if state.get("trial") == (msg.trial, msg.run, msg.start_time_ns):
                 return  # the console repeats its announcement during a trial
             state["trial"] = (msg.trial, msg.run, msg.start_time_ns)
-            start_paths(msg.run, msg.n_samples)
+            start_paths(msg)
             svc.begin_trial(msg.trial, msg.run)
             log.info("trial %s run %d: feedback %s, command %s", msg.trial, msg.run, cond[FEEDBACK].name,
                      cond[COMMAND].name)
@@ -167,7 +171,8 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
             dirs = {"feedback": (FEEDBACK,), "command": (COMMAND,), "both": (FEEDBACK, COMMAND)}[msg.path]
             for d in dirs:
                 cond[d] = new
-                paths[d].set_condition(new, state["max_seq"][d] + 1)
+                if d in paths:
+                    paths[d].set_condition(new, state["max_seq"][d] + 1)
             svc.counters.inc("condition_changes")
             log.info("condition of %s set to %s", msg.path, new.name)
 

@@ -154,56 +154,121 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     assert report["accounting"]["unaccounted"] == 0
 
 
+class _Shaper:
+    """A network-shaper in a thread on its own router, with the test's subscriptions to its stats and output."""
+
+    def __init__(self, **cfg):
+        from tikf_services.config import ServiceConfig
+        from tikf_services.network_shaper import ShaperConfig, run
+        from tikf_services.runtime import Stopper, open_session
+
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[]))
+        self.cfg = ShaperConfig(session=SESSION, connect=[ep], delay_ms=0, jitter_ms=0, loss=0, stats_period_s=0.2,
+                                connect_timeout_s=5, **cfg)
+        self.stop = Stopper(install=False)
+        self.thread = threading.Thread(target=run, args=(self.cfg, self.stop), daemon=True)
+        self.stats, self.forwarded, self.subs, self.up = {}, [], [], threading.Event()
+        self.probes = 0  # samples announce() sent
+
+        def on_stats(smp):
+            self.stats.update(wire.decode(wire.ServiceStats, smp.payload.to_bytes()).counters)
+            self.up.set()
+
+        self.subs.append(self.router.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/network-shaper"), on_stats))
+        self.subs.append(self.router.declare_subscriber(
+            wire.key(SESSION, wire.PSM_NET), lambda smp: self.forwarded.append(wire.decode(
+                wire.PsmSample, smp.payload.to_bytes()).seq)))
+        self.thread.start()
+        assert self.up.wait(10), "the shaper never published its stats"
+        # BLOCK: Zenoh itself drops nothing, so every message is received or counted by the shaper
+        self.pub = self.router.declare_publisher(wire.key(SESSION, wire.PSM_RAW),
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        self.ctl = self.router.declare_publisher(wire.key(SESSION, wire.CONTROL))
+
+    def announce(self, rate_hz: float, start_time_ns: int, n_samples: int = 10**6) -> None:
+        msg = wire.TrialControl(session=SESSION, event="start", trial="t", rate_hz=rate_hz, n_samples=n_samples,
+                                start_time_ns=start_time_ns, publish_time_ns=time.time_ns(),
+                                initial_mtm=[0.0] * 38, initial_psm=[0.0] * 38)
+        self.ctl.put(wire.encode(msg))
+        # taken once a probe at the clock's position is forwarded (delay 0, loss 0)
+        deadline = time.monotonic() + 5
+        while not self.forwarded:
+            assert time.monotonic() < deadline, f"the announced trial was not taken: {self.stats}"
+            self.pub.put(self.sample(int((time.time_ns() - start_time_ns) * rate_hz / 1e9)))
+            self.probes += 1
+            time.sleep(0.05)
+
+    def sample(self, seq: int) -> bytes:
+        return wire.encode(wire.PsmSample(session=SESSION, seq=seq, sample_time_ns=0, publish_time_ns=time.time_ns(),
+                                          psm=[0.0] * 38))
+
+    @staticmethod
+    def wait_for(cond, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        for s in self.subs:
+            s.undeclare()
+        self.router.close()
+
+
+def test_shaper_survives_a_sequence_number_far_ahead():
+    """Well-formed samples whose sequence numbers lie far ahead of the trial clock (999,999; 2**40) are counted as
+    rejected and skipped at O(1) cost: the network-shaper keeps forwarding the real stream at its rate, with no
+    gap, and stays alive (one such sample used to freeze it for the rest of the trial)."""
+    sh = _Shaper()
+    try:
+        rate = 30.0
+        t0 = time.time_ns()
+        sh.announce(rate, t0)
+        period = 1 / rate
+        sent, forged = [], [999_999, 2**40, 2**52]
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            k = int((time.time_ns() - t0) / 1e9 / period)
+            if k not in sent:
+                sh.pub.put(sh.sample(k))
+                sent.append(k)
+                if len(sent) == 30:  # a second in: the forgeries, then the real stream goes on
+                    for f in forged:
+                        sh.pub.put(sh.sample(f))
+            time.sleep(period / 4)
+        assert sh.wait_for(lambda: set(sent) <= set(sh.forwarded), 5), \
+            f"samples after the forgeries were not forwarded: missing {sorted(set(sent) - set(sh.forwarded))[:10]}"
+        assert sh.wait_for(lambda: sh.stats.get("rejected_future", 0) >= len(forged), 5), sh.stats
+        assert not set(forged) & set(sh.forwarded)
+        assert sh.thread.is_alive()
+    finally:
+        sh.close()
+
+
 def test_shaper_queue_is_bounded_under_a_flood():
     """A burst faster than the network-shaper decodes fills its queue only up to ``max_queued``: the rest is
     counted (dropped_overflow) and dropped, and the shaper still forwards what comes after the flood."""
-    from tikf_services.config import ServiceConfig
-    from tikf_services.network_shaper import ShaperConfig, run
-    from tikf_services.runtime import Stopper, open_session
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[]))
-    cfg = ShaperConfig(session=SESSION, connect=[ep], delay_ms=0, jitter_ms=0, loss=0, max_queued=20,
-                       stats_period_s=0.2, connect_timeout_s=5)
-    stop = Stopper(install=False)
-    th = threading.Thread(target=run, args=(cfg, stop), daemon=True)
-    stats, forwarded, subs, up = {}, [], [], threading.Event()
-
-    def on_stats(smp):
-        stats.update(wire.decode(wire.ServiceStats, smp.payload.to_bytes()).counters)
-        up.set()
-
+    sh = _Shaper(max_queued=20)
     try:
-        subs.append(router.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/network-shaper"), on_stats))
-        subs.append(router.declare_subscriber(wire.key(SESSION, wire.PSM_NET), lambda s: forwarded.append(1)))
-        th.start()
-        assert up.wait(10), "the shaper never published its stats"
-        now = time.time_ns()
-        row = [0.0] * 38
-        flood = [wire.encode(wire.PsmSample(session=SESSION, seq=k, sample_time_ns=0, publish_time_ns=now, psm=row))
-                 for k in range(20_000)]
-        # BLOCK: Zenoh itself drops nothing of the burst, so every message is received or counted as overflow
-        pub = router.declare_publisher(wire.key(SESSION, wire.PSM_RAW),
-                                       congestion_control=zenoh.CongestionControl.BLOCK)
+        # a 20 kHz trial half a second old: the flood's sequence numbers are all within its clock's window
+        sh.announce(20_000.0, time.time_ns() - 500_000_000)
+        flood = [sh.sample(k) for k in range(1, 20_001)]
         for b in flood:
-            pub.put(b)
-        deadline = time.monotonic() + 15
-        while stats.get("received_psm", 0) + stats.get("dropped_overflow", 0) < len(flood) and \
-                time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert stats.get("dropped_overflow", 0) > 0, f"no overflow counted: {stats}"
-        assert stats["received_psm"] + stats["dropped_overflow"] == len(flood), stats
-        before = len(forwarded)
-        pub.put(wire.encode(wire.PsmSample(session=SESSION, seq=20_001, sample_time_ns=0, publish_time_ns=now,
-                                           psm=row)))
-        deadline = time.monotonic() + 5
-        while len(forwarded) == before and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert len(forwarded) == before + 1, "the shaper stopped forwarding after the flood"
-        assert th.is_alive()
+            sh.pub.put(b)
+        # every sample (the probes, which came first, may be counted as stale or received) is counted once
+        counted = ("received_psm", "dropped_overflow", "rejected_stale")
+        got = lambda: sum(sh.stats.get(c, 0) for c in counted)  # noqa: E731
+        sh.wait_for(lambda: got() >= len(flood) + sh.probes, 15)
+        assert sh.stats.get("dropped_overflow", 0) > 0, f"no overflow counted: {sh.stats}"
+        assert got() == len(flood) + sh.probes, sh.stats
+        before = len(sh.forwarded)
+        sh.pub.put(sh.sample(20_001))
+        assert sh.wait_for(lambda: len(sh.forwarded) > before, 5), "the shaper stopped forwarding after the flood"
+        assert sh.thread.is_alive()
     finally:
-        stop.set()
-        th.join(10)
-        for s in subs:
-            s.undeclare()
-        router.close()
+        sh.close()

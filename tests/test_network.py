@@ -11,6 +11,7 @@ from tikf.errors import ConfigError
 from tikf.network import (
     Condition,
     GilbertElliott,
+    LinkDraws,
     LinkModel,
     delivery_ticks,
     load_conditions,
@@ -31,6 +32,36 @@ def test_per_packet_equals_array():
         one = [m.packet() for _ in range(500)]
         assert [x[0] for x in one] == list(lost)
         assert [x[1] for x in one] == list(d)
+
+
+def test_link_draws_by_sequence_equal_the_offline_arrays():
+    """LinkDraws gives packet ``seq`` the ``seq``-th draw of the offline arrays, in any order of arrival (GE
+    bursts included), so the live shaper impairs a trial as ``tikf reproduce`` does."""
+    rng = np.random.default_rng(5)
+    for cond in (Condition(delay_ms=7, jitter_ms=5, loss=0.2, reorder=0.1),
+                 Condition(delay_ms=50, jitter_ms=10, ge=GilbertElliott(p=0.05, r=0.3))):
+        lost, d = LinkModel(cond, 42).packets(3000)
+        draws = LinkDraws(cond, 42, chunk_samples=64, keep_samples=4000)
+        order = np.arange(3000)
+        for a in range(0, 3000, 50):  # arrival order scrambled within windows of 50
+            rng.shuffle(order[a:a + 50])
+        for s in order:
+            assert draws.draw(int(s)) == (bool(lost[s]), int(d[s]))
+
+
+def test_link_draws_are_bounded_whatever_the_sequence_number():
+    """A sequence number far beyond the draws made (999,999; 2**62) is refused at once without drawing up to it,
+    and only ``keep_samples`` draws behind the newest are held: work and memory follow the bounds, not the wire."""
+    draws = LinkDraws(Condition(delay_ms=5, jitter_ms=2, loss=0.1), 1, max_ahead_samples=100, keep_samples=50,
+                      chunk_samples=10)
+    assert draws.draw(999_999) is None and draws.draw(2**62) is None
+    assert draws.end == 0  # nothing was drawn for them
+    for s in range(10_000):
+        assert draws.draw(s) is not None
+    assert draws.lost.size <= 3 * 50 + 2 * 10
+    assert draws.draw(0) is None  # long gone: refused, not redrawn
+    assert draws.draw(draws.end + 99) is not None  # 100 new draws: within the bound
+    assert draws.draw(draws.end + 100) is None  # 101: beyond it
 
 
 def test_seed_reproduces_and_differs():

@@ -167,6 +167,63 @@ class LinkModel:
         return bool(lost[0]), int(d[0])
 
 
+class LinkDraws:
+    """Each packet's fate on one direction of a link by its sequence number: packet ``seq`` gets the
+    ``seq``-th draw of ``LinkModel(condition, seed)`` — the numbers :meth:`LinkModel.packets` gives offline —
+    whatever order the packets come in (the live network-shaper's per-sequence draw).
+
+    Work and memory are bounded by the configuration, never by a number a packet carries: draws are made in
+    chunks as sequence numbers advance, a sequence number more than ``max_ahead_samples`` beyond the draws made
+    so far is refused (None), and only ``keep_samples`` draws behind the newest are kept (older ones: None)."""
+
+    def __init__(self, condition: Condition, seed: int, max_ahead_samples: int = 65_536,
+                 keep_samples: int = 65_536, chunk_samples: int = 256):
+        if min(max_ahead_samples, keep_samples, chunk_samples) < 1:
+            raise ValueError("LinkDraws bounds must be at least 1 sample")
+        self.model = LinkModel(condition, seed)
+        self.max_ahead_samples, self.keep_samples, self.chunk_samples = max_ahead_samples, keep_samples, chunk_samples
+        self.first = 0  # sequence number of lost[0] / delay_ns[0]
+        self.lost = np.zeros(0, np.bool_)
+        self.delay_ns = np.zeros(0, np.int64)
+
+    @property
+    def end(self) -> int:
+        """One past the newest sequence number drawn."""
+        return self.first + self.lost.size
+
+    def draw(self, seq: int) -> tuple[bool, int] | None:
+        """(lost, delay_ns) of packet ``seq``, or None when it is beyond ``max_ahead_samples`` of the draws made
+        or older than the draws kept."""
+        if seq < self.first:
+            return None
+        if seq >= self.end:
+            need = seq + 1 - self.end
+            if need > self.max_ahead_samples:
+                return None
+            self._extend(max(need, self.chunk_samples))
+        i = seq - self.first
+        return bool(self.lost[i]), int(self.delay_ns[i])
+
+    def _extend(self, n: int) -> None:
+        lost, d = self.model.packets(n)
+        self.lost = np.concatenate([self.lost, lost])
+        self.delay_ns = np.concatenate([self.delay_ns, d])
+        drop = self.lost.size - self.keep_samples - self.chunk_samples
+        if drop > self.keep_samples:  # trim rarely (amortised O(1) per packet)
+            self.lost, self.delay_ns = self.lost[drop:].copy(), self.delay_ns[drop:].copy()
+            self.first += drop
+
+    def set_condition(self, condition: Condition, from_seq: int) -> None:
+        """From ``from_seq`` on, draw from ``condition`` (the random streams carry on)."""
+        self.model.set_condition(condition)
+        keep = max(0, min(self.lost.size, from_seq - self.first))
+        self.lost, self.delay_ns = self.lost[:keep].copy(), self.delay_ns[:keep].copy()
+
+    def max_delay_ns(self) -> int:
+        """The largest delay among the draws held (0 when none)."""
+        return int(self.delay_ns.max(initial=0))
+
+
 def delivery_ticks(delay_ns: np.ndarray, lost: np.ndarray, dt_ns: int, phase: float = 0.5,
                    n_ticks: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Events (sample, tick) sorted by tick then arrival, for sample j sent at j·dt.
