@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tikf_services.launch import TIKF
+
 HERE = Path(__file__).resolve().parent
 RATE = 1000.0
 
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="tikf-khz-") as tmp:
         model = Path(tmp) / "model-1000hz.json"
         t = time.monotonic()
-        sysid = subprocess.run([sys.executable, "-m", "tikf.cli", "sysid", "--rate-hz", str(RATE), "--families",
+        sysid = subprocess.run([*TIKF, "sysid", "--rate-hz", str(RATE), "--families",
                                 "arx", "--out", str(model)], capture_output=True, text=True)
         if sysid.returncode != 0:
             tail = (sysid.stderr.strip().splitlines() or ["(no output)"])[-1]

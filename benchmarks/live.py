@@ -31,6 +31,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from tikf_services.launch import TIKF
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -83,12 +85,12 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
     to a client subscriber in this process at ``rate_hz`` — one of the three such hops on the measured path
     (console → shaper, shaper → estimator, estimator → monitor), with no service work around it."""
     from tikf_services.config import ServiceConfig
-    from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session, stop_processes
+    from tikf_services.launch import free_port, stop_processes
+    from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     zc = ["--zenoh-config", zenoh_config] if zenoh_config else []
-    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--session", "floor", "--listen", ep, *zc],
+    router = subprocess.Popen([*TIKF, "router", "--session", "floor", "--listen", ep, *zc],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     code = ("import time,zenoh,json\n"
             f"c=zenoh.Config.from_file({zenoh_config!r}) if {zenoh_config!r} else zenoh.Config()\n"
@@ -124,8 +126,8 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
 def main(argv=None) -> int:
     from tikf_services import wire
     from tikf_services.config import ServiceConfig
-    from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session, stop_processes
+    from tikf_services.launch import free_port, stop_processes
+    from tikf_services.runtime import open_session
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration-s", type=float, default=60.0)
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
     zc = ["--zenoh-config", zcfg] if zcfg else []
     common = ["--session", session, "--connect", ep, *zc]
     peer = (lambda: ["--mode", "peer", "--listen", f"tcp/127.0.0.1:{free_port()}"]) if a.mode == "peer" else list
-    run = lambda name, *args: subprocess.Popen([sys.executable, "-m", "tikf.cli", name, *args],  # noqa: E731
+    run = lambda name, *args: subprocess.Popen([*TIKF, name, *args],  # noqa: E731
                                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                                start_new_session=True)
     procs = [run("router", "--session", session, "--listen", ep, *zc, *rt_args(3), *cpu_args(rest))]

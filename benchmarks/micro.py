@@ -13,6 +13,8 @@ import subprocess
 import sys
 import time
 
+from tikf_services.launch import TIKF
+
 PAYLOAD = b"x" * 200
 
 
@@ -20,11 +22,11 @@ def put_costs(n: int = 3000) -> dict:
     import zenoh
 
     from tikf_services.config import ServiceConfig
-    from tikf_services.demo import free_port
+    from tikf_services.launch import free_port
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--listen", ep],
+    router = subprocess.Popen([*TIKF, "router", "--listen", ep],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     out = {}
     s = s2 = None
@@ -72,8 +74,9 @@ def tick_us(n: int = 3000) -> float:
     import msgpack
 
     from tikf.data.source import select_trial
+    from tikf.model import load_model
     from tikf_services import wire
-    from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane, load_model
+    from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane
     from tikf_services.runtime import Counters
 
     class Pub:

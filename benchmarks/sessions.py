@@ -26,6 +26,8 @@ import msgpack
 import numpy as np
 import zenoh
 
+from tikf_services.launch import TIKF
+
 RATE = 30.0
 GROUP_NS = 1_000_000
 RT_PRIORITY = 10 if os.geteuid() == 0 else 0  # the estimator's tick loop under SCHED_FIFO where permitted
@@ -48,15 +50,15 @@ def one(n: int, seconds: float) -> dict:
     from tikf.data.source import select_trial
     from tikf_services import wire
     from tikf_services.config import ServiceConfig
-    from tikf_services.demo import free_port
-    from tikf_services.runtime import open_session, stop_processes
+    from tikf_services.launch import free_port, stop_processes
+    from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     names = [f"s{i}" for i in range(n)]
     kw = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    router = subprocess.Popen([sys.executable, "-m", "tikf.cli", "router", "--listen", ep], **kw)
+    router = subprocess.Popen([*TIKF, "router", "--listen", ep], **kw)
     time.sleep(1.0)
-    est = subprocess.Popen([sys.executable, "-m", "tikf.cli", "patient-estimator", "--connect", ep, "--rt-priority",
+    est = subprocess.Popen([*TIKF, "patient-estimator", "--connect", ep, "--rt-priority",
                             str(RT_PRIORITY), "--sessions",
                             ",".join(names)], **kw)
     s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))

@@ -8,4 +8,4 @@ if [[ $# -lt 1 || $1 == -h || $1 == --help ]]; then
     sed -n '2,5s/^# \{0,1\}//p' "$0" >&2
     exit 2
 fi
-exec "${PYTHON:-python3}" -m tikf_services.security make-certs "$@"
+exec "${PYTHON:-python3}" -m tikf_services.cli certs make-certs "$@"

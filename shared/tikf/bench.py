@@ -258,8 +258,8 @@ def _subset_run(tr, model, ci: int, cond, seed: int, conds) -> dict:
     zoh) and by the two filterpy loops, interleaved; their times and outputs."""
     import numpy as np
 
-    from tikf.evaluate import output_column
     from tikf.filters import Arrays, run_offline
+    from tikf.model import output_column
     from tikf.network import LinkModel, delivery_ticks, history_for
 
     ar = Arrays.of(model)
@@ -287,9 +287,9 @@ def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers:
     """The whole offline Monte Carlo on every core, and the same work (by filter step) done by filterpy."""
     import numpy as np
 
-    from tikf.evaluate import default_workers, evaluate, run_seed
+    from tikf.evaluate import default_workers, evaluate
     from tikf.metrics import fit_percent
-    from tikf.network import load_conditions
+    from tikf.network import load_conditions, run_seed
     from tikf.sysid import loo_models
 
     trials, source, bad_files = _load_trials(data)

@@ -18,24 +18,10 @@ from tikf.data.trial import Trial
 from tikf.errors import ModelError
 from tikf.filters import FILTERS, Arrays, run_offline
 from tikf.metrics import summarize
-from tikf.model import StateSpaceModel
-from tikf.network import Condition, LinkModel, delivery_ticks, history_for, paper_index_events
+from tikf.model import StateSpaceModel, output_column
+from tikf.network import Condition, LinkModel, delivery_ticks, history_for, paper_index_events, run_seed
 
 SCHEDULES = ("packet", "paper")
-
-
-def output_column(model: StateSpaceModel) -> str:
-    """``psm_right.pos`` from outputs named ``psm_right.pos.x`` …"""
-    heads = {o.rsplit(".", 1)[0] for o in model.outputs}
-    if len(heads) != 1:
-        raise ModelError(f"model outputs {model.outputs} are not one instrument's position: use a model "
-                         "identified with --arm right or --arm left")
-    return heads.pop()
-
-
-def run_seed(base_seed: int, ci: int, si: int, ti: int, stream: int = 0) -> int:
-    """The seed of one run (stream 0: feedback path, 1: command path)."""
-    return int(np.random.SeedSequence([base_seed, ci, si, ti, stream]).generate_state(1)[0])
 
 
 @dataclass
@@ -242,70 +228,3 @@ def format_table(ev: Evaluation) -> str:
                      f"{paper:>6} | "
                      + " | ".join(f"{c:>39}" for c in cells))
     return "\n".join(lines)
-
-
-def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: float = 20.0) -> str | None:
-    """The paper's PSM-vs-estimate figure: truth and each filter's estimate per axis, for one condition."""
-    if not ev.examples:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    name = condition or max(ev.examples, key=lambda n: next(c for c in ev.conditions if c.name == n).mean_loss)
-    ex = ev.examples[name]
-    rate = ex["rate_hz"]
-    n = min(len(ex["truth"]), int(seconds * rate))
-    t = np.arange(n) / rate
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
-    styles = {"zoh": ("tab:gray", "zoh (no estimator)"), "paper": ("tab:orange", "paper (Alg. 1)"),
-              "tikf": ("tab:blue", "tikf (delay-aware)")}
-    for i, ax in enumerate(axes):
-        ax.plot(t, 1000 * ex["truth"][:n, i], color="k", lw=2.0, label="PSM (truth)")
-        for f in ("zoh", "paper", "tikf"):
-            ax.plot(t, 1000 * ex[f][:n, i], color=styles[f][0], lw=1.0, label=styles[f][1])
-        ax.set_ylabel(f"{'xyz'[i]} (mm)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8, ncol=4)
-    axes[0].set_title(f"PSM position vs estimates — condition {name}")
-    axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return name
-
-
-def plot_conditions(ev: Evaluation, path) -> None:
-    """Error vs condition: each filter's RMSE (mm, log scale) and fit % per condition, with 95 % intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = ev.summary()
-    names = [r["condition"] for r in rows]
-    x = np.arange(len(rows))
-    colors = {"zoh": "tab:gray", "paper": "tab:orange", "tikf": "tab:blue"}
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
-    for i, f in enumerate(("zoh", "paper", "tikf")):
-        off = (i - 1) * 0.27
-        a.bar(x + off, [max(r[f]["rmse_mm"], 1e-4) for r in rows], 0.27, color=colors[f], label=f)
-        fit = [r[f]["fit_pct"] for r in rows]
-        b.errorbar(x + off, [s["mean"] for s in fit], yerr=[[s["mean"] - s["lo"] for s in fit],
-                   [s["hi"] - s["mean"] for s in fit]], fmt="o", color=colors[f], label=f, capsize=3)
-    paper = [r["paper_table_pct"] for r in rows]
-    if any(p is not None for p in paper):
-        b.plot(x, [np.nan if p is None else p for p in paper], "k_", ms=14, mew=2, label="paper's Table I")
-    a.set_yscale("log")
-    a.set_ylabel("RMSE (mm, log)")
-    b.set_ylabel("fit %")
-    for ax in (a, b):
-        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    a.set_title("estimation error by condition")
-    b.set_title("fit % by condition (95 % CI)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -125,3 +125,17 @@ def default_model() -> StateSpaceModel:
     """The built-in model for the embedded synthetic generator (``tikf sysid --families arx,ss --export arx``
     on the default synthetic dataset, users B–F)."""
     return StateSpaceModel.load(DEFAULT_MODEL)
+
+
+def load_model(path: str | None) -> StateSpaceModel:
+    """The model in ``path`` (``tikf sysid``'s JSON), or the built-in one for the synthetic generator."""
+    return default_model() if path is None else StateSpaceModel.load(path)
+
+
+def output_column(model: StateSpaceModel) -> str:
+    """``psm_right.pos`` from outputs named ``psm_right.pos.x`` …"""
+    heads = {o.rsplit(".", 1)[0] for o in model.outputs}
+    if len(heads) != 1:
+        raise ModelError(f"model outputs {model.outputs} are not one instrument's position: use a model "
+                         "identified with --arm right or --arm left")
+    return heads.pop()

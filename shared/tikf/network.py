@@ -167,6 +167,12 @@ class LinkModel:
         return bool(lost[0]), int(d[0])
 
 
+def run_seed(base_seed: int, ci: int, si: int, ti: int, stream: int = 0) -> int:
+    """The seed of one run's link draws: from the base seed, the condition, seed and trial indices and the
+    stream (0: feedback path, 1: command path)."""
+    return int(np.random.SeedSequence([base_seed, ci, si, ti, stream]).generate_state(1)[0])
+
+
 class LinkDraws:
     """Each packet's fate on one direction of a link by its sequence number: packet ``seq`` gets the
     ``seq``-th draw of ``LinkModel(condition, seed)`` — the numbers :meth:`LinkModel.packets` gives offline —

@@ -1,1 +1,0 @@
-# tikf services (next issue)

@@ -1,0 +1,85 @@
+"""The ``tikf`` command: one parser whose ``--help`` lists every subcommand. The offline commands (reproduce,
+sysid, synth, bench) are parsed here; a service or a tool gets its own arguments (``tikf <name> --help``),
+parsed by its module's ``main`` — for a service, :func:`service_main` over its configuration model.
+
+Errors a user can cause (bad files, bad flags) print one line ``tikf: error: …`` and exit 2, no traceback."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from tikf import __version__
+from tikf.errors import TikfError
+from tikf_services.config import add_flags, resolve
+from tikf_services.runtime import setup_logging
+
+
+def service_main(name: str, model, run, argv=None, description: str = "") -> int:
+    """Parse flags/env/config file into ``model``; ``--print-config`` prints it; otherwise ``run(cfg)``."""
+    p = argparse.ArgumentParser(prog=f"tikf {name}", description=description)
+    add_flags(p, model)
+    p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+    args = p.parse_args(argv)
+    try:
+        cfg = resolve(model, args)
+        if args.print_config:
+            print(cfg.model_dump_json(indent=1))
+            return 0
+        setup_logging(cfg.log_level)
+        return int(run(cfg) or 0)
+    except TikfError as e:
+        print(f"tikf {name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+# name: (module with a main(argv), one line of help)
+DELEGATED = {
+    "demo": ("tikf_services.tools.demo", "the whole pipeline on this machine, live beside offline"),
+    "hosts": ("tikf_services.tools.hosts", "the pipeline across four network-namespace hosts (root)"),
+    "soak": ("tikf_services.tools.soak", "looped trials through the real pipeline: memory, latency, accounting"),
+    "replay": ("tikf_services.tools.replay", "republish an MCAP recording into a live pipeline"),
+    "report": ("tikf_services.tools.report", "recompute the monitor's report from an MCAP recording"),
+    "certs": ("tikf_services.security", "make certificates and secured Zenoh configs (make-certs, write-configs)"),
+    "router": ("tikf_services.router", "service: the Zenoh router"),
+    "surgeon-console": ("tikf_services.surgeon_console", "service: the master's samples and trial announcements"),
+    "network-shaper": ("tikf_services.network_shaper", "service: delay, jitter and loss on each packet"),
+    "patient-estimator": ("tikf_services.patient_estimator", "service: the delay-aware filter in real time"),
+    "monitor": ("tikf_services.monitor", "service: live accuracy, report, dashboard, recording"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from tikf_services.tools.offline import add_commands
+
+    p = argparse.ArgumentParser(prog="tikf", description="Delay-aware estimation of a telesurgical robot arm "
+                                "across an impaired network.")
+    p.add_argument("--version", action="version", version=f"tikf {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                           help="every subcommand (each has --help)")
+    add_commands(sub)
+    for name, (_, help_) in DELEGATED.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TikfError as e:
+        print(f"tikf: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tikf: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,430 @@
+"""The monitor's scoring core: :class:`MonitorCore` follows each trial from decoded messages — the truth, the
+impaired streams, the estimates, every service's stats and liveliness — and computes the live figures and the
+report. It knows nothing of Zenoh (a test feeds it messages). Times: ``recv_ns`` arguments are wall-clock
+receive times (``time.time_ns()``), comparable with the messages' ``publish_time_ns``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+
+import numpy as np
+
+from tikf.metrics import error_mm, fit_percent
+from tikf_services import wire
+
+log = logging.getLogger("tikf.monitor")
+
+NAME = "monitor"
+SCHEMA = "tikf-monitor-report/1"
+MAX_SAMPLES = 2_000_000  # per-trial arrays are sized by the trial, capped here
+MAX_LIST = 1000  # STALE intervals / liveliness gaps kept (all are counted)
+LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many steps
+LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
+ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position in the 38 PSM values
+EXPECT = [s for s in wire.SERVICES if s != "router"]
+
+
+def _num(x) -> float | None:
+    """A plain float, or None when missing or not finite."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _plain(obj):
+    """The same structure in plain JSON types (no numpy scalars, no NaN/inf)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return _num(obj)
+    return obj
+
+
+def _dist(v: np.ndarray) -> dict:
+    """n, mean, p50, p99, max and std of the finite values."""
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"n": 0, "mean": None, "p50": None, "p99": None, "max": None, "std": None}
+    p50, p99 = np.percentile(v, [50, 99])
+    return {"n": int(v.size), "mean": _num(v.mean()), "p50": _num(p50), "p99": _num(p99), "max": _num(v.max()),
+            "std": _num(v.std())}
+
+
+class _Stream:
+    """What arrived of one impaired stream: which seqs, first-arrival delay, reorders, duplicates."""
+
+    def __init__(self, n: int):
+        self.seen = np.zeros(n, bool)
+        self.delay_ms = np.zeros(n, np.float64)
+        self.received = self.distinct = self.reordered = self.duplicates = self.out_of_range = 0
+        self.max_seq = -1
+        self.max_delay_ns = 0
+
+    def add(self, seq: int, publish_ns: int, recv_ns: int) -> None:
+        self.received += 1
+        if seq >= self.seen.size:
+            self.out_of_range += 1
+            return
+        if self.seen[seq]:
+            self.duplicates += 1
+            return
+        if seq < self.max_seq:
+            self.reordered += 1
+        self.max_seq = max(self.max_seq, seq)
+        self.seen[seq] = True
+        self.distinct += 1
+        self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
+        self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
+
+    def figures(self, eligible: np.ndarray | None = None) -> dict:
+        hi = self.max_seq + 1
+        d = _dist(self.delay_ms[:hi][self.seen[:hi]])
+        out = {"received": self.received, "distinct": self.distinct, "reordered": self.reordered,
+               "duplicates": self.duplicates, "out_of_range": self.out_of_range,
+               "delay_ms": {k: d[k] for k in ("mean", "p50", "p99", "max")}, "jitter_ms": d["std"]}
+        if eligible is not None:
+            n = int(eligible.sum())
+            got = int((self.seen & eligible).sum())
+            out["loss"] = 1.0 - got / n if n else None
+            out["loss_basis"] = n
+        return out
+
+
+class MonitorCore:
+    """The monitor's state and figures for the current trial (pure logic: feed it decoded messages)."""
+
+    def __init__(self, window_s: float = 5.0, expect_services=EXPECT,
+                 settle_s: float = 1.0, max_samples: int = MAX_SAMPLES):
+        self.window_s = window_s
+        self.expect = list(expect_services)
+        self.settle_ns = int(settle_s * 1e9)  # a truth sample this old should have arrived on psm/net
+        self.max_samples = max_samples
+        self.alive: dict[str, dict] = {}
+        self.stats: dict[str, wire.ServiceStats] = {}
+        self.rejects: Counter = Counter()  # the monitor's own rejects since it started, by reason
+        self.rejects_where: Counter = Counter()
+        self._ready: list[dict] = []
+        self._reset(None, None)
+
+    # --- per-trial state -------------------------------------------------------------------------
+    def _reset(self, trial: wire.TrialControl | None, recv_ns: int | None) -> None:
+        self.trial = trial
+        self.trial_stats: dict[str, wire.ServiceStats] = {}
+        self.start_recv_ns = recv_ns
+        self.end_recv_ns: int | None = None
+        self.reported = False
+        n = min(trial.n_samples, self.max_samples) if trial else 0
+        self.n = n
+        self.pos = ARM_POS[trial.arm] if trial else ARM_POS["right"]
+        self.truth_pos = np.zeros((n, 3))
+        self.truth_pub = np.zeros(n, np.int64)
+        self.truth_recv = np.zeros(n, np.int64)
+        self.truth_has = np.zeros(n, bool)
+        self.truth_count = self.truth_dup = 0
+        self.truth_max = -1
+        self.psm_net = _Stream(n)
+        self.mtm_net = _Stream(n)
+        self.est_pos = np.zeros((n, 3))
+        self.est_recv = np.zeros(n, np.int64)
+        self.est_has = np.zeros(n, bool)
+        self.est_max = -1
+        # running sums over the aligned steps, so the live fit / RMSE cost O(1): n, Σy, Σy², Σ(y−ŷ)² per axis
+        self.al_n, self.al_max, self.al_emax = 0, -1, 0.0
+        self.al_sum, self.al_sum2, self.al_sse = np.zeros(3), np.zeros(3), np.zeros(3)
+        self.ticks = self.late = self.stale = self.no_data = 0
+        cap = n + 10_000 if n else 0
+        self.late_ns = np.zeros(min(cap, self.max_samples), np.int64)
+        self.compute_ns = np.zeros_like(self.late_ns)
+        self.alarming = False
+        self.intervals: list[dict] = []
+        self.n_intervals = 0
+        self._open: dict = {}
+        self.filters: Counter = Counter()
+        self.ignored: Counter = Counter()
+        self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
+
+    def _finish(self) -> None:
+        self._ready.append(self.report())
+        self.reported = True
+
+    # --- inputs ----------------------------------------------------------------------------------
+    def on_control(self, msg: wire.TrialControl, recv_ns: int) -> None:
+        cur = self.trial
+        same = cur is not None and (msg.trial, msg.run) == (cur.trial, cur.run)
+        if msg.event == "start":
+            if same and msg.start_time_ns == cur.start_time_ns:
+                return  # a repeated start of the running trial
+            if cur is not None and not self.reported:
+                self._finish()  # a new trial began before the last one's report: report it as it stands
+            self._reset(msg, recv_ns)
+        elif same and self.end_recv_ns is None and not self.reported:
+            self.end_recv_ns = recv_ns
+        else:
+            self.ignored["control_end_of_other_trial"] += 1
+
+    def on_truth(self, m: wire.PsmSample, recv_ns: int) -> None:
+        if not self._in_trial(m.seq, "truth"):
+            return
+        if self.truth_has[m.seq]:
+            self.truth_dup += 1
+            return
+        self.truth_pos[m.seq] = m.psm[self.pos]
+        self.truth_pub[m.seq] = m.publish_time_ns
+        self.truth_recv[m.seq] = recv_ns
+        self.truth_has[m.seq] = True
+        self.truth_count += 1
+        self.truth_max = max(self.truth_max, m.seq)
+        if self.est_has[m.seq]:
+            self._align(m.seq)
+
+    def on_net_psm(self, m: wire.PsmSample, recv_ns: int) -> None:
+        if self.n:
+            self.psm_net.add(m.seq, m.publish_time_ns, recv_ns)
+        else:
+            self.ignored["psm_net_no_trial"] += 1
+
+    def on_net_mtm(self, m: wire.MtmSample, recv_ns: int) -> None:
+        if self.n:
+            self.mtm_net.add(m.seq, m.publish_time_ns, recv_ns)
+        else:
+            self.ignored["mtm_net_no_trial"] += 1
+
+    def on_estimate(self, e: wire.Estimate, recv_ns: int) -> None:
+        if not self.n:
+            self.ignored["estimate_no_trial"] += 1
+            return
+        if e.trial and e.trial != self.trial.trial:
+            self.ignored["estimate_other_trial"] += 1
+            return
+        if e.flags & wire.NO_DATA:
+            self.no_data += 1
+            return
+        i = self.ticks
+        self.ticks += 1
+        self.late += e.late_ns > LATE_NS
+        if i < self.late_ns.size:
+            self.late_ns[i] = e.late_ns
+            self.compute_ns[i] = e.compute_ns
+        self.filters[e.filter] += 1
+        if e.flags & wire.STALE:
+            self.stale += 1
+            if not self.alarming:
+                self.alarming = True
+                self.n_intervals += 1
+                self._open = {"start_step": e.step, "end_step": e.step, "start_ns": recv_ns, "end_ns": None}
+                if len(self.intervals) < MAX_LIST:
+                    self.intervals.append(self._open)
+            self._open["end_step"] = e.step
+        elif self.alarming:
+            self.alarming = False
+            self._open["end_ns"] = recv_ns
+        if not self._in_trial(e.step, "estimate"):
+            return
+        if self.est_has[e.step]:
+            self.ignored["estimate_repeated_step"] += 1  # the first estimate of a step is the one scored
+            return
+        self.est_pos[e.step] = e.pos
+        self.est_recv[e.step] = recv_ns
+        self.est_has[e.step] = True
+        self.est_max = max(self.est_max, e.step)
+        if self.truth_has[e.step]:
+            self._align(e.step)
+
+    def _align(self, k: int) -> None:
+        y = self.truth_pos[k]
+        d2 = (y - self.est_pos[k]) ** 2
+        self.al_n += 1
+        self.al_max = max(self.al_max, k)
+        self.al_sum += y
+        self.al_sum2 += y * y
+        self.al_sse += d2
+        self.al_emax = max(self.al_emax, float(np.sqrt(d2.sum())))
+
+    def on_stats(self, s: wire.ServiceStats) -> None:
+        self.stats[s.service] = s
+        t = self.trial
+        if t is not None and (s.trial, s.run) == (t.trial, t.run):
+            self.trial_stats[s.service] = s  # the service's own per-trial counters for this trial
+
+    def on_alive(self, service: str, alive: bool, t_ns: int) -> None:
+        r = self.alive.setdefault(service, {"alive": False, "seen": False, "since_ns": None, "gaps": [], "n_gaps": 0})
+        if alive and not r["alive"]:
+            if r["gaps"] and r["gaps"][-1]["came_back_ns"] is None:
+                r["gaps"][-1]["came_back_ns"] = t_ns
+            r.update(alive=True, seen=True, since_ns=t_ns)
+        elif not alive and r["alive"]:
+            r.update(alive=False, since_ns=t_ns)
+            r["n_gaps"] += 1
+            if len(r["gaps"]) < MAX_LIST:
+                r["gaps"].append({"went_away_ns": t_ns, "came_back_ns": None})
+
+    def on_reject(self, reason: str, where: str = "") -> None:
+        self.rejects[reason] += 1
+        if where:
+            self.rejects_where[where] += 1
+
+    def _in_trial(self, seq: int, what: str) -> bool:
+        if not self.n:
+            self.ignored[f"{what}_no_trial"] += 1
+        elif seq >= self.n:
+            self.ignored[f"{what}_out_of_range"] += 1
+        else:
+            return True
+        return False
+
+    # --- outputs ---------------------------------------------------------------------------------
+    def poll(self, now_ns: int, grace_ns: int) -> list[dict]:
+        """The reports that are due: a trial whose end is ``grace_ns`` old, or one cut short by a new start."""
+        if self.end_recv_ns is not None and not self.reported and now_ns - self.end_recv_ns >= grace_ns:
+            self._finish()
+        out, self._ready = self._ready, []
+        return out
+
+    def _accuracy(self, live: bool = False) -> dict:
+        """Fit %, windowed fit %, RMSE / max error and end-to-end latency over the aligned steps. ``live``: the
+        running figures from the running sums and the latency over the newest LIVE_TAIL steps (cheap)."""
+        out = {"aligned": self.al_n, "fit_percent": None, "window_fit_percent": None, "window_s": self.window_s,
+               "rmse_mm": None, "max_error_mm": None, "latency_ms": _dist([])}
+        if not self.al_n:
+            return out
+        win = max(0, self.al_max + 1 - max(2, round(self.window_s * self.trial.rate_hz)))
+        lo = min(win, max(0, self.al_max + 1 - LIVE_TAIL)) if live else 0
+        idx = lo + np.flatnonzero(self.truth_has[lo:self.al_max + 1] & self.est_has[lo:self.al_max + 1])
+        if live:
+            n = self.al_n
+            out["rmse_mm"], out["max_error_mm"] = 1000.0 * math.sqrt(self.al_sse.sum() / n), 1000.0 * self.al_emax
+            if n >= 2:
+                sst = np.maximum(self.al_sum2 - self.al_sum**2 / n, 0.0)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ax = np.where(sst > 0, 100.0 * (1.0 - np.sqrt(self.al_sse / sst)),
+                                  np.where(self.al_sse == 0, 100.0, -np.inf))
+                out["fit_percent"] = float(ax.mean())
+        else:
+            y, yh = self.truth_pos[idx], self.est_pos[idx]
+            out["rmse_mm"], out["max_error_mm"] = error_mm(y, yh)
+            if idx.size >= 2:
+                out["fit_percent"] = fit_percent(y, yh)
+        w = idx[idx >= win]
+        if w.size >= 2:
+            out["window_fit_percent"] = fit_percent(self.truth_pos[w], self.est_pos[w])
+        out["latency_ms"] = _dist((self.est_recv[idx] - self.truth_pub[idx]) / 1e6)
+        return out
+
+    def _eligible(self, now_ns: int | None) -> np.ndarray:
+        """Truth seqs that should have arrived on psm/net by ``now_ns`` (all of them when None)."""
+        if now_ns is None:
+            return self.truth_has
+        settle = max(self.settle_ns, int(1.5 * self.psm_net.max_delay_ns))
+        return self.truth_has & (self.truth_recv <= now_ns - settle)
+
+    def _counter(self, service: str, name: str) -> int | None:
+        """A service's counter since the trial started, None when unknown: the service's own per-trial
+        counters when it reports them for this trial, else its latest counters minus their value at the start."""
+        ts = self.trial_stats.get(service)
+        if ts is not None:
+            return ts.trial_counters.get(name, 0) if name in ts.counters else None
+        s = self.stats.get(service)
+        if s is None or name not in s.counters:
+            return None
+        base = self._baseline.get(service)
+        return s.counters[name] - (base[1].get(name, 0) if base and base[0] == s.pid else 0)
+
+    def _accounting(self) -> dict:
+        # the PSM stream is published by the console, or by the patient-side sensor on split hosts
+        pubs = [c for c in (self._counter(svc, "published_psm") for svc in set(self.stats) | set(self.trial_stats))
+                if c is not None]
+        published = sum(pubs) if pubs else None
+        delivered = self._counter("patient-estimator", "received_psm")
+        dropped = self._counter("network-shaper", "dropped_psm")
+        # well-formed PSM samples of the trial that the estimator refused (duplicates, out of range); garbage on
+        # the wire is counted apart, by reason, in each service's counters
+        est = self.trial_stats.get("patient-estimator") or self.stats.get("patient-estimator")
+        names = set(est.counters) if est is not None else set()
+        rejected = sum(self._counter("patient-estimator", c) or 0 for c in names
+                       if c.startswith("rejected_") and c.endswith("_psm"))
+        known = None not in (published, delivered, dropped)
+        return {"published": published, "delivered": delivered, "dropped_by_shaper": dropped, "rejected": rejected,
+                "unaccounted": published - delivered - dropped - rejected if known else None}
+
+    def _liveliness(self) -> dict:
+        out = {}
+        for svc in sorted(set(self.expect) | set(self.alive)):
+            r = self.alive.get(svc, {"alive": False, "seen": False, "since_ns": None, "gaps": [], "n_gaps": 0})
+            out[svc] = {**r, "gaps": [dict(g) for g in r["gaps"]], "expected": svc in self.expect}
+        return out
+
+    def _stale(self) -> dict:
+        return {"fraction": self.stale / self.ticks if self.ticks else None, "count": self.stale,
+                "alarming": self.alarming, "n_intervals": self.n_intervals,
+                "intervals": [dict(i) for i in self.intervals]}
+
+    def _state(self) -> str:
+        if self.trial is None:
+            return "idle"
+        return "reported" if self.reported else "ending" if self.end_recv_ns is not None else "running"
+
+    def snapshot(self, now_ns: int) -> dict:
+        """The live figures (flat)."""
+        acc = self._accuracy(live=True)
+        net = self.psm_net.figures(self._eligible(now_ns))
+        t = self.trial
+        return _plain({
+            "trial": t.trial if t else None, "run": t.run if t else None, "state": self._state(),
+            "k": self.truth_max, "n_samples": t.n_samples if t else None, "estimates": self.ticks,
+            "fit_percent": acc["fit_percent"], "window_fit_percent": acc["window_fit_percent"],
+            "rmse_mm": acc["rmse_mm"], "max_error_mm": acc["max_error_mm"], "loss": net["loss"],
+            "delay_mean_ms": net["delay_ms"]["mean"], "delay_p50_ms": net["delay_ms"]["p50"],
+            "delay_p99_ms": net["delay_ms"]["p99"], "jitter_ms": net["jitter_ms"],
+            "latency_p50_ms": acc["latency_ms"]["p50"], "latency_p99_ms": acc["latency_ms"]["p99"],
+            "late_1ms": self.late, "stale_fraction": self._stale()["fraction"], "stale_alarm": self.alarming,
+            "alive": {s: r["alive"] for s, r in self._liveliness().items() if r["expected"]},
+        })
+
+    def report(self) -> dict:
+        """The figures of the current trial in plain JSON types: ``trial`` (what was run), ``samples`` (counts),
+        ``accuracy`` (fit %, windowed fit %, RMSE / max mm), ``network`` (feedback and command streams: loss, delay,
+        jitter, reorders, duplicates), ``latency`` (end to end), ``timing`` (late ticks), ``stale`` (alarm
+        intervals), ``liveliness`` (alive and gaps), ``services`` (latest stats), ``accounting`` (the feedback
+        stream's published / delivered / dropped / rejected since the start), ``rejects`` (the monitor's own)."""
+        t = self.trial
+        acc = self._accuracy()
+        lat = acc.pop("latency_ms")
+        ticks = min(self.ticks, self.late_ns.size)
+        late = _dist(self.late_ns[:ticks] / 1e6)
+        comp = _dist(self.compute_ns[:ticks] / 1e6)
+        return _plain({
+            "schema": SCHEMA,
+            "generated_ns": time.time_ns(),
+            "trial": None if t is None else {
+                "name": t.trial, "run": t.run, "arm": t.arm, "rate_hz": t.rate_hz, "n_samples": t.n_samples,
+                "seed": t.seed, "source": t.source, "start_time_ns": t.start_time_ns,
+                "start_recv_ns": self.start_recv_ns, "end_recv_ns": self.end_recv_ns,
+                "ended": self.end_recv_ns is not None, "filters": dict(self.filters)},
+            "samples": {"truth": self.truth_count, "truth_duplicates": self.truth_dup, "estimates": self.ticks,
+                        "no_data_estimates": self.no_data, "aligned": acc["aligned"], "ignored": dict(self.ignored)},
+            "accuracy": acc,
+            "network": {"feedback": self.psm_net.figures(self._eligible(None)), "command": self.mtm_net.figures()},
+            "latency": {"e2e_ms": lat},
+            "timing": {"ticks": self.ticks, "late_1ms": self.late, "late_p99_ms": late["p99"],
+                       "late_max_ms": late["max"], "compute_p50_ms": comp["p50"], "compute_p99_ms": comp["p99"]},
+            "stale": self._stale(),
+            "liveliness": self._liveliness(),
+            "services": {s: {"pid": m.pid, "publish_time_ns": m.publish_time_ns, "counters": dict(m.counters),
+                             "gauges": dict(m.gauges)} for s, m in sorted(self.stats.items())},
+            "accounting": self._accounting(),
+            "rejects": {"monitor": dict(self.rejects), "monitor_by_stream": dict(self.rejects_where)},
+        })
+
+

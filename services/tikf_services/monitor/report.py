@@ -1,0 +1,89 @@
+"""The monitor's report files: ``report.json`` and ``report.md`` per trial, written atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+
+def fmt(x, unit: str = "", digits: int = 2) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}{unit}"
+    return f"{x}{unit}"
+
+
+def _markdown(r: dict) -> str:
+    t = r.get("trial") or {}
+    acc, fb, cmd = r["accuracy"], r["network"]["feedback"], r["network"]["command"]
+    lat, tim, st, acct = r["latency"]["e2e_ms"], r["timing"], r["stale"], r["accounting"]
+    pct = None if fb.get("loss") is None else 100 * fb["loss"]
+    lines = [f"# tikf monitor report — trial {t.get('name', '–')} (run {t.get('run', '–')})", "",
+             f"arm {t.get('arm', '–')}, {fmt(t.get('rate_hz'), ' Hz', 1)}, {t.get('n_samples', '–')} samples, "
+             f"ended: {fmt(t.get('ended'))}, filters: {t.get('filters', {})}", "",
+             "## Accuracy", "", "| figure | value |", "|---|---|",
+             f"| fit % (all {acc['aligned']} aligned samples) | {fmt(acc['fit_percent'])} |",
+             f"| fit % (last {acc['window_s']:g} s) | {fmt(acc['window_fit_percent'])} |",
+             f"| RMSE | {fmt(acc['rmse_mm'], ' mm', 3)} |", f"| max error | {fmt(acc['max_error_mm'], ' mm', 3)} |",
+             f"| end-to-end latency p50 / p99 | {fmt(lat['p50'], ' ms')} / {fmt(lat['p99'], ' ms')} |", "",
+             "## Network", "", "| stream | received | distinct | loss | delay mean / p50 / p99 | jitter | reordered "
+             "| duplicates |", "|---|---|---|---|---|---|---|---|"]
+    for name, s, loss in (("feedback (psm/net)", fb, fmt(pct, " %")), ("command (mtm/net)", cmd, "–")):
+        d = s["delay_ms"]
+        lines.append(f"| {name} | {s['received']} | {s['distinct']} | {loss} | {fmt(d['mean'])} / {fmt(d['p50'])} "
+                     f"/ {fmt(d['p99'])} ms | {fmt(s['jitter_ms'], ' ms')} | {s['reordered']} | {s['duplicates']} |")
+    lines += ["", "## Estimator timing and STALE", "", "| figure | value |", "|---|---|",
+              f"| ticks | {tim['ticks']} |", f"| late > 1 ms | {tim['late_1ms']} |",
+              f"| late p99 | {fmt(tim['late_p99_ms'], ' ms', 3)} |",
+              f"| compute p50 / p99 | {fmt(tim['compute_p50_ms'], ' ms', 3)} / "
+              f"{fmt(tim['compute_p99_ms'], ' ms', 3)} |",
+              f"| STALE fraction | {fmt(None if st['fraction'] is None else 100 * st['fraction'], ' %')} |",
+              f"| STALE alarm at the end | {fmt(st['alarming'])} |", f"| STALE intervals | {st['n_intervals']} |"]
+    if st["intervals"]:
+        lines += ["", "| STALE from step | to step |", "|---|---|"]
+        lines += [f"| {i['start_step']} | {i['end_step']} |" for i in st["intervals"][:50]]
+    lines += ["", "## Feedback-stream accounting (since the trial started)", "", "| published | delivered | dropped by "
+              "shaper | rejected | unaccounted |", "|---|---|---|---|---|",
+              " | ".join(["", *(fmt(acct[k]) for k in ("published", "delivered", "dropped_by_shaper", "rejected",
+                                                       "unaccounted")), ""]).strip(),
+              "", "## Services", "", "| service | alive | gaps | counters |", "|---|---|---|---|"]
+    for svc, lv in r["liveliness"].items():
+        counters = r["services"].get(svc, {}).get("counters", {})
+        lines.append(f"| {svc} | {fmt(lv['alive']) if lv['seen'] else 'never seen'} | {lv['n_gaps']} | "
+                     + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())) + " |")
+    if r["rejects"]["monitor"]:
+        lines += ["", f"Monitor rejected: {r['rejects']['monitor']} on {r['rejects']['monitor_by_stream']}"]
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_report(report: dict, dir) -> tuple[Path, Path]:
+    """Write ``report.json``, ``report.md`` and their ``report-<run>`` copies into ``dir``, each atomically."""
+    d = Path(dir)
+    d.mkdir(parents=True, exist_ok=True)
+    doc = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    md = _markdown(report)
+    run = (report.get("trial") or {}).get("run", 0)
+    for stem in (f"report-{run}", "report"):
+        _atomic_write(d / f"{stem}.json", doc)
+        _atomic_write(d / f"{stem}.md", md)
+    return d / "report.json", d / "report.md"
+
+

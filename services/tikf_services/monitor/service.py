@@ -1,0 +1,184 @@
+"""The monitor service: follows trials on the wire, prints a live line about once a second, writes a report per
+trial, and optionally records the session (MCAP) and serves the dashboard. :class:`MonitorCore` does the
+scoring; this is the wiring around it."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from pydantic import Field
+
+from tikf.errors import TikfError
+from tikf_services import wire
+from tikf_services.config import ServiceConfig
+from tikf_services.monitor.core import EXPECT, NAME, MonitorCore
+from tikf_services.monitor.report import fmt, write_report
+from tikf_services.runtime import Service, Stopper
+
+log = logging.getLogger("tikf.monitor")
+
+class MonitorConfig(ServiceConfig):
+    """The monitor's settings (plus the shared transport settings)."""
+
+    window_s: float = Field(5.0, gt=0, le=3600, description="window of the windowed fit %, seconds")
+    report_dir: str = Field("tikf-out/monitor", description="directory for report.json / report.md")
+    display: bool = Field(True, description="print a live line about once a second on stderr")
+    exit_after_trials: int = Field(0, ge=0, description="exit 0 after this many trial reports (0: until SIGTERM)")
+    expect_services: list[str] = Field(EXPECT, description="services whose liveliness is watched")
+    grace_s: float = Field(1.0, ge=0, le=600, description="wait after a trial's end for late estimates, seconds")
+    record: str | None = Field(None, description="also record every message of the session into this new MCAP file")
+    http: str | None = Field(None, description="serve the live dashboard, /metrics and /api/report on HOST:PORT, "
+                             "e.g. 127.0.0.1:8050")
+
+
+def _live_line(s: dict) -> str:
+    alive = s["alive"]
+    down = [k for k, v in alive.items() if not v]
+    tail = f"alive {len(alive) - len(down)}/{len(alive)}" + (f" (down: {', '.join(down)})" if down else "")
+    if s["trial"] is None:
+        return f"[idle] waiting for a trial; {tail}"
+    return (f"[{s['trial']} run {s['run']} {s['state']}] k {s['k']}/{s['n_samples']} "
+            f"fit {fmt(s['fit_percent'], '%')} (win {fmt(s['window_fit_percent'], '%')}) "
+            f"rmse {fmt(s['rmse_mm'], ' mm')} loss {fmt(None if s['loss'] is None else 100 * s['loss'], '%', 1)} "
+            f"delay {fmt(s['delay_mean_ms'], '', 1)}±{fmt(s['jitter_ms'], ' ms', 1)} "
+            f"lat p50 {fmt(s['latency_p50_ms'], ' ms', 1)} STALE {'ALARM' if s['stale_alarm'] else 'ok'} {tail}")
+
+
+class _MonitorService(Service):
+    """A :class:`Service` whose rejects are also counted by the core."""
+
+    def __init__(self, *a, on_reject, **kw):
+        self._on_reject = on_reject
+        super().__init__(*a, **kw)
+
+    def reject(self, reason: str, where: str, detail: str = "") -> None:
+        super().reject(reason, where, detail)
+        self._on_reject(reason, where)
+
+
+def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
+    """Follow trials until ``stop`` (or the ``exit_after_trials``-th report); 0 on success, 1 if a report failed."""
+    import zenoh
+
+    stop = stop or Stopper()
+    core = MonitorCore(cfg.window_s, cfg.expect_services, settle_s=max(cfg.grace_s, 0.5))
+    lock = threading.RLock()
+
+    def on_reject(reason, where):
+        with lock:
+            core.on_reject(reason, where)
+
+    try:
+        Path(cfg.report_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TikfError(f"--report-dir {cfg.report_dir}: cannot create it ({e.strerror or e})") from None
+    svc = recorder = dash = None
+    subs = []
+    try:
+        svc = _MonitorService(NAME, cfg, stop, session, on_reject=on_reject)
+        if cfg.http:
+            from tikf_services.monitor.dashboard import Dashboard, parse_http
+
+            dash = Dashboard(core, lock, *parse_http(cfg.http)).start()
+            log.info("monitor: dashboard on http://%s:%d/", *dash.address[:2])
+        if cfg.record:  # created once connected: a failed start leaves no file behind
+            from tikf.recording import Recorder
+            from tikf_services.monitor.recorder import record_message
+
+            recorder = Recorder(cfg.record)
+
+        def subscribe(stream: str, cls, handler):
+            counter = "received_" + stream.replace("/", "_").replace("*", "").strip("_")
+
+            def callback(sample):
+                recv_ns = time.time_ns()
+                msg = svc.decode(cls, sample, stream)
+                if msg is not None:
+                    svc.counters.inc(counter)
+                    with lock:
+                        handler(msg, recv_ns)
+                        if recorder is not None and record_message(recorder, str(sample.key_expr), msg, recv_ns):
+                            svc.counters.inc("recorded")
+
+            subs.append(svc.session.declare_subscriber(svc.key(stream), callback))
+
+        subscribe(wire.PSM_RAW, wire.PsmSample, core.on_truth)
+        subscribe(wire.PSM_NET, wire.PsmSample, core.on_net_psm)
+        subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
+        subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
+        subscribe(wire.CONTROL, wire.TrialControl, core.on_control)
+        subscribe(f"{wire.STATS}/**", wire.ServiceStats, lambda m, _t: core.on_stats(m))
+        if recorder is not None:  # recorded only: the monitor computes nothing from these
+            subscribe(wire.MTM_RAW, wire.MtmSample, lambda _m, _t: None)
+            subscribe(wire.SHAPER_SET, wire.ShaperSet, lambda _m, _t: None)
+
+        def on_alive(sample):
+            name = str(sample.key_expr).split(f"/{wire.ALIVE}/", 1)[-1]
+            with lock:
+                core.on_alive(name, sample.kind != zenoh.SampleKind.DELETE, time.time_ns())
+
+        subs.append(svc.session.liveliness().declare_subscriber(svc.key(f"{wire.ALIVE}/**"), on_alive, history=True))
+        with lock:
+            core.on_alive(NAME, True, time.time_ns())
+        tty = sys.stderr.isatty()
+        grace_ns = int(cfg.grace_s * 1e9)
+        reports = failures = 0
+        next_live = time.monotonic()
+        while not stop.wait(0.1):
+            now = time.time_ns()
+            with lock:
+                due = core.poll(now, grace_ns)
+                snap = core.snapshot(now) if time.monotonic() >= next_live else None
+            for rep in due:
+                try:
+                    paths = write_report(rep, cfg.report_dir)
+                    svc.counters.inc("reports_written")
+                    log.info("monitor: trial %s report written to %s", (rep["trial"] or {}).get("name"), paths[0])
+                except (OSError, ValueError) as e:
+                    failures += 1
+                    svc.counters.inc("report_errors")
+                    log.error("monitor: cannot write the report into %s: %s", cfg.report_dir, e)
+                reports += 1
+                if cfg.exit_after_trials and reports >= cfg.exit_after_trials:
+                    return 1 if failures else 0
+            if snap is not None:
+                next_live = time.monotonic() + 1.0
+                svc.gauges = {k: float(snap[k]) for k in ("fit_percent", "window_fit_percent", "rmse_mm", "loss",
+                                                          "delay_p50_ms", "latency_p50_ms", "stale_alarm")
+                              if snap[k] is not None}
+                if cfg.display:
+                    line = _live_line(snap)
+                    print("\r\x1b[K" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+            svc.maybe_publish_stats()
+        return 1 if failures else 0
+    finally:
+        if dash is not None:
+            dash.close()
+        for s in subs:
+            try:
+                s.undeclare()
+            except Exception:  # the session may already be gone
+                pass
+        try:
+            if svc is not None:
+                svc.close()
+        finally:
+            if recorder is not None:
+                with lock:  # after the last callback that got the lock
+                    recorder.close()
+                log.info("monitor: recording %s closed (%s)", cfg.record, dict(recorder.counters))
+
+
+def main(argv=None) -> int:
+    from tikf_services.cli import service_main
+
+    return service_main("monitor", MonitorConfig, run, argv, "Follow trials on the wire; report accuracy, network "
+                        "figures, latency, STALE alarms and liveliness.")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

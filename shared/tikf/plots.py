@@ -1,0 +1,134 @@
+"""The figures (matplotlib, written as PNG): the paper's PSM-vs-estimate plot, error by condition, and the
+identification comparison."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tikf.errors import ConfigError
+from tikf.evaluate import Evaluation
+from tikf.sysid import EXPORTABLE
+
+
+def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: float = 20.0) -> str | None:
+    """The paper's PSM-vs-estimate figure: truth and each filter's estimate per axis, for one condition."""
+    if not ev.examples:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    name = condition or max(ev.examples, key=lambda n: next(c for c in ev.conditions if c.name == n).mean_loss)
+    ex = ev.examples[name]
+    rate = ex["rate_hz"]
+    n = min(len(ex["truth"]), int(seconds * rate))
+    t = np.arange(n) / rate
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    styles = {"zoh": ("tab:gray", "zoh (no estimator)"), "paper": ("tab:orange", "paper (Alg. 1)"),
+              "tikf": ("tab:blue", "tikf (delay-aware)")}
+    for i, ax in enumerate(axes):
+        ax.plot(t, 1000 * ex["truth"][:n, i], color="k", lw=2.0, label="PSM (truth)")
+        for f in ("zoh", "paper", "tikf"):
+            ax.plot(t, 1000 * ex[f][:n, i], color=styles[f][0], lw=1.0, label=styles[f][1])
+        ax.set_ylabel(f"{'xyz'[i]} (mm)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=4)
+    axes[0].set_title(f"PSM position vs estimates — condition {name}")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return name
+
+
+def plot_conditions(ev: Evaluation, path) -> None:
+    """Error vs condition: each filter's RMSE (mm, log scale) and fit % per condition, with 95 % intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = ev.summary()
+    names = [r["condition"] for r in rows]
+    x = np.arange(len(rows))
+    colors = {"zoh": "tab:gray", "paper": "tab:orange", "tikf": "tab:blue"}
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
+    for i, f in enumerate(("zoh", "paper", "tikf")):
+        off = (i - 1) * 0.27
+        a.bar(x + off, [max(r[f]["rmse_mm"], 1e-4) for r in rows], 0.27, color=colors[f], label=f)
+        fit = [r[f]["fit_pct"] for r in rows]
+        b.errorbar(x + off, [s["mean"] for s in fit], yerr=[[s["mean"] - s["lo"] for s in fit],
+                   [s["hi"] - s["mean"] for s in fit]], fmt="o", color=colors[f], label=f, capsize=3)
+    paper = [r["paper_table_pct"] for r in rows]
+    if any(p is not None for p in paper):
+        b.plot(x, [np.nan if p is None else p for p in paper], "k_", ms=14, mew=2, label="paper's Table I")
+    a.set_yscale("log")
+    a.set_ylabel("RMSE (mm, log)")
+    b.set_ylabel("fit %")
+    for ax in (a, b):
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    a.set_title("estimation error by condition")
+    b.set_title("fit % by condition (95 % CI)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_comparison(report: dict, path_png) -> None:
+    """Bar chart of the families' fit % (one-step and free-run; LOUO and the split when present) to a PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fams = report["families"]
+    schemes = []
+    lo = report.get("louo")
+    if lo and lo["folds"]:
+        schemes.append((lo["scheme"], {f: lo["summary"][f] for f in fams}, True))
+    if report.get("split"):
+        sp = report["split"]
+        schemes.append((f"test users {','.join(sp['test_users'])}", sp["families"], False))
+    if not schemes:
+        raise ConfigError("the report holds no validation results to plot")
+    fig = Figure(figsize=(10, 4.2))
+    FigureCanvasAgg(fig)
+    x = np.arange(len(fams))
+    width = 0.8 / len(schemes)
+    colours = ["#4c72b0", "#dd8452", "#55a868"]
+    panels = (("one_step", "one-step-ahead"), ("free_run", "free-run simulation"))
+    for ax_i, (key, title) in enumerate(panels):
+        ax = fig.add_subplot(1, 2, ax_i + 1)
+        lows, tops = [], []
+        for s_i, (label, res, has_range) in enumerate(schemes):
+            vals = np.array([res[f][f"{key}_pct"] for f in fams], dtype=float)
+            if has_range:  # whiskers: the held-out groups' min .. max
+                lo_r = np.array([res[f][f"{key}_min"] for f in fams], dtype=float)
+                hi_r = np.array([res[f][f"{key}_max"] for f in fams], dtype=float)
+                err = np.vstack([vals - lo_r, hi_r - vals])
+            else:
+                lo_r = hi_r = vals
+                err = None
+            lows.extend(lo_r[np.isfinite(lo_r)])
+            tops.extend(hi_r[np.isfinite(hi_r)])
+            bars = ax.bar(x + (s_i - (len(schemes) - 1) / 2) * width, vals, width, yerr=err, capsize=3,
+                          label=label, color=colours[s_i % len(colours)], ecolor="#333333")
+            for b, v, top in zip(bars, vals, hi_r, strict=True):
+                if np.isfinite(v):
+                    ax.annotate(f"{v:.3f}" if key == "one_step" else f"{v:.2f}",
+                                (b.get_x() + b.get_width() / 2, top), ha="center", va="bottom",
+                                fontsize=7, xytext=(0, 2), textcoords="offset points")
+        lo_v = min(lows) if lows else 0.0
+        hi_v = max(max(tops) if tops else 100.0, lo_v + 0.01)
+        span = hi_v - lo_v
+        ax.set_ylim(max(lo_v - 0.3 * span, -100.0), hi_v + 0.15 * span)
+        ax.set_xticks(x, [f + ("" if f in EXPORTABLE else "*") for f in fams])
+        ax.set_title(f"{title} fit %")
+        ax.set_ylabel("best fit %")
+        ax.grid(axis="y", alpha=0.3)
+        if ax_i == 0:
+            ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"{report['output']} from {', '.join(report['inputs'])}  (* = comparison only)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(str(path_png), dpi=120)

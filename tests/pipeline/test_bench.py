@@ -1,0 +1,162 @@
+"""`tikf bench` and what it relies on: parallel evaluate, the filterpy baselines, the shared metrics."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from support import ROOT  # noqa: E402
+
+from tikf import bench
+from tikf.bench import filterpy_delay_aware, filterpy_paper
+from tikf.evaluate import _scores, evaluate
+from tikf.filters import Arrays, run_offline
+from tikf.metrics import error_mm, fit_percent
+from tikf.model import default_model, from_arrays
+from tikf.network import Condition, LinkModel, delivery_ticks, load_conditions
+from tikf_services.launch import TIKF
+
+TOL = 1e-9
+
+
+def test_bench_quick_json():
+    """`tikf bench --quick --json` prints one JSON document with every section — filter step, offline Monte
+    Carlo, and the three pipeline benchmarks (30 Hz latency, 1 kHz, sessions) run as real processes — positive
+    ratios, filterpy agreement within 1e-9, and every 1 kHz sample accounted for (no timing is asserted)."""
+    p = subprocess.run([*TIKF, "bench", "--quick", "--json"], capture_output=True,
+                       text=True, timeout=1200)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert {"step", "reproduce", "live", "khz", "sessions"} <= doc.keys() and doc["quick"]
+    assert [s["n"] for s in doc["step"]] == [3, 6, 12]
+    for s in doc["step"]:
+        assert s["ratio"] > 0 and s["tikf_us"] > 0 and s["filterpy_us"] > 0 and s["max_abs_diff"] <= TOL
+    r = doc["reproduce"]
+    assert r["seeds"] == 3 and r["runs"] == r["trials"] * r["conditions"] * 3
+    assert r["ratio"] > 0 and r["subset"]["ratio"] > 0 and r["threads"]["speedup"] > 0
+    assert r["filterpy"]["extrapolated_s"] > 0 and r["filterpy"]["measured_runs"] > 0
+    assert r["threads"]["identical"]
+    ag = r["agreement"]
+    assert ag["paper_max_abs_diff"] <= TOL and ag["tikf_max_abs_diff"] <= TOL
+    assert ag["replayed_steps_tikf"] == ag["replayed_steps_filterpy"]
+    live, khz, ses = doc["live"], doc["khz"], doc["sessions"]
+    assert live["estimates"] > 0 and live["added_latency_ms"]["p50"] > 0 and live["raw_tcp_one_way_ms"]["p50"] > 0
+    assert khz["rate_hz"] == 1000.0 and khz["trial_ended"] and khz["estimates"] > 0.9 * khz["trial_samples"]
+    assert khz["lost_beyond_injected"] == {"psm": 0, "mtm": 0} and set(khz["targets"]) == {
+        "rate_within_0.1_percent", "ticks_within_1ms_at_least_99_percent", "compute_p99_under_100us",
+        "no_loss_beyond_injected"}
+    assert [row["sessions"] for row in ses["rows"]] == [10, 50]
+    assert all(row["estimates_per_session_s_min"] > 0 for row in ses["rows"])
+    text = bench.format_report(doc)
+    assert "filter step, n = 12" in text and "1 kHz, one session" in text and "sessions per patient-estimator" in text
+
+
+def test_live_section_outside_a_checkout(monkeypatch):
+    """From an installed package (no benchmarks/ folder) the pipeline sections are reported as skipped."""
+    monkeypatch.setattr(bench, "source_root", lambda: None)
+    assert bench.bench_live(True) == {"skipped": "run from a source checkout"}
+    assert bench.bench_script("khz", True) == {"skipped": "run from a source checkout"}
+    assert bench.bench_live(False) == {"skipped": "--no-live"}
+
+
+@pytest.mark.parametrize("schedule, profile", [("packet", "paper"), ("paper", "teleop")])
+def test_parallel_evaluate_equals_serial(schedule, profile):
+    """evaluate on several threads gives the same runs, in the same order, and exactly the same summary
+    and example traces as on one thread."""
+    from tikf.data.synthetic import generate_dataset
+
+    trials = generate_dataset(seed=3, users="BCD", trials_per_user=1, duration_s=20.0)
+    conds = load_conditions("table1-wan")[:4]
+    kw = dict(n_seeds=3, base_seed=7, schedule=schedule, profile=profile, keep_example=trials[1].name)
+    serial = evaluate(default_model(), trials, conds, workers=1, **kw)
+    for workers in (2, 5):
+        par = evaluate(default_model(), trials, conds, workers=workers, **kw)
+        assert par.summary() == serial.summary()
+        assert par.runs == serial.runs
+        assert [(r.trial, r.condition, r.seed) for r in par.runs] == [(r.trial, r.condition, r.seed)
+                                                                       for r in serial.runs]
+        assert par.examples.keys() == serial.examples.keys() and par.history == serial.history
+        for name, ex in serial.examples.items():
+            for f in ("truth", "tikf", "paper", "zoh"):
+                assert np.array_equal(par.examples[name][f], ex[f])
+
+
+def test_evaluate_rejects_zero_workers():
+    """workers must be at least one."""
+    with pytest.raises(ValueError, match="workers"):
+        evaluate(default_model(), [], [Condition()], workers=0)
+
+
+def _case(n=5, N=150, seed=4):
+    """A random stable model and a trial simulated through it with small noise."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(n) * 0.9 + 0.05 * rng.standard_normal((n, n))
+    B = 0.5 * rng.standard_normal((n, 3))
+    C = rng.standard_normal((3, n))
+    L = 0.1 * rng.standard_normal((n, n))
+    model = from_arrays("test", 30.0, ["mtm_left.pos.delta"], ["x", "y", "z"], A, B, C, L @ L.T + 0.01 * np.eye(n),
+                        np.diag(rng.uniform(0.01, 0.1, 3)))
+    ar = Arrays.of(model)
+    raw = np.cumsum(rng.standard_normal((N, 3)), axis=0)
+    U = ar.inputs(raw)
+    x = np.zeros(n)
+    Z = np.zeros((N, 3))
+    for k in range(N):
+        x = ar.A @ x + ar.B @ U[k] if k else x
+        Z[k] = ar.C @ x + 0.05 * rng.standard_normal(3)
+    return ar, raw, U, Z
+
+
+@pytest.mark.parametrize("history", [200, 6])
+def test_filterpy_delay_aware_matches_run_tikf(history):
+    """The filterpy delay-aware baseline (saved states, re-run from each late sample; too-old samples
+    dropped) publishes the same estimate as run_tikf at every tick to 1e-9, under delay, reordering and loss,
+    and re-runs the same number of steps; the filterpy paper baseline matches run_paper likewise."""
+    ar, raw, U, Z = _case()
+    lost, delay = LinkModel(Condition(delay_ms=90, jitter_ms=60, loss=0.25), 11).packets(len(Z))
+    zs, zt = delivery_ticks(delay, lost, int(1e9 / 30))
+    out = run_offline(ar, raw, Z, (zs, zt), history=history)
+    y, replayed = filterpy_delay_aware(ar, U, Z, zs, zt, history)
+    np.testing.assert_allclose(y, out["tikf"]["y"], atol=TOL, rtol=0)
+    assert replayed == out["tikf"]["counters"]["replayed"] > 0
+    if history < 10:
+        assert out["tikf"]["counters"]["too_old"] > 0
+    np.testing.assert_allclose(filterpy_paper(ar, U, Z, zs, zt), out["paper"]["y"], atol=TOL, rtol=0)
+
+
+def test_scores_are_the_metrics_bit_for_bit():
+    """evaluate's one-pass scores equal tikf.metrics.fit_percent and error_mm exactly."""
+    ar, raw, U, Z = _case(N=400)
+    lost, delay = LinkModel(Condition(delay_ms=60, jitter_ms=30, loss=0.2), 2).packets(len(Z))
+    out = run_offline(ar, raw, Z, delivery_ticks(delay, lost, int(1e9 / 30)))
+    den = np.linalg.norm(Z - Z.mean(axis=0), axis=0)
+    for f in ("tikf", "paper", "zoh"):
+        assert _scores(Z, den, out[f]["y"]) == (fit_percent(Z, out[f]["y"]), *error_mm(Z, out[f]["y"]))
+    flat = Z.copy()
+    flat[:, 1] = 0.25  # a constant axis: the fit's special cases
+    den = np.linalg.norm(flat - flat.mean(axis=0), axis=0)
+    for yhat in (flat, flat + 1e-3):
+        assert _scores(flat, den, yhat) == (fit_percent(flat, yhat), *error_mm(flat, yhat))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--zenoh-config", "/nonexistent/z.json5"], "--zenoh-config /nonexistent/z.json5: no such file"),
+    (["--zenoh-config", "BAD"], "--zenoh-config"),
+    (["--model", "/nonexistent/m.json"], "--model /nonexistent/m.json: no such file"),
+    (["--rt-priority", "200"], "--rt-priority 200"),
+    (["--duration-s", "0"], "--duration-s"),
+])
+def test_live_benchmark_refuses_bad_flags(args, needle, tmp_path):
+    """benchmarks/live.py refuses a missing or malformed file and out-of-range numbers with one line naming the
+    flag, before it starts any process, and never with a traceback."""
+    if args[:2] == ["--zenoh-config", "BAD"]:
+        bad = tmp_path / "bad.json5"
+        bad.write_text("{ transport: { unicast: { lowlatency: 'maybe' } } }")
+        args = ["--zenoh-config", str(bad)]
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "live.py"), *args], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2
+    assert needle in p.stderr and "Traceback" not in p.stderr

@@ -1,0 +1,102 @@
+"""The monitor's web page in a real headless browser (Debian's chromium), /metrics and /api/report."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import subprocess
+import threading
+import time
+import urllib.request
+
+import pytest
+
+from tikf_services import wire
+from tikf_services.monitor import MonitorCore
+from tikf_services.monitor.dashboard import Dashboard
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture()
+def live_dashboard():
+    """A dashboard on a free loopback port over a MonitorCore fed a 30 Hz trial by a thread."""
+    core, lock = MonitorCore(), threading.RLock()
+    dash = Dashboard(core, lock, "127.0.0.1", 0).start()
+    now = time.time_ns()
+    with lock:
+        core.on_control(wire.TrialControl(session="demo", event="start", trial="T1", rate_hz=30.0, n_samples=10**5,
+                                          start_time_ns=now, publish_time_ns=now), now)
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set():
+            t = time.time_ns()
+            psm = [0.0] * 38
+            psm[19:22] = [0.01 * math.sin(k / 10), 0.01 * math.cos(k / 13), 0.001 * (k % 20)]
+            m = wire.PsmSample(session="demo", seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t, psm=psm)
+            e = wire.Estimate(session="demo", seq=k, step=k, sample_time_ns=k * 33_333_333, publish_time_ns=t,
+                              filter="tikf", pos=[psm[19] + 1e-4, psm[20], psm[21]], var=[1e-9] * 3, age_ms=0.0,
+                              trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
+            with lock:
+                core.on_truth(m, t)
+                if k % 5:
+                    core.on_net_psm(m.model_copy(update={"injected_delay_ns": 7_000_000}), t + 7_000_000)
+                core.on_estimate(e, t + 20_000_000)
+            k += 1
+            stop.wait(1 / 30)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        yield f"http://127.0.0.1:{dash.address[1]}/"
+    finally:
+        stop.set()
+        th.join(2)
+        dash.close()
+
+
+def _browser(url, tmp_path, *args):
+    return subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=2500",
+                           *args, url], capture_output=True, text=True, timeout=90)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium; "
+                    ".ci/run installs it)")
+def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path):
+    """Headless chromium loads the page with no external assets, its script polls the monitor and the
+    figures advance between two loads; a screenshot is taken."""
+    first = _browser(live_dashboard, tmp_path, "--dump-dom").stdout
+    time.sleep(1.0)
+    second = _browser(live_dashboard, tmp_path, "--dump-dom").stdout
+    polls = [int(re.search(r'data-polls="(\d+)"', d).group(1)) for d in (first, second)]
+    ks = [int(re.search(r'data-k="(\d+)"', d).group(1)) for d in (first, second)]
+    assert min(polls) >= 2, "the page's script did not poll /api/live"
+    assert ks[1] > ks[0], "the plotted sample did not advance"
+    fit = float(re.search(r'<b id="fit">([\d.]+)</b>', second).group(1))
+    assert 90 < fit < 100
+    assert "http://" not in first.replace(live_dashboard, "") and "https://" not in first
+    shot = tmp_path / "dashboard.png"
+    p = _browser(live_dashboard, tmp_path, "--window-size=1400,1000", f"--screenshot={shot}")
+    assert p.returncode == 0 and shot.stat().st_size > 20_000
+
+
+def test_metrics_and_report_endpoints(live_dashboard):
+    """/metrics is Prometheus text with the live figures and /api/report the monitor's report as JSON."""
+    time.sleep(0.5)
+    metrics = urllib.request.urlopen(live_dashboard + "metrics", timeout=5).read().decode()
+    assert "# TYPE tikf_fit_percent gauge" in metrics
+    fit = float(re.search(r"^tikf_fit_percent (\S+)$", metrics, re.M).group(1))
+    assert 90 < fit < 100
+    assert re.search(r"^tikf_stale_alarm [01]\.0$", metrics, re.M)
+    rep = json.loads(urllib.request.urlopen(live_dashboard + "api/report", timeout=5).read())
+    assert rep["trial"]["name"] == "T1" and rep["accuracy"]["aligned"] > 0
+    live = json.loads(urllib.request.urlopen(live_dashboard + "api/live", timeout=5).read())
+    assert len(live["series"]["truth"][0]) == len(live["series"]["step"]) > 0
+    with pytest.raises(urllib.error.HTTPError):
+        urllib.request.urlopen(live_dashboard + "nope", timeout=5)

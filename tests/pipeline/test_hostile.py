@@ -1,0 +1,273 @@
+"""Hostile input against a running pipeline: 10,000 random and crafted payloads on every subscribed key."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import msgpack
+import numpy as np
+import zenoh
+
+from tikf_services import wire
+from tikf_services.launch import TIKF, free_port
+
+SESSION = "x"
+PER_KEY = 10_000
+# every key some service subscribes to, and which services receive it
+KEYS = {wire.PSM_RAW: {"network-shaper", "monitor"}, wire.MTM_RAW: {"network-shaper"},
+        wire.PSM_NET: {"patient-estimator", "monitor"}, wire.MTM_NET: {"patient-estimator", "monitor"},
+        wire.CONTROL: {"network-shaper", "patient-estimator", "monitor"}, wire.SHAPER_SET: {"network-shaper"},
+        wire.ESTIMATE: {"monitor"}, f"{wire.STATS}/intruder": {"monitor"}}
+
+
+def payloads(n: int, seed: int) -> list[bytes]:
+    """Random bytes and crafted near-misses of every message (all must be refused)."""
+    rng = np.random.default_rng(seed)
+    now = time.time_ns()
+    base = wire.PsmSample(session=SESSION, seq=1, sample_time_ns=0, publish_time_ns=now, psm=[0.0] * 38).model_dump()
+    est = wire.Estimate(session=SESSION, seq=1, step=1, sample_time_ns=0, publish_time_ns=now, filter="tikf",
+                        pos=[0.0] * 3, var=[0.0] * 3, age_ms=0.0).model_dump()
+    crafted = [
+        {**base, "v": 2}, {**base, "v": "1"}, {**base, "session": "other"}, {**base, "psm": [math.nan] * 38},
+        {**base, "psm": [math.inf] * 38}, {**base, "psm": [0.0] * 39}, {**base, "psm": "x"}, {**base, "seq": -1},
+        {**base, "seq": 2**60}, {**base, "seq": 1.5}, {**base, "publish_time_ns": 0},
+        {**base, "publish_time_ns": 2**62},
+        {**base, "sample_time_ns": -5}, {**base, "extra": 1}, {k: v for k, v in base.items() if k != "seq"},
+        {**est, "pos": [math.nan] * 3}, {**est, "filter": "evil"}, {"v": 1}, {}, {"v": 1, "session": SESSION,
+                                                                                  "event": "start"},
+    ]
+    out = []
+    for i in range(n):
+        r = i % 4
+        if r == 0:
+            out.append(rng.bytes(int(rng.integers(0, 600))))
+        elif r == 1:
+            out.append(msgpack.packb(crafted[i // 4 % len(crafted)]))
+        elif r == 2:
+            out.append(msgpack.packb([int(x) for x in rng.integers(0, 100, 5)]) if i % 8 == 2
+                       else msgpack.packb({"v": 1, "session": SESSION, "a": {"b": [1] * 10}}))
+        else:
+            doc = dict(base)
+            doc[str(rng.choice(list(base)))] = None
+            out.append(msgpack.packb(doc))
+    return out
+
+
+RT = ["--rt-priority", "10"] if os.geteuid() == 0 else []  # SCHED_FIFO loops as root (see test_live)
+
+
+def _start(name, *args, log_dir=None):
+    """A service process; its log goes to a file (a pipe nobody reads would fill and block its writer)."""
+    err = open(log_dir / f"{name}.log", "w") if log_dir is not None else subprocess.DEVNULL
+    return subprocess.Popen([*TIKF, name, *args], stdout=subprocess.DEVNULL,
+                            stderr=err, text=True, start_new_session=True)
+
+
+def test_ten_thousand_hostile_payloads_per_key(tmp_path):
+    """With a trial running, 10,000 random and crafted payloads on each of the 8 subscribed keys: no service
+    crashes, every payload is counted as rejected by every service that receives it, and the live accuracy
+    still matches the offline evaluation of the same trial, condition and seed."""
+    from tikf.data.source import select_trial
+    from tikf.evaluate import evaluate
+    from tikf.model import default_model
+    from tikf.network import Condition
+    from tikf_services.config import ServiceConfig
+    from tikf_services.runtime import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--session", SESSION, "--connect", ep]
+    # the router too: loops that preempt the router they depend on would wait on it (priority inversion)
+    procs = [_start("router", "--session", SESSION, "--listen", ep, *RT, log_dir=tmp_path)]
+    time.sleep(0.5)
+    procs += [_start("network-shaper", *common, *RT, log_dir=tmp_path),
+              _start("patient-estimator", *common, *RT, log_dir=tmp_path),
+              _start("monitor", *common, "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials", "1",
+                     log_dir=tmp_path)]
+    s = open_session(ServiceConfig(session=SESSION, connect=[ep], connect_timeout_s=20))
+    stats: dict[str, wire.ServiceStats] = {}
+    lock = threading.Lock()
+
+    def on_stats(smp):
+        try:
+            m = wire.decode(wire.ServiceStats, smp.payload.to_bytes())
+        except wire.WireError:
+            return
+        with lock:
+            stats[m.service] = m
+
+    def rejected(svc: str) -> int:
+        with lock:
+            return sum(v for k, v in stats[svc].counters.items() if k.startswith("rejected_"))
+
+    sub = s.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/*"), on_stats)
+    try:
+        deadline = time.monotonic() + 60
+        targets = ("network-shaper", "patient-estimator", "monitor")
+        while time.monotonic() < deadline and not all(t in stats for t in targets):
+            time.sleep(0.2)
+        duration = 50
+        procs.append(_start("surgeon-console", *common, "--duration-s", str(duration), "--lead-s", "1", *RT,
+                            log_dir=tmp_path))
+        time.sleep(4.0)
+        before = {t: rejected(t) for t in targets}
+        pubs = {k: s.declare_publisher(wire.key(SESSION, k), congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in KEYS}
+        bad = payloads(PER_KEY, seed=7)
+        t_blast = time.monotonic()
+        for i, pl in enumerate(bad):
+            for k in KEYS:
+                pubs[k].put(pl)
+            if i % 50 == 49:
+                time.sleep(0.2)  # about 2,000 payloads a second in all, through most of the trial
+        blast_s = time.monotonic() - t_blast
+        time.sleep(3.0)
+        for p in procs:
+            assert p.poll() is None, [f.name for f in tmp_path.glob("*.log")]
+        expected = {t: PER_KEY * sum(t in rx for rx in KEYS.values()) for t in targets}
+        got = {t: rejected(t) - before[t] for t in targets}
+        assert got == expected, (got, expected, blast_s)
+        procs[3].wait(duration + 30)
+        report = json.loads((tmp_path / "report.json").read_text())
+    finally:
+        sub.undeclare()
+        s.close()
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+    trial = select_trial(duration_s=duration)
+    off = evaluate(default_model(), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0)
+    # the stream of rejects costs CPU on a 2-core machine (ticks run a little late), not accuracy
+    assert report["accuracy"]["fit_percent"] > 99.0
+    assert abs(report["accuracy"]["fit_percent"] - off.runs[0].fit["tikf"]) <= 0.5
+    assert report["accounting"]["unaccounted"] == 0
+
+
+class _Shaper:
+    """A network-shaper in a thread on its own router, with the test's subscriptions to its stats and output."""
+
+    def __init__(self, **cfg):
+        from tikf_services.config import ServiceConfig
+        from tikf_services.network_shaper import ShaperConfig, run
+        from tikf_services.runtime import Stopper, open_session
+
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[]))
+        self.cfg = ShaperConfig(session=SESSION, connect=[ep], delay_ms=0, jitter_ms=0, loss=0, stats_period_s=0.2,
+                                connect_timeout_s=5, **cfg)
+        self.stop = Stopper(install=False)
+        self.thread = threading.Thread(target=run, args=(self.cfg, self.stop), daemon=True)
+        self.stats, self.forwarded, self.subs, self.up = {}, [], [], threading.Event()
+        self.probes = 0  # samples announce() sent
+
+        def on_stats(smp):
+            self.stats.update(wire.decode(wire.ServiceStats, smp.payload.to_bytes()).counters)
+            self.up.set()
+
+        self.subs.append(self.router.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/network-shaper"), on_stats))
+        self.subs.append(self.router.declare_subscriber(
+            wire.key(SESSION, wire.PSM_NET), lambda smp: self.forwarded.append(wire.decode(
+                wire.PsmSample, smp.payload.to_bytes()).seq)))
+        self.thread.start()
+        assert self.up.wait(10), "the shaper never published its stats"
+        # BLOCK: Zenoh itself drops nothing, so every message is received or counted by the shaper
+        self.pub = self.router.declare_publisher(wire.key(SESSION, wire.PSM_RAW),
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        self.ctl = self.router.declare_publisher(wire.key(SESSION, wire.CONTROL))
+
+    def announce(self, rate_hz: float, start_time_ns: int, n_samples: int = 10**6) -> None:
+        msg = wire.TrialControl(session=SESSION, event="start", trial="t", rate_hz=rate_hz, n_samples=n_samples,
+                                start_time_ns=start_time_ns, publish_time_ns=time.time_ns(),
+                                initial_mtm=[0.0] * 38, initial_psm=[0.0] * 38)
+        self.ctl.put(wire.encode(msg))
+        # taken once a probe at the clock's position is forwarded (delay 0, loss 0)
+        deadline = time.monotonic() + 5
+        while not self.forwarded:
+            assert time.monotonic() < deadline, f"the announced trial was not taken: {self.stats}"
+            self.pub.put(self.sample(int((time.time_ns() - start_time_ns) * rate_hz / 1e9)))
+            self.probes += 1
+            time.sleep(0.05)
+
+    def sample(self, seq: int) -> bytes:
+        return wire.encode(wire.PsmSample(session=SESSION, seq=seq, sample_time_ns=0, publish_time_ns=time.time_ns(),
+                                          psm=[0.0] * 38))
+
+    @staticmethod
+    def wait_for(cond, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        for s in self.subs:
+            s.undeclare()
+        self.router.close()
+
+
+def test_shaper_survives_a_sequence_number_far_ahead():
+    """Well-formed samples whose sequence numbers lie far ahead of the trial clock (999,999; 2**40) are counted as
+    rejected and skipped at O(1) cost: the network-shaper keeps forwarding the real stream at its rate, with no
+    gap, and stays alive (one such sample used to freeze it for the rest of the trial)."""
+    sh = _Shaper()
+    try:
+        rate = 30.0
+        t0 = time.time_ns()
+        sh.announce(rate, t0)
+        period = 1 / rate
+        sent, forged = [], [999_999, 2**40, 2**52]
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            k = int((time.time_ns() - t0) / 1e9 / period)
+            if k not in sent:
+                sh.pub.put(sh.sample(k))
+                sent.append(k)
+                if len(sent) == 30:  # a second in: the forgeries, then the real stream goes on
+                    for f in forged:
+                        sh.pub.put(sh.sample(f))
+            time.sleep(period / 4)
+        assert sh.wait_for(lambda: set(sent) <= set(sh.forwarded), 5), \
+            f"samples after the forgeries were not forwarded: missing {sorted(set(sent) - set(sh.forwarded))[:10]}"
+        assert sh.wait_for(lambda: sh.stats.get("rejected_future", 0) >= len(forged), 5), sh.stats
+        assert not set(forged) & set(sh.forwarded)
+        assert sh.thread.is_alive()
+    finally:
+        sh.close()
+
+
+def test_shaper_queue_is_bounded_under_a_flood():
+    """A burst faster than the network-shaper decodes fills its queue only up to ``max_queued``: the rest is
+    counted (dropped_overflow) and dropped, and the shaper still forwards what comes after the flood."""
+    sh = _Shaper(max_queued=20)
+    try:
+        # a 20 kHz trial half a second old: the flood's sequence numbers are all within its clock's window
+        sh.announce(20_000.0, time.time_ns() - 500_000_000)
+        flood = [sh.sample(k) for k in range(1, 20_001)]
+        for b in flood:
+            sh.pub.put(b)
+        # every sample (the probes, which came first, may be counted as stale or received) is counted once
+        counted = ("received_psm", "dropped_overflow", "rejected_stale")
+        got = lambda: sum(sh.stats.get(c, 0) for c in counted)  # noqa: E731
+        sh.wait_for(lambda: got() >= len(flood) + sh.probes, 15)
+        assert sh.stats.get("dropped_overflow", 0) > 0, f"no overflow counted: {sh.stats}"
+        assert got() == len(flood) + sh.probes, sh.stats
+        before = len(sh.forwarded)
+        sh.pub.put(sh.sample(20_001))
+        assert sh.wait_for(lambda: len(sh.forwarded) > before, 5), "the shaper stopped forwarding after the flood"
+        assert sh.thread.is_alive()
+    finally:
+        sh.close()

@@ -1,0 +1,286 @@
+"""The live pipeline as users run it: a real Zenoh router and the services as real processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+
+import msgpack
+import pytest
+
+from tikf_services import wire
+from tikf_services.launch import TIKF, free_port
+
+
+def _ps_args() -> list[str]:
+    return subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
+
+
+def test_demo_end_to_end(tmp_path):
+    """`tikf demo --json` runs router + four services as processes, its live fit agrees with the offline
+    evaluation within 0.5 points, every PSM sample is accounted for (published = delivered + injected
+    losses + rejected), every tick gives an estimate or is counted as skipped, the estimator beats zoh, and no
+    child process is left behind."""
+    out = tmp_path / "demo"
+    # as root, the real-time loops run under SCHED_FIFO (as a deployment would): on a shared 2-core machine the
+    # rest of the load then cannot make measurements miss their ticks, which the offline run cannot model
+    rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+    p = subprocess.run([*TIKF, "demo", "--duration-s", "12", "--json", "--out", str(out),
+                        *rt], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    doc = json.loads(p.stdout)
+    assert doc["agreement"]["ok"] and abs(doc["agreement"]["difference_pp"]) <= 0.5
+    live = doc["live"]
+    assert live["accuracy"]["fit_percent"] > 99.0
+    assert doc["offline"]["fit_percent"]["tikf"] > doc["offline"]["fit_percent"]["zoh"]
+    acct = live["accounting"]
+    # every sample published, or skipped by the console after a stall of over a period (counted; see below)
+    console_skipped = live["services"]["surgeon-console"]["counters"].get("skipped", 0)
+    assert acct["published"] + console_skipped == doc["samples"] and console_skipped <= 0.02 * doc["samples"]
+    assert acct["published"] == acct["delivered"] + acct["dropped_by_shaper"] + acct["rejected"]
+    assert acct["dropped_by_shaper"] > 0 and acct["unaccounted"] == 0
+    # one estimate per sample, except ticks the estimator skipped after a stall of over a period (counted;
+    # a shared 2-core machine can stall every process for tens of ms)
+    skipped = live["services"]["patient-estimator"]["counters"].get("skipped", 0)
+    assert live["samples"]["estimates"] + skipped == doc["samples"] and skipped <= 0.02 * doc["samples"]
+    assert doc["children_left"] == [] and set(doc["children_exit_codes"].values()) <= {0}
+    assert (out / "report.md").is_file()
+    assert not [a for a in _ps_args() if str(out) in a]
+
+
+def _start(name, *args):
+    return subprocess.Popen([*TIKF, name, *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _client(endpoint):
+    from tikf_services.config import ServiceConfig
+    from tikf_services.runtime import open_session
+
+    return open_session(ServiceConfig(session="h", connect=[endpoint], connect_timeout_s=20))
+
+
+def _wait_alive(s, names, timeout=30):
+    prefix = "tikf/h/alive/"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        alive = {str(r.ok.key_expr)[len(prefix):] for r in s.liveliness().get(prefix + "*", timeout=1.0) if r.ok}
+        if set(names) <= alive:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"not alive: {set(names) - alive}")
+
+
+SERVICES = ("network-shaper", "patient-estimator", "monitor", "surgeon-console")
+STATE: dict = {}
+
+
+@pytest.fixture()
+def pipeline():
+    """A router and the services (session h) on a free loopback port; stopped afterwards."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [_start("router", "--session", "h", "--listen", ep)]
+    common = ["--session", "h", "--connect", ep]
+    http = f"127.0.0.1:{free_port()}"
+    procs += [_start("network-shaper", *common), _start("patient-estimator", *common),
+              _start("monitor", *common, "--no-display", "--report-dir", "/tmp/tikf-test-monitor-h", "--http", http),
+              _start("surgeon-console", *common, "--duration-s", "4", "--lead-s", "0.5")]
+    s = _client(ep)
+    try:
+        _wait_alive(s, SERVICES)
+        STATE["http"] = http
+        yield ep, s, procs
+    finally:
+        s.close()
+        _stop(procs)
+
+
+def test_sigterm_stops_each_service_within_a_second(pipeline):
+    """SIGTERM makes every service (and the router) exit 0 within 1 s, its session closed."""
+    _, _, procs = pipeline
+    for p in procs[1:] + procs[:1]:
+        t = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(5)
+        assert code == 0, p.stderr.read()[-2000:]
+        assert time.monotonic() - t < 1.0
+
+
+def test_hostile_payloads_are_counted_not_fatal(pipeline):
+    """Garbage and crafted payloads on every subscribed key are counted as rejected by every service that
+    receives them, and no service crashes."""
+    _, s, procs = pipeline
+    now = time.time_ns()
+    good = wire.PsmSample(session="h", seq=1, sample_time_ns=0, publish_time_ns=now, psm=[0.0] * 38).model_dump()
+    payloads = [b"", b"\xc1", os.urandom(64), msgpack.packb([1, 2]), msgpack.packb({**good, "v": 9}),
+                msgpack.packb({**good, "psm": [float("nan")] * 38}), msgpack.packb({**good, "publish_time_ns": 1}),
+                msgpack.packb({**good, "extra": True}), msgpack.packb({**good, "session": "other"})]
+    keys = [wire.PSM_RAW, wire.MTM_RAW, wire.PSM_NET, wire.MTM_NET, wire.CONTROL, wire.SHAPER_SET, wire.ESTIMATE,
+            f"{wire.STATS}/x"]
+    stats = {}
+    sub = s.declare_subscriber("tikf/h/stats/*", lambda smp: stats.__setitem__(
+        str(smp.key_expr).rsplit("/", 1)[1], wire.decode(wire.ServiceStats, smp.payload.to_bytes())))
+    try:
+        pubs = {k: s.declare_publisher(wire.key("h", k)) for k in keys}
+        rounds = 20
+        for _ in range(rounds):
+            for k in keys:
+                for pl in payloads:
+                    pubs[k].put(pl)
+            time.sleep(0.01)
+        time.sleep(2.5)
+        for p in procs:
+            assert p.poll() is None, p.stderr.read()[-2000:]
+
+        def rejected(svc):
+            return sum(v for c, v in stats[svc].counters.items() if c.startswith("rejected_"))
+        n = rounds * len(payloads)
+        assert rejected("network-shaper") >= 3 * n  # psm/raw, mtm/raw, control (+ shaper/set)
+        assert rejected("patient-estimator") >= 3 * n  # psm/net, mtm/net, control
+        assert rejected("monitor") >= 5 * n
+    finally:
+        sub.undeclare()
+
+
+def test_condition_changes_at_run_time_and_sessions_are_isolated(pipeline):
+    """A ShaperSet message changes the shaper's condition without a restart, and a second session on the
+    same router sees nothing of the first."""
+    ep, s, procs = pipeline
+    other = _start("patient-estimator", "--session", "other", "--connect", ep)
+    got = {"h": 0, "other": 0}
+    stats = {}
+    subs = [s.declare_subscriber("tikf/h/estimate", lambda _: got.__setitem__("h", got["h"] + 1)),
+            s.declare_subscriber("tikf/other/estimate", lambda _: got.__setitem__("other", got["other"] + 1)),
+            s.declare_subscriber("tikf/h/stats/network-shaper", lambda smp: stats.__setitem__(
+                "shaper", wire.decode(wire.ServiceStats, smp.payload.to_bytes())))]
+    try:
+        msg = wire.ShaperSet(session="h", path="feedback", condition={"delay_ms": 42.0, "loss": 0.05},
+                             publish_time_ns=time.time_ns())
+        s.put("tikf/h/shaper/set", wire.encode(msg))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (stats.get("shaper") is None
+                                               or stats["shaper"].gauges.get("feedback_delay_ms") != 42.0):
+            time.sleep(0.1)
+        g = stats["shaper"].gauges
+        assert g["feedback_delay_ms"] == 42.0 and g["feedback_loss"] == 0.05
+        assert stats["shaper"].counters.get("condition_changes") == 1
+        time.sleep(1.0)
+        assert got["other"] == 0
+    finally:
+        for x in subs:
+            x.undeclare()
+        _stop([other])
+
+
+def test_demo_ctrl_c_stops_every_child(tmp_path):
+    """Ctrl-C (SIGINT) on `tikf demo` stops every child process and exits without a traceback."""
+    out = tmp_path / "demo"
+    p = subprocess.Popen([*TIKF, "demo", "--duration", "30", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out / "surgeon-console.log").exists():
+        time.sleep(0.2)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 130 and "Traceback" not in err
+    pids = json.loads((out / "children.json").read_text())
+    assert set(pids) == {"router", "network-shaper", "patient-estimator", "monitor", "surgeon-console"}
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_monitor_serves_dashboard_and_metrics(pipeline):
+    """The monitor process serves its page, /metrics (Prometheus text) and /api/report while a trial runs."""
+    import urllib.request
+
+    base = f"http://{STATE['http']}"
+    deadline = time.monotonic() + 20
+    metrics = ""
+    sample = re.compile(r"^tikf_fit_percent \S+$", re.M)  # the value line, not the "# HELP" line
+    while time.monotonic() < deadline and not sample.search(metrics):
+        metrics = urllib.request.urlopen(base + "/metrics", timeout=5).read().decode()
+        time.sleep(0.5)
+    assert sample.search(metrics) and 'tikf_service_alive{service="patient-estimator"} 1.0' in metrics
+    page = urllib.request.urlopen(base + "/", timeout=5).read().decode()
+    assert "<canvas" in page and "https://" not in page and "http://" not in page
+    rep = json.loads(urllib.request.urlopen(base + "/api/report", timeout=5).read())
+    assert rep["samples"]["estimates"] > 0
+
+
+def test_demo_secure(tmp_path):
+    """`tikf demo --secure` runs the pipeline with mutual TLS and the default-deny ACL, end to end."""
+    p = subprocess.run([*TIKF, "demo", "--secure", "--duration", "15", "--json", "--out",
+                        str(tmp_path / "d")], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    doc = json.loads(p.stdout)
+    assert doc["secure"] and doc["endpoint"].startswith("tls/") and doc["agreement"]["ok"]
+    assert doc["live"]["accounting"]["unaccounted"] == 0
+
+
+def test_one_estimator_serves_several_sessions(tmp_path):
+    """One patient-estimator process with --sessions serves two surgeon/patient pairs at once: each session
+    gets its own estimates (and liveliness token), accurate against its own ground truth."""
+    import numpy as np
+
+    from tikf.metrics import fit_percent
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [_start("router", "--listen", ep)]
+    procs.append(_start("patient-estimator", "--connect", ep, "--sessions", "m1,m2"))
+    for name in ("m1", "m2"):
+        procs.append(_start("network-shaper", "--session", name, "--connect", ep))
+    truth: dict = {"m1": {}, "m2": {}}
+    est: dict = {"m1": {}, "m2": {}}
+    s = _client(ep)
+
+    def on_truth(smp):
+        m = wire.decode(wire.PsmSample, smp.payload.to_bytes())
+        truth[m.session][m.seq] = m.psm[19:22]
+
+    def on_est(smp):
+        e = wire.decode(wire.Estimate, smp.payload.to_bytes())
+        est[e.session].setdefault(e.step, e.pos)
+
+    subs = [s.declare_subscriber("tikf/*/psm/raw", on_truth), s.declare_subscriber("tikf/*/estimate", on_est)]
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            alive = {str(r.ok.key_expr) for r in s.liveliness().get("tikf/*/alive/*", timeout=1.0) if r.ok}
+            want = {f"tikf/{n}/alive/{svc}" for n in ("m1", "m2") for svc in ("patient-estimator", "network-shaper")}
+            if want <= alive:
+                break
+            time.sleep(0.2)
+        for name, seed in (("m1", "11"), ("m2", "12")):
+            procs.append(_start("surgeon-console", "--session", name, "--connect", ep, "--seed", seed,
+                                "--duration-s", "6", "--lead-s", "1"))
+        time.sleep(9.0)
+    finally:
+        for x in subs:
+            x.undeclare()
+        s.close()
+        _stop(procs)
+    for name in ("m1", "m2"):
+        steps = sorted(k for k in est[name] if k in truth[name])
+        assert len(steps) >= 170, (name, len(steps))
+        y = np.array([truth[name][k] for k in steps])
+        yh = np.array([est[name][k] for k in steps])
+        assert fit_percent(y, yh) > 99.0, name
+    assert not np.allclose(truth["m1"][10], truth["m2"][10])  # two different trials, kept apart

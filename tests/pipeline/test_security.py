@@ -1,0 +1,298 @@
+"""Security for separate hosts: mutual TLS and the router's access-control list, on loopback with real Zenoh
+sessions (a router and clients in this process, each with its own certificate)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+from support import ROOT
+
+from tikf.errors import ConfigError
+from tikf_services import security, wire
+from tikf_services.config import ServiceConfig, to_zenoh
+from tikf_services.launch import free_port
+
+S = "sec"  # the session name in tikf/<session>/...
+SETTLE_S = 0.4  # declarations propagate through the router
+NOW = time.time_ns()
+
+
+def _mtm(seq: int) -> bytes:
+    return wire.encode(wire.MtmSample(session=S, seq=seq, sample_time_ns=seq, publish_time_ns=NOW, mtm=[0.0] * 38))
+
+
+def _psm(seq: int) -> bytes:
+    return wire.encode(wire.PsmSample(session=S, seq=seq, sample_time_ns=seq, publish_time_ns=NOW, psm=[0.0] * 38))
+
+
+def _estimate(seq: int) -> bytes:
+    return wire.encode(wire.Estimate(session=S, seq=seq, step=seq, sample_time_ns=seq, publish_time_ns=NOW,
+                                     filter="tikf", pos=[0.0] * 3, var=[0.0] * 3, age_ms=0.0))
+
+
+def _control(trial: str) -> bytes:
+    return wire.encode(wire.TrialControl(session=S, event="start", trial=trial, rate_hz=30.0, n_samples=10,
+                                         start_time_ns=NOW, publish_time_ns=NOW))
+
+
+class Inbox:
+    """What a subscriber received: ``field`` (the ``seq``) of each decoded message, in arrival order."""
+
+    def __init__(self, cls, field: str = "seq"):
+        self.cls = cls
+        self.field = field
+        self.seqs: list = []
+        self._cv = threading.Condition()
+
+    def __call__(self, sample) -> None:
+        msg = wire.decode(self.cls, sample.payload.to_bytes(), S)
+        with self._cv:
+            self.seqs.append(getattr(msg, self.field))
+            self._cv.notify_all()
+
+    def wait_for(self, seqs, timeout: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while not set(seqs) <= set(self.seqs):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+            return True
+
+
+class Net:
+    """A mutual-TLS router with the ACL on a free loopback port, and clients by certificate name."""
+
+    def __init__(self, certs_dir, cfg_dir):
+        self.certs_dir = certs_dir
+        self.port = free_port()
+        self.endpoint = f"tls/127.0.0.1:{self.port}"
+        names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-sensor", "intruder")
+        self.paths = security.write_configs(cfg_dir, self.endpoint, self.endpoint, certs_dir, services=names)
+        self.sessions: list = []
+
+    def _open(self, zcfg):
+        s = zenoh.open(zcfg)
+        self.sessions.append(s)
+        return s
+
+    def router(self):
+        return self._open(to_zenoh(ServiceConfig(mode="router", listen=[self.endpoint], connect=[],
+                                                 zenoh_config=str(self.paths["router"]))))
+
+    def client(self, name: str):
+        """A client exactly as a service opens it: its ``--zenoh-config`` file plus ``--connect``."""
+        return self._open(to_zenoh(ServiceConfig(connect=[self.endpoint], zenoh_config=str(self.paths[name]))))
+
+    def close(self) -> None:
+        for s in reversed(self.sessions):
+            s.close()
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    security.make_certs(d)
+    return d
+
+
+@pytest.fixture
+def net(certs, tmp_path):
+    n = Net(certs, tmp_path / "cfg")
+    try:
+        n.router()
+        yield n
+    finally:
+        n.close()
+
+
+def _publish(session, stream: str, payloads) -> None:
+    """Put through a declared publisher (as the services do) and through ``session.put``."""
+    pub = session.declare_publisher(wire.key(S, stream))
+    time.sleep(0.1)
+    for i, p in enumerate(payloads):
+        pub.put(p) if i % 2 == 0 else session.put(wire.key(S, stream), p)
+    pub.undeclare()
+
+
+def test_allowed_roles_reach_their_subscribers(net):
+    """With valid certificates the pipeline flows: console psm/raw and control → monitor and patient-sensor,
+    patient-sensor psm/raw → monitor, shaper psm/net → estimator, estimator estimate → monitor, and the monitor
+    sees every service's liveliness token."""
+    names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-sensor")
+    console, shaper, estimator, monitor, sensor = (net.client(n) for n in names)
+    truth, est, net_psm = Inbox(wire.PsmSample), Inbox(wire.Estimate), Inbox(wire.PsmSample)
+    ctl = Inbox(wire.TrialControl, "trial")
+    monitor.declare_subscriber(wire.key(S, wire.PSM_RAW), truth)
+    monitor.declare_subscriber(wire.key(S, wire.ESTIMATE), est)
+    estimator.declare_subscriber(wire.key(S, wire.PSM_NET), net_psm)
+    sensor.declare_subscriber(wire.key(S, wire.CONTROL), ctl)
+    alive: set[str] = set()
+    monitor.liveliness().declare_subscriber(wire.key(S, f"{wire.ALIVE}/**"),
+                                            lambda smp: alive.add(str(smp.key_expr).rsplit("/", 1)[-1]), history=True)
+    # kept in a list: a token object that is garbage-collected is undeclared
+    tokens = [s.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/{n}")) for n, s in zip(names, (
+        console, shaper, estimator, monitor, sensor), strict=True)]
+    time.sleep(SETTLE_S)
+    _publish(console, wire.PSM_RAW, [_psm(i) for i in range(4)])
+    _publish(sensor, wire.PSM_RAW, [_psm(100 + i) for i in range(4)])
+    _publish(console, wire.CONTROL, [_control("t1")])
+    _publish(shaper, wire.PSM_NET, [_psm(i) for i in range(4)])
+    _publish(estimator, wire.ESTIMATE, [_estimate(i) for i in range(4)])
+    assert truth.wait_for([*range(4), *range(100, 104)]), truth.seqs
+    assert ctl.wait_for(["t1"]), ctl.seqs
+    assert net_psm.wait_for(range(4)), net_psm.seqs
+    assert est.wait_for(range(4)), est.seqs
+    assert alive == set(names) and len(tokens) == len(names)
+
+
+@pytest.mark.parametrize("case", ["no certificate", "certificate of another CA", "plain tcp"])
+def test_unauthenticated_clients_are_refused_at_open(net, tmp_path, case):
+    """A client without a certificate, with one from another CA (same common name), or over plain tcp to the
+    TLS port cannot even open a session."""
+    zc = zenoh.Config()
+    zc.insert_json5("mode", '"client"')
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    if case == "plain tcp":
+        zc.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{net.port}"]')
+    else:
+        zc.insert_json5("connect/endpoints", f'["{net.endpoint}"]')
+        tls = {"root_ca_certificate": str(net.certs_dir / "ca.pem"), "enable_mtls": True}
+        if case == "certificate of another CA":
+            other = security.make_certs(tmp_path / "other-ca", services=("surgeon-console",))
+            files = other["services"]["surgeon-console"]
+            tls |= {"connect_certificate": str(files["cert"]), "connect_private_key": str(files["key"])}
+        for k, v in tls.items():
+            zc.insert_json5(f"transport/link/tls/{k}", f'"{v}"' if isinstance(v, str) else "true")
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError):
+        net._open(zc)
+    assert time.monotonic() - t0 < 5
+
+
+def test_a_service_certificate_cannot_pose_as_the_router(certs, tmp_path):
+    """A router presenting a service's certificate (same CA and SANs, but no TLS server usage) is refused by the
+    console, so a stolen service key cannot stand in for the router; the real router certificate is accepted."""
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    console = security.client_config(endpoint, certs, "surgeon-console")
+    opened = []
+    try:
+        for name, accepted in (("monitor", False), ("router", True)):
+            doc = security.router_config(f"tls/127.0.0.1:{free_port() if accepted else port}", certs)
+            doc["transport"]["link"]["tls"] |= {"listen_certificate": str(certs / f"{name}.pem"),
+                                                "listen_private_key": str(certs / f"{name}-key.pem")}
+            opened.append(zenoh.open(zenoh.Config.from_json5(json.dumps(doc))))
+            console["connect"]["endpoints"] = doc["listen"]["endpoints"]
+            if accepted:
+                opened.append(zenoh.open(zenoh.Config.from_json5(json.dumps(console))))
+            else:
+                with pytest.raises(zenoh.ZError):
+                    opened.append(zenoh.open(zenoh.Config.from_json5(json.dumps(console))))
+    finally:
+        for s in reversed(opened):
+            s.close()
+
+
+@pytest.mark.parametrize("who", ["intruder", "monitor", "network-shaper", "patient-estimator", "patient-sensor"])
+def test_only_the_console_commands_the_robot(net, who):
+    """A CA-signed client of another role (an unknown CN, the monitor, shaper, estimator or patient-sensor) putting
+    MtmSample on mtm/raw, control (or psm/raw) reaches no subscriber, while the console's puts in the same test do."""
+    sink, bad = net.client("network-shaper"), net.client(who)
+    console = net.client("surgeon-console")
+    mtm, psm, ctl = Inbox(wire.MtmSample), Inbox(wire.PsmSample), Inbox(wire.TrialControl, "trial")
+    sink.declare_subscriber(wire.key(S, wire.MTM_RAW), mtm)
+    sink.declare_subscriber(wire.key(S, wire.PSM_RAW), psm)
+    sink.declare_subscriber(wire.key(S, wire.CONTROL), ctl)
+    time.sleep(SETTLE_S)
+    _publish(bad, wire.MTM_RAW, [_mtm(1000 + i) for i in range(6)])
+    if who != "patient-sensor":  # the patient-side sensor may put psm/raw (feedback), never commands
+        _publish(bad, wire.PSM_RAW, [_psm(1000 + i) for i in range(6)])
+    _publish(bad, wire.CONTROL, [_control("forged")] * 2)
+    time.sleep(0.2)
+    _publish(console, wire.MTM_RAW, [_mtm(i) for i in range(4)])  # positive control: the subscriber works
+    _publish(console, wire.PSM_RAW, [_psm(i) for i in range(4)])
+    _publish(console, wire.CONTROL, [_control("legit")])
+    assert mtm.wait_for(range(4)) and psm.wait_for(range(4)) and ctl.wait_for(["legit"]), (mtm.seqs, psm.seqs)
+    time.sleep(0.2)
+    assert mtm.seqs == list(range(4)) and psm.seqs == list(range(4)) and ctl.seqs == ["legit"]
+
+
+def test_shaper_and_estimator_stay_in_their_lanes(net):
+    """The network-shaper cannot publish estimates and the estimator cannot publish mtm/net (or forge the
+    console's liveliness token), while each one's own stream in the same test is delivered."""
+    shaper, estimator, monitor = (net.client(n) for n in ("network-shaper", "patient-estimator", "monitor"))
+    sink = net.client("patient-estimator")
+    est, mtm_net = Inbox(wire.Estimate), Inbox(wire.MtmSample)
+    monitor.declare_subscriber(wire.key(S, wire.ESTIMATE), est)
+    sink.declare_subscriber(wire.key(S, wire.MTM_NET), mtm_net)
+    alive: list[str] = []
+    monitor.liveliness().declare_subscriber(wire.key(S, f"{wire.ALIVE}/**"),
+                                            lambda smp: alive.append(str(smp.key_expr)), history=True)
+    forged = estimator.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/surgeon-console"))
+    own = estimator.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/patient-estimator"))
+    time.sleep(SETTLE_S)
+    _publish(shaper, wire.ESTIMATE, [_estimate(1000 + i) for i in range(6)])
+    _publish(estimator, wire.MTM_NET, [_mtm(1000 + i) for i in range(6)])
+    time.sleep(0.2)
+    _publish(estimator, wire.ESTIMATE, [_estimate(i) for i in range(4)])
+    _publish(shaper, wire.MTM_NET, [_mtm(i) for i in range(4)])
+    assert est.wait_for(range(4)) and mtm_net.wait_for(range(4)), (est.seqs, mtm_net.seqs)
+    time.sleep(0.2)
+    assert est.seqs == list(range(4)) and mtm_net.seqs == list(range(4))
+    assert alive == [wire.key(S, f"{wire.ALIVE}/patient-estimator")], alive  # the own token only
+    forged.undeclare()
+    own.undeclare()
+
+
+def test_make_certs_reuses_the_ca_and_reports_openssl_errors(tmp_path):
+    """make_certs keeps an existing CA and valid certificates, re-issues a certificate whose SANs changed,
+    makes a new CA only with force, and turns an openssl failure into a ConfigError carrying openssl's message."""
+    d = tmp_path / "c"
+    first = security.make_certs(d, services=("router",))
+    ca = first["ca"].read_bytes()
+    cert = first["services"]["router"]["cert"].read_bytes()
+    security.make_certs(d, services=("router",))
+    assert first["ca"].read_bytes() == ca and first["services"]["router"]["cert"].read_bytes() == cert
+    security.make_certs(d, services=("router",), sans=("IP:127.0.0.1", "IP:198.18.0.1"))
+    assert first["ca"].read_bytes() == ca and first["services"]["router"]["cert"].read_bytes() != cert
+    assert "198.18.0.1" in security.certs._openssl("x509", "-in", str(first["services"]["router"]["cert"]), "-noout",
+                                             "-ext", "subjectAltName")
+    security.make_certs(d, services=("router",), force=True)
+    assert first["ca"].read_bytes() != ca
+    first["ca"].write_text("not a certificate\n")
+    with pytest.raises(ConfigError, match="openssl"):
+        security.make_certs(d, services=("router",))
+    with pytest.raises(ConfigError, match="subjectAltName"):
+        security.make_certs(d, sans=("IP:not-an-ip",))
+
+
+def test_write_configs_refuses_plain_tcp_and_addresses_missing_from_the_sans(certs, tmp_path):
+    """write_configs only accepts tls/ endpoints and refuses a dialled address the router certificate lacks."""
+    with pytest.raises(ConfigError, match="only tls"):
+        security.write_configs(tmp_path, "tcp/127.0.0.1:7447", "tls/127.0.0.1:7447", certs)
+    with pytest.raises(ConfigError, match="subjectAltName"):
+        security.write_configs(tmp_path, "tls/0.0.0.0:7447", "tls/198.18.0.9:7447", certs)
+    paths = security.write_configs(tmp_path, "tls/127.0.0.1:7447", "tls/localhost:7447", certs)
+    assert set(paths) == {"router", "surgeon-console", "network-shaper", "patient-estimator", "monitor",
+                          "patient-sensor"}
+
+
+def test_make_certs_script(tmp_path):
+    """deploy/make-certs.sh OUT_DIR SAN... makes the CA and every service's certificate with those SANs."""
+    script = ROOT / "deploy" / "make-certs.sh"
+    p = subprocess.run(["bash", str(script), str(tmp_path), "IP:127.0.0.1", "IP:198.18.0.1"], capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "PYTHON": sys.executable})
+    assert p.returncode == 0, p.stderr
+    assert {f.name for f in tmp_path.iterdir()} >= {"ca.pem", "router.pem", "router-key.pem", "intruder.pem"}
+    assert "198.18.0.1" in security.certs._openssl("x509", "-in", str(tmp_path / "router.pem"), "-noout", "-ext",
+                                             "subjectAltName")
+    assert subprocess.run(["bash", str(script)], capture_output=True, timeout=10).returncode == 2
