@@ -9,9 +9,13 @@ from tikf.errors import ConfigError
 from tikf.evaluate import Evaluation
 from tikf.sysid import EXPORTABLE
 
+STYLES = {"zoh": ("tab:gray", "zoh (newest sample)"), "paper": ("tab:orange", "paper (Alg. 1)"),
+          "dr": ("tab:green", "dr (dead reckoner)"), "tikf": ("tab:blue", "tikf (now)")}
+
 
 def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: float = 20.0) -> str | None:
-    """The paper's PSM-vs-estimate figure: truth and each filter's estimate per axis, for one condition."""
+    """The PSM-vs-estimate figure for one condition: per axis the truth (where the instrument is) and each
+    estimator's ``now``, with tikf's reported ±2σ band; below, the error of each in mm."""
     if not ev.examples:
         return None
     import matplotlib
@@ -24,17 +28,24 @@ def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: fl
     rate = ex["rate_hz"]
     n = min(len(ex["truth"]), int(seconds * rate))
     t = np.arange(n) / rate
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
-    styles = {"zoh": ("tab:gray", "zoh (no estimator)"), "paper": ("tab:orange", "paper (Alg. 1)"),
-              "tikf": ("tab:blue", "tikf (delay-aware)")}
-    for i, ax in enumerate(axes):
-        ax.plot(t, 1000 * ex["truth"][:n, i], color="k", lw=2.0, label="PSM (truth)")
-        for f in ("zoh", "paper", "tikf"):
-            ax.plot(t, 1000 * ex[f][:n, i], color=styles[f][0], lw=1.0, label=styles[f][1])
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    for i, ax in enumerate(axes[:3]):
+        ax.plot(t, 1000 * ex["truth"][:n, i], color="k", lw=2.6, label="PSM (truth, now)")
+        if "tikf_sigma" in ex:
+            lo, hi = (1000 * (ex["tikf"][:n, i] + s * 2 * ex["tikf_sigma"][:n, i]) for s in (-1, 1))
+            ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.2, lw=0, label="tikf ±2σ")
+        for f in ("zoh", "paper", "dr", "tikf"):
+            ax.plot(t, 1000 * ex[f][:n, i], color=STYLES[f][0], lw=1.0, ls="--" if f == "paper" else "-",
+                    label=STYLES[f][1])
         ax.set_ylabel(f"{'xyz'[i]} (mm)")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8, ncol=4)
-    axes[0].set_title(f"PSM position vs estimates — condition {name}")
+    for f in ("zoh", "dr", "tikf"):
+        axes[3].plot(t, 1000 * np.linalg.norm(ex[f][:n] - ex["truth"][:n], axis=1), color=STYLES[f][0], lw=1.0,
+                     label=STYLES[f][1])
+    axes[3].set_ylabel("error (mm)")
+    axes[3].grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[0].set_title(f"PSM position vs estimates — {ev.profile} profile, condition {name}")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -43,7 +54,7 @@ def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: fl
 
 
 def plot_conditions(ev: Evaluation, path) -> None:
-    """Error vs condition: each filter's RMSE (mm, log scale) and fit % per condition, with 95 % intervals."""
+    """Error vs condition: each estimator's RMSE (mm, log scale) and fit % per condition, with 95 % intervals."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -52,14 +63,14 @@ def plot_conditions(ev: Evaluation, path) -> None:
     rows = ev.summary()
     names = [r["condition"] for r in rows]
     x = np.arange(len(rows))
-    colors = {"zoh": "tab:gray", "paper": "tab:orange", "tikf": "tab:blue"}
+    shown = ("zoh", "paper", "dr", "tikf")
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
-    for i, f in enumerate(("zoh", "paper", "tikf")):
-        off = (i - 1) * 0.27
-        a.bar(x + off, [max(r[f]["rmse_mm"], 1e-4) for r in rows], 0.27, color=colors[f], label=f)
+    for i, f in enumerate(shown):
+        off = (i - 1.5) * 0.2
+        a.bar(x + off, [max(r[f]["rmse_mm"], 1e-4) for r in rows], 0.2, color=STYLES[f][0], label=f)
         fit = [r[f]["fit_pct"] for r in rows]
         b.errorbar(x + off, [s["mean"] for s in fit], yerr=[[s["mean"] - s["lo"] for s in fit],
-                   [s["hi"] - s["mean"] for s in fit]], fmt="o", color=colors[f], label=f, capsize=3)
+                   [s["hi"] - s["mean"] for s in fit]], fmt="o", color=STYLES[f][0], label=f, capsize=3)
     paper = [r["paper_table_pct"] for r in rows]
     if any(p is not None for p in paper):
         b.plot(x, [np.nan if p is None else p for p in paper], "k_", ms=14, mew=2, label="paper's Table I")
@@ -70,7 +81,7 @@ def plot_conditions(ev: Evaluation, path) -> None:
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    a.set_title("estimation error by condition")
+    a.set_title(f"estimation error by condition ({ev.profile} profile)")
     b.set_title("fit % by condition (95 % CI)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

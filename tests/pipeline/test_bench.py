@@ -12,9 +12,8 @@ from support import ROOT  # noqa: E402
 
 from tikf import bench
 from tikf.bench import filterpy_delay_aware, filterpy_paper
-from tikf.evaluate import _scores, evaluate
+from tikf.evaluate import evaluate
 from tikf.filters import Arrays, run_offline
-from tikf.metrics import error_mm, fit_percent
 from tikf.model import default_model, from_arrays
 from tikf.network import Condition, LinkModel, delivery_ticks, load_conditions
 from tikf_services.launch import TIKF
@@ -62,7 +61,7 @@ def test_live_section_outside_a_checkout(monkeypatch):
     assert bench.bench_live(False) == {"skipped": "--no-live"}
 
 
-@pytest.mark.parametrize("schedule, profile", [("packet", "paper"), ("paper", "teleop")])
+@pytest.mark.parametrize("schedule, profile", [("packet", "paper"), ("paper", "two-way")])
 def test_parallel_evaluate_equals_serial(schedule, profile):
     """evaluate on several threads gives the same runs, in the same order, and exactly the same summary
     and example traces as on one thread."""
@@ -80,7 +79,7 @@ def test_parallel_evaluate_equals_serial(schedule, profile):
                                                                        for r in serial.runs]
         assert par.examples.keys() == serial.examples.keys() and par.history == serial.history
         for name, ex in serial.examples.items():
-            for f in ("truth", "tikf", "paper", "zoh"):
+            for f in ("truth", "tikf", "paper", "zoh", "dr", "tikf_commanded"):
                 assert np.array_equal(par.examples[name][f], ex[f])
 
 
@@ -125,21 +124,6 @@ def test_filterpy_delay_aware_matches_run_tikf(history):
     if history < 10:
         assert out["tikf"]["counters"]["too_old"] > 0
     np.testing.assert_allclose(filterpy_paper(ar, U, Z, zs, zt), out["paper"]["y"], atol=TOL, rtol=0)
-
-
-def test_scores_are_the_metrics_bit_for_bit():
-    """evaluate's one-pass scores equal tikf.metrics.fit_percent and error_mm exactly."""
-    ar, raw, U, Z = _case(N=400)
-    lost, delay = LinkModel(Condition(delay_ms=60, jitter_ms=30, loss=0.2), 2).packets(len(Z))
-    out = run_offline(ar, raw, Z, delivery_ticks(delay, lost, int(1e9 / 30)))
-    den = np.linalg.norm(Z - Z.mean(axis=0), axis=0)
-    for f in ("tikf", "paper", "zoh"):
-        assert _scores(Z, den, out[f]["y"]) == (fit_percent(Z, out[f]["y"]), *error_mm(Z, out[f]["y"]))
-    flat = Z.copy()
-    flat[:, 1] = 0.25  # a constant axis: the fit's special cases
-    den = np.linalg.norm(flat - flat.mean(axis=0), axis=0)
-    for yhat in (flat, flat + 1e-3):
-        assert _scores(flat, den, yhat) == (fit_percent(flat, yhat), *error_mm(flat, yhat))
 
 
 @pytest.mark.parametrize("args, needle", [

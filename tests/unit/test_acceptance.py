@@ -1,5 +1,6 @@
-"""Issue 2's acceptance figures on real JIGSAWS Suturing (right instrument, 30 Hz), leave-one-user-out:
-every trial is estimated with a model identified on the other users only."""
+"""The acceptance figures on real JIGSAWS Suturing (right instrument, 30 Hz), leave-one-user-out — every trial is
+estimated with a model identified on the other users only — scored honestly (each estimate against the truth at
+the tick it was published), every estimator on the same draws."""
 
 from __future__ import annotations
 
@@ -21,36 +22,73 @@ def suturing():
     from tikf.sysid import loo_models
 
     trials = load_dataset(DATA, task="Suturing").trials
-    return trials, loo_models(trials, arm="right")
+    return trials, loo_models(trials, arm="right", family="ss")  # the family `tikf sysid` ranks first
+
+
+def _summary(suturing, conditions: str, profile: str) -> list[dict]:
+    trials, models = suturing
+    return evaluate(lambda t: models[t.user], trials, load_conditions(conditions), n_seeds=SEEDS, base_seed=0,
+                    profile=profile).summary()
 
 
 @pytest.fixture(scope="module", params=["table1", "table1-wan"])
-def summary(request, suturing):
+def paper_rows(request, suturing):
+    """The paper profile (a perfect forward link), honest scoring."""
+    return request.param, _summary(suturing, request.param, "paper")
+
+
+@pytest.fixture(scope="module", params=["table1", "table1-wan"])
+def two_way_rows(request, suturing):
+    """Both links impaired with each row's condition, independent seeds, honest scoring."""
+    return request.param, _summary(suturing, request.param, "two-way")
+
+
+def _lossy(rows):
+    return [r for r in rows if r["loss"] > 0]
+
+
+def test_paper_profile_accuracy(paper_rows):
+    """Paper profile: tikf ≥ 99.9 % on every condition, in ms and in WAN units."""
+    name, rows = paper_rows
+    for row in rows:
+        assert row["tikf"]["fit_pct"]["mean"] >= 99.9, (name, row["condition"], row["tikf"]["fit_pct"])
+
+
+def test_two_way_now_beats_both_baselines(two_way_rows):
+    """Two-way: tikf's ``now`` RMSE is at most 0.5 × that of the newest sample (zoh) and 0.8 × that of the dead
+    reckoner (dr) in every lossy condition, in ms and in WAN units."""
+    name, rows = two_way_rows
+    for row in _lossy(rows):
+        r = row["ratios"]
+        assert r["tikf_rmse_over_zoh"] <= 0.5 and r["tikf_rmse_over_dr"] <= 0.8, (name, row["condition"], r)
+
+
+@pytest.mark.parametrize("profile", ["paper", "two-way"])
+def test_reported_spread_is_calibrated(profile, paper_rows, two_way_rows):
+    """tikf's ±2σ band holds between 90 % and 99 % of the per-axis errors in every lossy condition of both
+    profiles."""
+    name, rows = paper_rows if profile == "paper" else two_way_rows
+    for row in _lossy(rows):
+        cov = row["tikf"]["coverage_2sigma"]
+        assert 0.90 <= cov <= 0.99, (name, profile, row["condition"], cov)
+
+
+@pytest.fixture(scope="module", params=["table1", "table1-wan"])
+def algorithm1(request, suturing):
+    """The paper's own schedule: Algorithm 1's per-tick index draw, ticks half a period after each sample."""
     trials, models = suturing
-    ev = evaluate(lambda t: models[t.user], trials, load_conditions(request.param), n_seeds=SEEDS, base_seed=0)
+    ev = evaluate(lambda t: models[t.user], trials, load_conditions(request.param), n_seeds=SEEDS, base_seed=0,
+                  profile="paper", schedule="paper", tick_phase=0.5)
     return request.param, ev.summary()
 
 
-def test_tikf_meets_the_accuracy_targets(summary):
-    """tikf: fit ≥ 99.0 % on every condition, ≥ 99.78 % without impairment, and its error (100 − fit) at
-    most 0.6 × that of showing the newest sample (zoh) on every lossy condition — in ms and in WAN units."""
-    name, rows = summary
-    for row in rows:
-        tikf, zoh = row["tikf"]["fit_pct"]["mean"], row["zoh"]["fit_pct"]["mean"]
-        assert tikf >= 99.0, (name, row["condition"], tikf)
-        if row["loss"] == 0 and row["delay_ms"] == 0:
-            assert tikf >= 99.78
-        else:
-            assert 100 - tikf <= 0.6 * (100 - zoh), (name, row["condition"], tikf, zoh)
-
-
-def test_paper_filter_follows_table1_trend(summary):
-    """The paper's Algorithm 1 shows Table I's trend: best without impairment; with the table's delays in ms
-    (below one sample) worse the more samples are lost, ranked like the paper's figures; with them read as
-    samples (WAN) every impaired condition costs it more than 5 points, as in the paper."""
+def test_paper_filter_follows_table1_trend(algorithm1):
+    """On the paper's own schedule its Algorithm 1 shows Table I's trend: best without impairment; with the table's
+    delays in ms worse the more samples are lost, ranked like the paper's figures; with them read as samples (WAN)
+    every impaired condition costs it more than 5 points, as in the paper."""
     from scipy.stats import spearmanr
 
-    name, rows = summary
+    name, rows = algorithm1
     fit = np.array([r["paper"]["fit_pct"]["mean"] for r in rows])
     loss = np.array([r["loss"] for r in rows])
     paper_table = np.array([r["paper_table_pct"] for r in rows])

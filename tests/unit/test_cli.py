@@ -45,7 +45,7 @@ def test_synth_sysid_reproduce_round_trip(tmp_path):
     code, out, err = tikf("reproduce", "--data", data, "--task", "Synthetic", "--model", tmp_path / "m.json",
                           "--seeds", "1", "--out", tmp_path / "o")
     assert code == 0, err
-    assert "tikf fit" in out and "j5/d7" not in err
+    assert "tikf (now) fit" in out and "j5/d7" not in err
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -1,7 +1,9 @@
-"""The estimators: ``tikf`` (delay-aware), ``paper`` (the paper's Algorithm 1) and ``zoh`` (no model).
+"""The estimators: ``tikf`` (delay-aware), ``paper`` (the paper's Algorithm 1), ``zoh`` (no model) and ``dr``
+(a dead reckoner: the newest sample plus the master's motion since, through the model's static gain).
 
-Each has a whole-trial offline runner (compiled, see :mod:`tikf.filters.kernels`) and a per-tick object
-for the live estimator; both call the same compiled functions.
+Each has a whole-trial offline runner (compiled, see :mod:`tikf.filters.kernels` and, for the surgeon-side
+estimator of the two-way loop, :mod:`tikf.filters.twoway`) and a per-tick object for the live estimator; both
+call the same compiled functions.
 """
 
 from __future__ import annotations
@@ -12,9 +14,12 @@ import numpy as np
 
 from tikf.features import parse_feature
 from tikf.filters import kernels as K
+from tikf.filters import twoway as TW
 from tikf.model import StateSpaceModel
 
 FILTERS = ("tikf", "paper", "zoh")
+LOOP_FILTERS = ("tikf", "paper", "zoh", "dr")  # every estimator of the two-way loop (same draws)
+LAW_MEMORY = 4096  # echoes the forward law remembers (counts halve after that many)
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,12 @@ class Arrays:
     def raw(self, kin: np.ndarray) -> np.ndarray:
         """The raw master columns the model reads, (N, m)."""
         return np.ascontiguousarray(kin[:, self.columns], dtype=np.float64)
+
+    def static_gain(self, horizon_s: float = 10.0, rate_hz: float = 30.0) -> np.ndarray:
+        """(p, m): how far the output has moved ``horizon_s`` after a unit step of each raw master column (a unit
+        increment at one step): C A^N B — the dead reckoner's gain (0.5 I on JIGSAWS' position increments)."""
+        N = max(1, int(round(horizon_s * rate_hz)))
+        return np.ascontiguousarray(self.C @ np.linalg.matrix_power(self.A, N) @ self.B)
 
     def inputs(self, raw: np.ndarray) -> np.ndarray:
         """u[k] for a fully known master stream (increments for delta columns, zero at k = 0)."""
@@ -145,6 +156,39 @@ def run_offline(ar: Arrays, raw: np.ndarray, Z: np.ndarray, z_events: tuple[np.n
         out["paper"] = {"y": Y, "var": V}
     if "zoh" in which:
         out["zoh"] = {"y": K.run_zoh(np.ascontiguousarray(Z), zs, zt)}
+    return out
+
+
+def run_loop(ar: Arrays, raw: np.ndarray, Z: np.ndarray, run, history: int = 64, which=LOOP_FILTERS,
+             rate_hz: float = 30.0, law: np.ndarray | None = None, memory: int = LAW_MEMORY) -> dict[str, dict]:
+    """Run the named estimators at the surgeon side of one trial through the loop (``run``: a
+    :class:`tikf.loop.LoopRun`): the master is local (row k known at tick k); PSM samples arrive as ``run`` says,
+    each carrying the recorded position of its command in force. ``tikf`` gives ``now`` (``y``, ``var``) and
+    ``commanded`` (``y_commanded``, ``var_commanded``); ``dr`` gives ``y`` (now) and ``y_commanded``. ``law``: a
+    forward law to use as known instead of learning it (a reference; see :func:`tikf.filters.twoway.known_law`)."""
+    zs, ze, zt = (np.ascontiguousarray(a, dtype=np.int64) for a in (run.z_seq, run.z_echo, run.z_tick))
+    Z = np.ascontiguousarray(Z)
+    out = {}
+    if "tikf" in which:
+        learn = law is None
+        law0 = np.zeros((3, int(history))) if learn else np.ascontiguousarray(law, dtype=np.float64)
+        if learn:
+            TW.law_reset(law0, np.zeros(TW.LS_LEN, np.int64))
+        Yn, Vn, Yc, Vc, age, st, law1, cal = TW.run_twoway(ar.A, ar.B, ar.C, ar.Q, ar.Rd, ar.is_delta, ar.P0,
+                                                           int(history), law0, learn, int(memory), raw, Z, zs, ze, zt)
+        out["tikf"] = {"y": Yn, "var": Vn, "y_commanded": Yc, "var_commanded": Vc, "age": age, "law": law1[TW.G],
+                       "variance_scale": float(np.exp(cal[0])),
+                       "counters": dict(zip(("k", "newest", "too_old", "future", "duplicate", "replayed", "base"),
+                                            map(int, st), strict=True))}
+    if "paper" in which:
+        Y, V = K.run_paper(ar.A, ar.B, ar.C, ar.Q, ar.Rd, ar.P0, ar.inputs(raw), Z, ze, zt)
+        out["paper"] = {"y": Y, "var": V}
+    if "zoh" in which:
+        out["zoh"] = {"y": K.run_zoh(Z, ze, zt)}
+    if "dr" in which:
+        gain = ar.static_gain(rate_hz=rate_hz)
+        out["dr"] = {"y": TW.run_dead_reckoner(Z, raw, gain, ar.is_delta, zs, ze, zt, False),
+                     "y_commanded": TW.run_dead_reckoner(Z, raw, gain, ar.is_delta, zs, ze, zt, True)}
     return out
 
 

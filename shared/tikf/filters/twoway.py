@@ -1,0 +1,315 @@
+"""Compiled kernels of the surgeon-side estimator in the two-way loop (the loop itself: :mod:`tikf.loop`).
+
+The estimator sits where the master is: it knows every command it sent (command i is master sample i). The robot
+executes the newest command it has received; PSM sample j (taken at robot tick j) comes back carrying c_j, the
+sequence number of the command in force. The recording is what the robot does when every command arrives at
+once, so the instrument after commands 0..m is at y(m): the delay-aware filter runs in **command index** — master
+row m is input m, sample j is a measurement of y(c_j) — and its estimate at index k is ``commanded``, where the
+instrument will be once the commands already sent are executed.
+
+``now`` is where it is at tick k. With c* the newest echo (of j*, the newest sample), the command in force is some
+m in [c*, k]; command i > c* has arrived by tick k with probability q_i, from the forward law
+G(l) = P(a command arrives within l ticks), learnt from the echoes:
+
+    q_i = (G(k − i) − G(j* − i)) / (1 − G(j* − i))   for i ≤ j* (it had not arrived by tick j*)
+    q_i = G(k − i)                                    for i > j*
+    F(m) = P(c_k ≤ m) = Π_{i=m+1..k} (1 − q_i);   w_m = P(c_k = m) = F(m) q_m (m > c*),   w_c* = F(c*)
+    now = Σ_m w_m y_m ;   var_now = Σ_m w_m (diag(C P_m Cᵀ) + (y_m − now)²)   (the mixture's mean and variance)
+
+The reported spread of ``now`` is calibrated online against what later arrives: sample j is where the instrument
+was at tick j, so when it comes the estimator checks its own estimate published at tick j — did the sample fall
+outside the ±2σ band it reported, per axis? — and moves a scale λ of the reported variance so that the share of
+misses tracks ``CAL_MISS`` (5 %, the normal 2σ share): log λ += CAL_GAIN · (miss − CAL_MISS). The errors are
+heavy-tailed (mostly far inside σ, now and then far outside), so the band is calibrated on its coverage rather than
+on a Gaussian variance; the estimate itself is not changed.
+
+G is learnt as censored counts (``law`` rows: yes-at, no-at, G): sample j says command c_j arrived within
+j − c_j ticks (a "yes" for every l ≥ j − c_j) and that commands c_j+1 … j had not arrived within j − i (a "no" for
+every l ≤ j − i); G(l) = yes(l) / (yes(l) + no(l)), made non-decreasing in l. Before any echo one pseudo-echo of a
+perfect link stands (G ≡ 1). Counts are halved whenever ``memory`` echoes have come since the last halving, so
+the law follows a link that changes. Every loop here is bounded by the history H or the law's length M + 1,
+never by a number from a message.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from tikf.filters.kernels import ST_K, _out, _tikf_tick, tikf_init
+
+YES, NO, G = 0, 1, 2  # rows of ``law``
+# ints of the law's state ``ls``
+LS_J = 0  # j*: the newest sample's own tick
+LS_C = 1  # c*: the newest echo (the command in force at j*)
+LS_N = 2  # echoes since the counts were last halved
+LS_LEN = 3
+PRIOR_YES = 1.0  # the pseudo-echo of a perfect link that stands before any data
+W_MIN = 1e-12  # a command-in-force hypothesis less likely than this is left out of the mixture
+CAL_MISS = 0.05  # the share of samples outside the reported ±2σ band that the calibration aims at
+CAL_GAIN = 0.05  # its step per sample (log λ)
+CAL_LOG_MIN, CAL_LOG_MAX = -4.6, 9.2  # λ within [0.01, 10⁴]
+
+
+@njit(cache=True)
+def law_reset(law, ls):
+    """The law before any echo: one pseudo-echo of a perfect link; j* = c* = 0 (the trial's start is known)."""
+    law[:, :] = 0.0
+    law[YES, 0] = PRIOR_YES
+    ls[:] = 0
+    law_update(law)
+
+
+@njit(cache=True)
+def law_learn(law, ls, j, c, k, memory):
+    """One echo: PSM sample j (robot tick j) had command c in force. Echoes that cannot be (c > j, j beyond the
+    current tick k, negative) are ignored; returns whether it was used."""
+    if c < 0 or c > j or j > k:
+        return False
+    M = law.shape[1] - 1
+    if j > ls[LS_J]:
+        ls[LS_J] = j
+    if c > ls[LS_C]:
+        ls[LS_C] = c
+    L = j - c
+    if L <= M:
+        law[YES, L] += 1.0
+    top = L if L < M else M
+    for l in range(top):  # commands c+1 … j had not arrived within j − i = l ticks
+        law[NO, l] += 1.0
+    if L > M:
+        law[NO, M] += L - M
+    ls[LS_N] += 1
+    if ls[LS_N] >= memory:
+        for l in range(M + 1):
+            law[YES, l] *= 0.5
+            law[NO, l] *= 0.5
+        ls[LS_N] = memory // 2
+    return True
+
+
+@njit(cache=True)
+def law_update(law):
+    """G(l) = yes(l) / (yes(l) + no(l)) with yes(l) = Σ_{l' ≤ l} yes-at, no(l) = Σ_{l' ≥ l} no-at; non-decreasing."""
+    M = law.shape[1] - 1
+    no = 0.0
+    for l in range(M, -1, -1):  # G's row holds the no-suffix sums for a moment
+        no += law[NO, l]
+        law[G, l] = no
+    yes = 0.0
+    g_prev = 0.0
+    for l in range(M + 1):
+        yes += law[YES, l]
+        tot = yes + law[G, l]
+        g = yes / tot if tot > 0.0 else g_prev
+        if g < g_prev:
+            g = g_prev
+        law[G, l] = g
+        g_prev = g
+
+
+@njit(cache=True)
+def _g(law, l):
+    """G(l): 0 for l < 0, G(M) beyond the law's length."""
+    if l < 0:
+        return 0.0
+    M = law.shape[1] - 1
+    return law[G, l if l < M else M]
+
+
+@njit(cache=True)
+def in_force_weights(law, j_star, c_star, k, lo, w):
+    """w[m − lo] = P(command m is in force at tick k) for m in [lo, k], lo ≥ c* (the mass below lo is folded into
+    lo). Returns the number of weights."""
+    F = 1.0
+    for m in range(k, lo, -1):
+        if m <= j_star:
+            a = _g(law, j_star - m)
+            q = (_g(law, k - m) - a) / (1.0 - a) if 1.0 - a > 1e-12 else 0.0
+        else:
+            q = _g(law, k - m)
+        if q < 0.0:
+            q = 0.0
+        elif q > 1.0:
+            q = 1.0
+        w[m - lo] = F * q
+        F *= 1.0 - q
+    w[0] = F
+    return k - lo + 1
+
+
+@njit(cache=True)
+def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm):
+    """``now`` at tick k (the mixture over the command in force) into y, v; w, ym (H × p), vm are scratch."""
+    H = xs.shape[0]
+    p = C.shape[0]
+    lo = ls[LS_C]
+    if lo < k - H + 1:  # older than the history: folded into the oldest index held
+        lo = k - H + 1
+    if lo > k:
+        lo = k
+    n = in_force_weights(law, ls[LS_J], ls[LS_C], k, lo, w)
+    for a in range(p):
+        y[a] = 0.0
+        v[a] = 0.0
+    for e in range(n):
+        if w[e] < W_MIN:
+            continue
+        s = (lo + e) % H
+        _out(C, xs[s], Ps[s], ym[e], vm[e])
+        for a in range(p):
+            y[a] += w[e] * ym[e, a]
+    for e in range(n):
+        if w[e] < W_MIN:
+            continue
+        for a in range(p):
+            d = ym[e, a] - y[a]
+            v[a] += w[e] * (vm[e, a] + d * d)
+
+
+@njit(cache=True)
+def calibrate(cal, pub, Rd, j, z, k):
+    """Sample j (value z) against the ``now`` published at tick j (``pub[j % H]``: y then unscaled variance): move
+    log λ (``cal[0]``) towards a CAL_MISS share of per-axis misses of the ±2σ band (λ·var + R). A sample older than
+    the ring, or not yet published, is not used."""
+    H = pub.shape[0]
+    p = Rd.shape[0]
+    if j < 1 or j >= k or j <= k - H:
+        return
+    lam = np.exp(cal[0])
+    miss = 0.0
+    for a in range(p):
+        d = z[a] - pub[j % H, a]
+        if d * d > 4.0 * (lam * pub[j % H, p + a] + Rd[a]):
+            miss += 1.0
+    cal[0] += CAL_GAIN * (miss / p - CAL_MISS)
+    if cal[0] < CAL_LOG_MIN:
+        cal[0] = CAL_LOG_MIN
+    elif cal[0] > CAL_LOG_MAX:
+        cal[0] = CAL_LOG_MAX
+    cal[1] += 1.0
+
+
+@njit(cache=True)
+def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps, in_vals,
+              z_seq, z_echo, z_vals, memory, learn, u, AP, Pc, y_now, v_now, y_cmd, v_cmd, w, ym, vm):
+    """One surgeon-side tick: master rows by their step; PSM samples (own tick ``z_seq``, echo ``z_echo``, values)
+    applied as measurements at their echo; each sample calibrates the reported spread against the estimate once
+    published for its tick; the law learns from each echo (unless ``learn`` is false: a law given in advance);
+    then ``commanded`` (the estimate at index k) and ``now`` (its variance scaled by λ; ``pub`` keeps it unscaled).
+    Returns the age in ticks of the newest sample (k − j*)."""
+    for e in range(z_seq.shape[0]):
+        calibrate(cal, pub, Rd, z_seq[e], z_vals[e], k_new)
+    for e in range(z_seq.shape[0]):
+        if learn:
+            law_learn(law, ls, z_seq[e], z_echo[e], k_new, memory)
+        elif z_echo[e] <= z_seq[e] <= k_new and z_echo[e] >= 0:
+            if z_seq[e] > ls[LS_J]:
+                ls[LS_J] = z_seq[e]
+            if z_echo[e] > ls[LS_C]:
+                ls[LS_C] = z_echo[e]
+    if learn and z_seq.shape[0]:
+        law_update(law)
+    _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_echo, z_vals, u, AP,
+               Pc)
+    k = st[ST_K]
+    H = xs.shape[0]
+    _out(C, xs[k % H], Ps[k % H], y_cmd, v_cmd)
+    now_estimate(C, xs, Ps, k, law, ls, y_now, v_now, w, ym, vm)
+    p = C.shape[0]
+    lam = np.exp(cal[0])
+    for a in range(p):
+        pub[k % H, a] = y_now[a]
+        pub[k % H, p + a] = v_now[a]
+        v_now[a] *= lam
+    return k - ls[LS_J]
+
+
+@njit(cache=True, nogil=True)
+def run_twoway(A, B, C, Q, Rd, is_delta, P0, H, law0, learn, memory, raw, Z, z_seq, z_echo, z_tick):
+    """A whole trial at the surgeon side. Master row k is known at tick k (it is local). PSM sample ``z_seq[e]``
+    with echo ``z_echo[e]`` arrives at tick ``z_tick[e]`` (events sorted by tick) carrying the recorded position of
+    the command in force, ``Z[z_echo[e]]``. ``law0`` (3 × (M + 1)) is the starting law (copied); with ``learn``
+    false it stays as given (the known-law reference). Returns now (Y, V), commanded (Y, V), the age in ticks of the
+    newest sample at each tick, the filter's counters, the final law and calibration (log λ, samples used)."""
+    N = raw.shape[0]
+    n = A.shape[0]
+    m = B.shape[1]
+    p = C.shape[0]
+    xs = np.zeros((H, n))
+    Ps = np.zeros((H, n, n))
+    rs = np.zeros((H, m))
+    rl = np.zeros((H, m))
+    zs = np.zeros((H, p))
+    fl = np.zeros(H, np.int64)
+    st = np.zeros(7, np.int64)
+    law = law0.copy()
+    ls = np.zeros(LS_LEN, np.int64)
+    cal = np.zeros(2)
+    pub = np.zeros((H, 2 * p))
+    tikf_init(xs, Ps, rs, rl, zs, fl, st, np.linalg.pinv(C) @ Z[0], P0, raw[0], 0)
+    Yn, Vn, Yc, Vc = np.empty((N, p)), np.empty((N, p)), np.empty((N, p)), np.empty((N, p))
+    age = np.zeros(N, np.int64)
+    _out(C, xs[0], Ps[0], Yc[0], Vc[0])
+    Yn[0], Vn[0] = Yc[0], Vc[0]
+    n_z = z_seq.shape[0]
+    z_vals = np.empty((n_z, p))
+    for e in range(n_z):
+        z_vals[e] = Z[z_echo[e]]
+    u, AP, Pc = np.empty(m), np.empty((n, n)), np.empty(n)
+    w, ym, vm = np.empty(H), np.empty((H, p)), np.empty((H, p))
+    one = np.zeros(1, np.int64)
+    za = 0
+    while za < n_z and z_tick[za] <= 0:
+        za += 1
+    for k in range(1, N):
+        zb = za
+        while zb < n_z and z_tick[zb] == k:
+            zb += 1
+        one[0] = k
+        age[k] = loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k, one,
+                           raw[k:k + 1], z_seq[za:zb], z_echo[za:zb], z_vals[za:zb], memory, learn, u, AP, Pc, Yn[k],
+                           Vn[k], Yc[k], Vc[k], w, ym, vm)
+        za = zb
+    return Yn, Vn, Yc, Vc, age, st, law, cal
+
+
+@njit(cache=True, nogil=True)
+def run_dead_reckoner(Z, raw, gain, is_delta, z_seq, z_echo, z_tick, ref_echo):
+    """The dead reckoner: the newest sample received (by its own tick j) plus the master's motion since, through
+    the model's static gain: ŷ_k = Z[c_j] + gain · (r_k − r_ref) on the increment columns, with r_ref the master at
+    the sample's own tick j (``ref_echo`` false: where the instrument is now) or at its echo c_j (true: where it
+    will be once the commands sent arrive)."""
+    N, p = Z.shape
+    m = raw.shape[1]
+    Y = np.empty((N, p))
+    Y[0] = Z[0]
+    best_j, best_c = 0, 0
+    za = 0
+    n_z = z_seq.shape[0]
+    while za < n_z and z_tick[za] <= 0:
+        za += 1
+    for k in range(1, N):
+        while za < n_z and z_tick[za] == k:
+            if z_seq[za] > best_j:
+                best_j, best_c = z_seq[za], z_echo[za]
+            za += 1
+        ref = best_c if ref_echo else best_j
+        for a in range(p):
+            s = Z[best_c, a]
+            for b in range(m):
+                if is_delta[b]:
+                    s += gain[a, b] * (raw[k, b] - raw[ref, b])
+            Y[k, a] = s
+    return Y
+
+
+def known_law(delay_ns: np.ndarray, lost: np.ndarray, dt_ns: int, M: int, phase: float = 0.0) -> np.ndarray:
+    """The forward law of a set of draws, exactly (a reference for tests and figures, never used live): G(l) is the
+    share of commands that arrive within l ticks, as ``law`` (3 × (M + 1), counts left empty)."""
+    lag = np.maximum(0, np.ceil(delay_ns / dt_ns - phase - 1e-12)).astype(np.int64)
+    law = np.zeros((3, M + 1))
+    ok = ~lost
+    for l in range(M + 1):
+        law[G, l] = float(np.mean(ok & (lag <= l)))
+    return law

@@ -1,0 +1,94 @@
+"""The two-way teleoperation loop as it physically is, offline (no Zenoh).
+
+```
+surgeon side                    forward link (commands)                    patient side
+master (local) ─ command i at i·dt ─▶ delay, jitter, loss, reorder ─▶ robot: at each tick executes the NEWEST
+estimator + display                                                         command received (by sequence
+      ▲                                                                     number; an older late one is
+      └─ PSM sample j: its own tick j and c_j, the command in force ◀─ backward link (delay, jitter, loss)
+```
+
+Times are ticks of the trial's period dt: command i leaves at i·dt; the robot ticks at (k + robot_phase)·dt; the
+estimator ticks at (k + tick_phase)·dt. The truth is where the instrument actually is: for a recorded trial the
+recording is what the robot does when every command arrives at once (PSM ≈ f(master) at zero lag), so at robot
+tick k it is at the recorded PSM at c_k, the command in force: ``truth_now[k] = Z[c_k]``; once the commands
+already sent are executed it will be at ``truth_commanded[k] = Z[k]``. The paper's experiment is the special case
+of a perfect forward link (c_k = k).
+
+With both phases 0 (the default, "honest" scoring) the estimate published at tick k is judged against where the
+instrument is at that instant, and any delay costs: a packet is usable at the first tick at or after its arrival.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tikf.network import Condition, LinkModel, delivery_ticks, paper_index_events, run_seed
+
+PROFILES = ("paper", "two-way")
+
+
+def lag_ticks(delay_ns: np.ndarray, dt_ns: int, phase: float = 0.0) -> np.ndarray:
+    """Ticks between a packet's send tick and the first tick (at ``phase`` of a period) at or after its arrival."""
+    return np.maximum(0, np.ceil(delay_ns / dt_ns - phase - 1e-12)).astype(np.int64)
+
+
+def commands_in_force(delay_ns: np.ndarray, lost: np.ndarray, dt_ns: int, robot_phase: float = 0.0) -> np.ndarray:
+    """c_k, the command the robot executes at its tick k: the newest (by sequence number) received by then;
+    command 0 (the trial's initial state) is in force from the start; a lost command never arrives."""
+    N = delay_ns.shape[0]
+    i = np.arange(N, dtype=np.int64)
+    arrive = i + lag_ticks(delay_ns, dt_ns, robot_phase)
+    ok = ~np.asarray(lost, bool) & (arrive < N)
+    newest = np.full(N, -1, np.int64)
+    np.maximum.at(newest, arrive[ok], i[ok])
+    newest[0] = max(newest[0], 0)
+    return np.maximum.accumulate(newest)
+
+
+@dataclass(frozen=True)
+class LoopRun:
+    """One trial through the loop: the command in force at each robot tick, and the PSM samples that reach the
+    estimator — own tick ``z_seq``, echo ``z_echo`` (= c at that tick), arrival tick ``z_tick`` (sorted by tick)."""
+
+    in_force: np.ndarray
+    z_seq: np.ndarray
+    z_echo: np.ndarray
+    z_tick: np.ndarray
+    forward_lost: float  # the share of commands lost on the forward link (0 on a perfect one)
+    backward_lost: float
+
+    def truth_now(self, Z: np.ndarray) -> np.ndarray:
+        return Z[self.in_force]
+
+
+def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
+             schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0) -> LoopRun:
+    """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
+    ``condition``; the ``paper`` profile keeps the forward link perfect). ``schedule`` ``paper`` replaces the
+    backward packet draws by Algorithm 1's per-tick index draw."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
+    if profile == "two-way":
+        lost_f, delay_f = LinkModel(condition, seeds[1]).packets(N)
+        c = commands_in_force(delay_f, lost_f, dt_ns, robot_phase)
+        f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
+    else:
+        c, f_lost = np.arange(N, dtype=np.int64), 0.0
+    if schedule == "packet":
+        lost_b, delay_b = LinkModel(condition, seeds[0]).packets(N)
+        zj, zt = delivery_ticks(delay_b, lost_b, dt_ns, phase=tick_phase - robot_phase)
+    elif schedule == "paper":
+        zj, zt = paper_index_events(N, condition, dt_ns / 1e9, seeds[0])
+    else:
+        raise ValueError(f"schedule must be 'packet' or 'paper', not {schedule!r}")
+    seen = np.zeros(N, bool)
+    seen[zj] = True
+    return LoopRun(c, zj, c[zj], zt, f_lost, 1.0 - (int(np.count_nonzero(seen)) + 1) / N)
+
+
+def run_seeds(base_seed: int, ci: int, si: int, ti: int) -> tuple[int, int]:
+    """The (backward, forward) link seeds of one run: streams 0 and 1 of :func:`tikf.network.run_seed`."""
+    return run_seed(base_seed, ci, si, ti, 0), run_seed(base_seed, ci, si, ti, 1)
