@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import stat
 import subprocess
 import sys
 import threading
@@ -12,6 +14,9 @@ import time
 
 import pytest
 import zenoh
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from support import ROOT
 
 from tikf.errors import ConfigError
@@ -40,6 +45,14 @@ def _estimate(seq: int) -> bytes:
 def _control(trial: str) -> bytes:
     return wire.encode(wire.TrialControl(session=S, event="start", trial=trial, rate_hz=30.0, n_samples=10,
                                          start_time_ns=NOW, publish_time_ns=NOW))
+
+
+def _sans(cert_file) -> set[str]:
+    """A certificate's SANs as read by cryptography's x509 parser (not by the code under test)."""
+    ext = x509.load_pem_x509_certificate(cert_file.read_bytes()).extensions
+    san = ext.get_extension_for_class(x509.SubjectAlternativeName).value
+    return {*(f"IP:{a}" for a in san.get_values_for_type(x509.IPAddress)),
+            *(f"DNS:{n}" for n in san.get_values_for_type(x509.DNSName))}
 
 
 class Inbox:
@@ -253,26 +266,73 @@ def test_shaper_and_estimator_stay_in_their_lanes(net):
     own.undeclare()
 
 
-def test_make_certs_reuses_the_ca_and_reports_openssl_errors(tmp_path):
-    """make_certs keeps an existing CA and valid certificates, re-issues a certificate whose SANs changed,
-    makes a new CA only with force, and turns an openssl failure into a ConfigError carrying openssl's message."""
+def test_make_certs_reuses_the_ca_and_names_a_corrupt_ca(tmp_path):
+    """make_certs keeps an existing CA and valid certificates, re-issues a certificate whose SANs changed, makes a
+    new CA only with force, and turns a corrupt CA file into a ConfigError naming that file."""
     d = tmp_path / "c"
     first = security.make_certs(d, services=("router",))
     ca = first["ca"].read_bytes()
-    cert = first["services"]["router"]["cert"].read_bytes()
+    router = first["services"]["router"]["cert"]
+    cert = router.read_bytes()
     security.make_certs(d, services=("router",))
-    assert first["ca"].read_bytes() == ca and first["services"]["router"]["cert"].read_bytes() == cert
+    assert first["ca"].read_bytes() == ca and router.read_bytes() == cert
     security.make_certs(d, services=("router",), sans=("IP:127.0.0.1", "IP:198.18.0.1"))
-    assert first["ca"].read_bytes() == ca and first["services"]["router"]["cert"].read_bytes() != cert
-    assert "198.18.0.1" in security.certs._openssl("x509", "-in", str(first["services"]["router"]["cert"]), "-noout",
-                                             "-ext", "subjectAltName")
+    assert first["ca"].read_bytes() == ca and router.read_bytes() != cert
+    assert _sans(router) == {"IP:127.0.0.1", "IP:198.18.0.1"}
     security.make_certs(d, services=("router",), force=True)
     assert first["ca"].read_bytes() != ca
     first["ca"].write_text("not a certificate\n")
-    with pytest.raises(ConfigError, match="openssl"):
+    with pytest.raises(ConfigError, match=r"ca\.pem: not a PEM certificate"):
         security.make_certs(d, services=("router",))
-    with pytest.raises(ConfigError, match="subjectAltName"):
-        security.make_certs(d, sans=("IP:not-an-ip",))
+
+
+@pytest.mark.parametrize(("san", "match"), [("IP:not-an-ip", "not an IP address"), ("DNS:", "not a DNS name"),
+                                            ("DNS:a b", "not a DNS name"), ("URI:x", "expected IP:")])
+def test_a_bad_subject_alt_name_is_refused_by_name(tmp_path, san, match):
+    """A malformed SAN argument is a ConfigError quoting it, before any file is written."""
+    with pytest.raises(ConfigError, match=f"subjectAltName {san!r}: {match}"):
+        security.make_certs(tmp_path / "c", sans=("IP:127.0.0.1", san))
+    assert not (tmp_path / "c").exists()
+
+
+def test_certificates_read_back_with_an_independent_reader(certs):
+    """Parsed by cryptography's x509 reader: the CA is a self-signed CA; every service certificate is signed by
+    it, has CN = its name, the default SANs, serverAuth only for the router, and a matching key of mode 0600."""
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    ca.verify_directly_issued_by(ca)
+    assert stat.S_IMODE((certs / "ca-key.pem").stat().st_mode) == 0o600
+    for name in security.default_services():
+        cert = x509.load_pem_x509_certificate((certs / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        eku = set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+        server = {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
+        assert eku == (server if name == "router" else {ExtendedKeyUsageOID.CLIENT_AUTH}), name
+        assert _sans(certs / f"{name}.pem") == set(security.DEFAULT_SANS) == security.cert_sans(certs / f"{name}.pem")
+        key_file = certs / f"{name}-key.pem"
+        assert stat.S_IMODE(key_file.stat().st_mode) == 0o600, name
+        key = serialization.load_pem_private_key(key_file.read_bytes(), None)
+        spki = (serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+        assert key.public_key().public_bytes(*spki) == cert.public_key().public_bytes(*spki), name
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+def test_openssl_accepts_the_certificates(tmp_path):
+    """openssl verifies the router's certificate as a TLS server and a client's as a TLS client only, and reads
+    the SANs and common name that were asked for."""
+    security.make_certs(tmp_path, services=("router", "monitor"), sans=("IP:198.18.0.1", "DNS:tikf.test"))
+
+    def openssl(*args) -> subprocess.CompletedProcess:
+        return subprocess.run(["openssl", *args], capture_output=True, text=True, timeout=30, cwd=tmp_path)
+
+    assert openssl("verify", "-CAfile", "ca.pem", "-purpose", "sslserver", "router.pem").returncode == 0
+    assert openssl("verify", "-CAfile", "ca.pem", "-purpose", "sslclient", "monitor.pem").returncode == 0
+    assert openssl("verify", "-CAfile", "ca.pem", "-purpose", "sslserver", "monitor.pem").returncode != 0
+    text = openssl("x509", "-in", "router.pem", "-noout", "-subject", "-ext", "subjectAltName").stdout
+    assert "CN=router" in text.replace(" ", "") and "IP Address:198.18.0.1" in text and "DNS:tikf.test" in text
+    assert openssl("pkey", "-in", "monitor-key.pem", "-check", "-noout").returncode == 0
 
 
 def test_write_configs_refuses_plain_tcp_and_addresses_missing_from_the_sans(certs, tmp_path):
@@ -293,6 +353,5 @@ def test_make_certs_script(tmp_path):
                        text=True, timeout=60, env={**os.environ, "PYTHON": sys.executable})
     assert p.returncode == 0, p.stderr
     assert {f.name for f in tmp_path.iterdir()} >= {"ca.pem", "router.pem", "router-key.pem", "intruder.pem"}
-    assert "198.18.0.1" in security.certs._openssl("x509", "-in", str(tmp_path / "router.pem"), "-noout", "-ext",
-                                             "subjectAltName")
+    assert _sans(tmp_path / "router.pem") == {"IP:127.0.0.1", "IP:198.18.0.1"}
     assert subprocess.run(["bash", str(script)], capture_output=True, timeout=10).returncode == 2

@@ -32,7 +32,7 @@ from tikf_services.security.acl import (  # noqa: F401  (the package's API)
     router_config,
     write_configs,
 )
-from tikf_services.security.certs import DEFAULT_SANS, SERVICES, make_certs  # noqa: F401
+from tikf_services.security.certs import DEFAULT_SANS, cert_sans, default_services, make_certs  # noqa: F401
 
 # --------------------------------------------------------------------------------------------- command line
 
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     mc.add_argument("sans", nargs="*", metavar="SAN",
                     help=f"subjectAltName entries, IP:<addr> or DNS:<name> (default: {' '.join(DEFAULT_SANS)})")
     mc.add_argument("--service", action="append", dest="services", metavar="NAME",
-                    help=f"a service to certify (repeatable; default: {' '.join(SERVICES)})")
+                    help=f"a service to certify (repeatable; default: {' '.join(default_services())})")
     mc.add_argument("--force", action="store_true", help="make a new CA even if out_dir holds one")
     wc = sub.add_parser("write-configs", help="router.json5 and <service>.json5 for --zenoh-config")
     wc.add_argument("out_dir")
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "make-certs":
-            r = make_certs(args.out_dir, services=tuple(args.services or SERVICES),
+            r = make_certs(args.out_dir, services=args.services,
                            sans=tuple(args.sans or DEFAULT_SANS), force=args.force)
             print(f"ca: {r['ca']}")
             for name, f in r["services"].items():
