@@ -215,55 +215,182 @@ def test_a_service_certificate_cannot_pose_as_the_router(certs, tmp_path):
             s.close()
 
 
-@pytest.mark.parametrize("who", ["intruder", "monitor", "network-shaper", "patient-estimator", "patient-sensor"])
-def test_only_the_console_commands_the_robot(net, who):
-    """A CA-signed client of another role (an unknown CN, the monitor, shaper, estimator or patient-sensor) putting
-    MtmSample on mtm/raw, control (or psm/raw) reaches no subscriber, while the console's puts in the same test do."""
-    sink, bad = net.client("network-shaper"), net.client(who)
-    console = net.client("surgeon-console")
-    mtm, psm, ctl = Inbox(wire.MtmSample), Inbox(wire.PsmSample), Inbox(wire.TrialControl, "trial")
-    sink.declare_subscriber(wire.key(S, wire.MTM_RAW), mtm)
-    sink.declare_subscriber(wire.key(S, wire.PSM_RAW), psm)
-    sink.declare_subscriber(wire.key(S, wire.CONTROL), ctl)
-    time.sleep(SETTLE_S)
-    _publish(bad, wire.MTM_RAW, [_mtm(1000 + i) for i in range(6)])
-    if who != "patient-sensor":  # the patient-side sensor may put psm/raw (feedback), never commands
-        _publish(bad, wire.PSM_RAW, [_psm(1000 + i) for i in range(6)])
-    _publish(bad, wire.CONTROL, [_control("forged")] * 2)
-    time.sleep(0.2)
-    _publish(console, wire.MTM_RAW, [_mtm(i) for i in range(4)])  # positive control: the subscriber works
-    _publish(console, wire.PSM_RAW, [_psm(i) for i in range(4)])
-    _publish(console, wire.CONTROL, [_control("legit")])
-    assert mtm.wait_for(range(4)) and psm.wait_for(range(4)) and ctl.wait_for(["legit"]), (mtm.seqs, psm.seqs)
-    time.sleep(0.2)
-    assert mtm.seqs == list(range(4)) and psm.seqs == list(range(4)) and ctl.seqs == ["legit"]
+# --------------------------------------------------------------------------------------------- the whole matrix
+
+MATRIX_ROLES = (*security.ROLES, "intruder")  # intruder: CA-signed but not in the table, so it may do nothing
+MATRIX_DEADLINE_S = 15.0  # for every wait of the matrix walk
+MATRIX_SETTLE_S = 0.3  # after every expected delivery arrived: time for a wrong one to show up too
 
 
-def test_shaper_and_estimator_stay_in_their_lanes(net):
-    """The network-shaper cannot publish estimates and the estimator cannot publish mtm/net (or forge the
-    console's liveliness token), while each one's own stream in the same test is delivered."""
-    shaper, estimator, monitor = (net.client(n) for n in ("network-shaper", "patient-estimator", "monitor"))
-    sink = net.client("patient-estimator")
-    est, mtm_net = Inbox(wire.Estimate), Inbox(wire.MtmSample)
-    monitor.declare_subscriber(wire.key(S, wire.ESTIMATE), est)
-    sink.declare_subscriber(wire.key(S, wire.MTM_NET), mtm_net)
-    alive: list[str] = []
-    monitor.liveliness().declare_subscriber(wire.key(S, f"{wire.ALIVE}/**"),
-                                            lambda smp: alive.append(str(smp.key_expr)), history=True)
-    forged = estimator.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/surgeon-console"))
-    own = estimator.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/patient-estimator"))
-    time.sleep(SETTLE_S)
-    _publish(shaper, wire.ESTIMATE, [_estimate(1000 + i) for i in range(6)])
-    _publish(estimator, wire.MTM_NET, [_mtm(1000 + i) for i in range(6)])
-    time.sleep(0.2)
-    _publish(estimator, wire.ESTIMATE, [_estimate(i) for i in range(4)])
-    _publish(shaper, wire.MTM_NET, [_mtm(i) for i in range(4)])
-    assert est.wait_for(range(4)) and mtm_net.wait_for(range(4)), (est.seqs, mtm_net.seqs)
-    time.sleep(0.2)
-    assert est.seqs == list(range(4)) and mtm_net.seqs == list(range(4))
-    assert alive == [wire.key(S, f"{wire.ALIVE}/patient-estimator")], alive  # the own token only
-    forged.undeclare()
-    own.undeclare()
+class Seen:
+    """Deliveries ``(receiver, key, sender, via)`` from every subscriber of the walk, with a wait on a set."""
+
+    def __init__(self):
+        self.items: set[tuple] = set()
+        self._cv = threading.Condition()
+
+    def add(self, item: tuple) -> None:
+        with self._cv:
+            self.items.add(item)
+            self._cv.notify_all()
+
+    def missing(self, want: set, timeout: float) -> set:
+        """What of ``want`` has not arrived within ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while not want <= self.items and (left := deadline - time.monotonic()) > 0:
+                self._cv.wait(left)
+            return want - self.items
+
+
+def _put_key(key: str, role: str) -> str:
+    """The key ``role`` puts on for a table column (its own name in ``stats/*``)."""
+    return wire.key(S, f"{wire.STATS}/{role}" if key == security.STATS_KEY else key)
+
+
+def _sub_key(key: str) -> str:
+    """The key a reader of a table column subscribes to (everyone's in ``stats/*`` and ``alive/*``)."""
+    own = {security.STATS_KEY: f"{wire.STATS}/**", security.ALIVE_KEY: f"{wire.ALIVE}/**"}
+    return wire.key(S, own.get(key, key))
+
+
+def _expected() -> set[tuple]:
+    """Every delivery the table allows: sender may put the key and receiver may read it (both put paths)."""
+    return {(r, k, p, via) for k in security.KEYS for r in MATRIX_ROLES for p in MATRIX_ROLES
+            for via in (("token",) if k == security.ALIVE_KEY else ("publisher", "put"))
+            if security.may(r, k, security.READ) and security.may(p, k, security.PUT)}
+
+
+def _subscribe_all(sessions: dict, seen: Seen) -> list:
+    """On each role's reading session, a subscriber per column; each records who sent what."""
+    def data(role, key):
+        return lambda smp: seen.add((role, key, *smp.payload.to_bytes().decode().split("|")))
+
+    def token(role):
+        return lambda smp: smp.kind == zenoh.SampleKind.PUT and seen.add(
+            (role, security.ALIVE_KEY, str(smp.key_expr).rsplit("/", 1)[-1], "token"))
+
+    subs = []
+    for role in MATRIX_ROLES:
+        s = sessions[role]
+        for k in security.KEYS:
+            if k == security.ALIVE_KEY:
+                subs.append(s.liveliness().declare_subscriber(_sub_key(k), token(role), history=True))
+            else:
+                subs.append(s.declare_subscriber(_sub_key(k), data(role, k)))
+    return subs
+
+
+def _put_all(sessions: dict) -> list:
+    """From each role's publishing session, on every column: a declared publisher's put and a ``session.put`` (or a
+    liveliness token), plus forgeries on names not its own; denied ones first, then the allowed ones once their
+    publishers see a subscriber. Returns the publishers and tokens (kept alive until the walk ends)."""
+    pubs, keep = {}, []
+    for role in MATRIX_ROLES:
+        for k in security.KEYS:
+            if k != security.ALIVE_KEY:
+                pubs[role, k] = sessions[role].declare_publisher(_put_key(k, role))
+    allowed = {rk: security.may(*rk, security.PUT) for rk in pubs}
+    deadline = time.monotonic() + MATRIX_DEADLINE_S
+    while not all(p.matching_status.matching for rk, p in pubs.items() if allowed[rk]):  # bounded: asserts below
+        unmatched = [rk for rk, p in pubs.items() if allowed[rk] and not p.matching_status.matching]
+        assert time.monotonic() < deadline, f"allowed publishers that never saw a subscriber: {unmatched}"
+        time.sleep(0.01)
+    for want in (False, True):
+        for i, role in enumerate(MATRIX_ROLES):
+            s = sessions[role]
+            for k in security.KEYS:
+                if k == security.ALIVE_KEY and security.may(role, k, security.PUT) == want:
+                    keep.append(s.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/{role}")))
+                elif k != security.ALIVE_KEY and allowed[role, k] == want:
+                    pubs[role, k].put(f"{role}|publisher")
+                    s.put(_put_key(k, role), f"{role}|put")
+            if not want:  # another role's stats, a token on a name not its own: never delivered
+                s.put(_put_key(security.STATS_KEY, MATRIX_ROLES[(i + 1) % len(MATRIX_ROLES)]), f"{role}|forged")
+                keep.append(s.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/forged-by-{role}")))
+    return [*pubs.values(), *keep]
+
+
+def _declare_everything(doc: dict) -> dict:
+    """``doc`` (an ``access_control`` section) with every subscriber declaration let through in both directions
+    for every name, intruder included — as a modified client that learns of every subscriber would have it."""
+    doc = json.loads(json.dumps(doc))
+    doc["rules"].append({"id": "test/declare-all", "permission": "allow", "flows": ["ingress", "egress"],
+                         "messages": ["declare_subscriber"], "key_exprs": ["tikf/**"]})
+    doc["subjects"].append({"id": "intruder", "cert_common_names": ["intruder"]})
+    doc["policies"].append({"id": "intruder/policy", "subjects": ["intruder"], "rules": []})
+    for p in doc["policies"]:
+        p["rules"].append("test/declare-all")
+    return doc
+
+
+def _fmt(items) -> str:
+    return "; ".join(f"{r} reads {k} from {p} ({via})" for r, k, p, via in sorted(items))
+
+
+@pytest.mark.parametrize("variant", ["as generated", "every declaration allowed"])
+def test_the_router_enforces_the_whole_table(certs, variant):
+    """For every (role, key) of the table, with a real mutual-TLS router: a role's put (declared publisher and
+    session.put, or its liveliness token) reaches exactly the readers the table allows, a role's subscription
+    receives exactly from the publishers the table allows, and forged stats or tokens reach no one — also when
+    subscriber declarations are let through everywhere, so the router's put rules alone enforce it."""
+    doc = security.acl()
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    router = security.router_config(endpoint, certs)
+    router["access_control"] = doc if variant == "as generated" else _declare_everything(doc)
+    opened = [zenoh.open(zenoh.Config.from_json5(json.dumps(router)))]
+    seen, expected = Seen(), _expected()
+    try:
+        cfg = {r: zenoh.Config.from_json5(json.dumps(security.client_config(endpoint, certs, r))) for r in MATRIX_ROLES}
+        readers = {r: zenoh.open(cfg[r]) for r in MATRIX_ROLES}  # one session to read, one to put, per role:
+        opened += readers.values()
+        writers = {r: zenoh.open(cfg[r]) for r in MATRIX_ROLES}  # a role's own puts also cross the router
+        opened += writers.values()
+        handles = _subscribe_all(readers, seen)
+        handles += _put_all(writers)
+        # positive control: the harness delivers every allowed pair, and every column has at least one
+        assert {k for _r, k, _p, _v in expected} == set(security.KEYS), "a column nobody may both put and read"
+        missing = seen.missing(expected, MATRIX_DEADLINE_S)
+        assert not missing, f"allowed but not delivered: {_fmt(missing)}"
+        time.sleep(MATRIX_SETTLE_S)
+        assert not seen.items - expected, f"delivered against the table: {_fmt(seen.items - expected)}"
+        for h in handles:
+            h.undeclare()
+    finally:
+        for s in reversed(opened):
+            s.close()
+
+
+def test_the_table_keeps_the_safety_rules():
+    """Whatever else changes in the table: only the surgeon-console commands the robot (mtm/raw, control), only
+    the operator changes the network condition (shaper/set), only the network-shaper puts the impaired streams,
+    and a name outside the table may do nothing."""
+    def putters(key):
+        return {r for r in security.ROLES if security.may(r, key, security.PUT)}
+
+    assert putters(wire.MTM_RAW) == putters(wire.CONTROL) == {"surgeon-console"}
+    assert putters(wire.SHAPER_SET) == {"operator"}
+    assert putters(wire.MTM_NET) == putters(wire.PSM_NET) == {"network-shaper"}
+    assert not any(security.may("intruder", k, a) for k in security.KEYS for a in (security.PUT, security.READ))
+    with pytest.raises(ConfigError, match="unknown role 'intruder'"):
+        security.acl(("monitor", "intruder"))
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("role a b\nx put\n", "row 'x': 1 cells for 2 keys"),
+    ("role a\nx write\n", "row 'x': cell\\(s\\) write"),
+    ("role a\nx put\nx read\n", "role 'x' appears twice"),
+    ("role a a\nx put put\n", "bad or repeated key\\(s\\) a"),
+    ("role a/**\nx put\n", "bad or repeated key\\(s\\) a/\\*\\*"),
+    ("who a\nx put\n", "the first line must be 'role KEY"),
+    ("role a\nx/y put\n", "role 'x/y': use letters"),
+])
+def test_a_malformed_table_is_refused_by_row(text, match):
+    """A table with a short row, an unknown cell, a repeated role or key, a wildcard key, no header or a role that
+    cannot be a common name is a ConfigError naming what is wrong."""
+    with pytest.raises(ConfigError, match=f"T: {match}"):
+        security.parse_table(text, "T")
 
 
 def test_make_certs_reuses_the_ca_and_names_a_corrupt_ca(tmp_path):
@@ -343,7 +470,7 @@ def test_write_configs_refuses_plain_tcp_and_addresses_missing_from_the_sans(cer
         security.write_configs(tmp_path, "tls/0.0.0.0:7447", "tls/198.18.0.9:7447", certs)
     paths = security.write_configs(tmp_path, "tls/127.0.0.1:7447", "tls/localhost:7447", certs)
     assert set(paths) == {"router", "surgeon-console", "network-shaper", "patient-estimator", "monitor",
-                          "patient-sensor"}
+                          "patient-sensor", "operator"}
 
 
 def test_make_certs_script(tmp_path):

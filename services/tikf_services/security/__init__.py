@@ -1,10 +1,11 @@
 """Security for separate hosts: certificates, a mutual-TLS router with an access-control list, client configs.
 
-Only the surgeon-console may command the robot. Every service connects to the router over TLS with its own
-certificate (common name = the service name, signed by the project's CA); the router refuses anyone without
-such a certificate, and its ACL (``default_permission: "deny"``) lets each common name put, subscribe and
-declare liveliness only on the key expressions of its role (see :func:`acl`). An unknown but CA-signed name
-(e.g. ``intruder``) may do nothing at all.
+Only the surgeon-console may command the robot, only the operator may change the network condition. Every
+service connects to the router over TLS with its own certificate (common name = the role name, signed by the
+project's CA); the router refuses anyone without such a certificate, and its ACL (``default_permission: "deny"``)
+lets each common name put, read and declare liveliness only as its row of the one permission table
+:data:`~tikf_services.security.acl.TABLE_TEXT` says (see :func:`acl`). An unknown but CA-signed name (e.g.
+``intruder``) may do nothing at all.
 
 Usage::
 
@@ -24,11 +25,17 @@ import sys
 
 from tikf.errors import TikfError
 from tikf_services.security.acl import (  # noqa: F401  (the package's API)
-    PUBLISH,
+    ALIVE_KEY,
+    KEYS,
+    PUT,
+    READ,
     ROLES,
-    SUBSCRIBE,
+    STATS_KEY,
+    TABLE,
     acl,
     client_config,
+    may,
+    parse_table,
     router_config,
     write_configs,
 )

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -13,76 +14,136 @@ from tikf.errors import ConfigError
 from tikf_services import wire
 from tikf_services.security.certs import cert_sans
 
-# who may put what (tikf/*/<stream>); stats/<name> and alive/<name> are added for every known role
-PUBLISH = {
-    "surgeon-console": (wire.MTM_RAW, wire.PSM_RAW, wire.CONTROL, wire.SHAPER_SET),
-    "network-shaper": (wire.MTM_NET, wire.PSM_NET),
-    "patient-estimator": (wire.ESTIMATE,),
-    "monitor": (wire.SHAPER_SET,),
-    # `surgeon-console --follow` on the patient host (Service "patient-sensor"): the robot's sensor, feedback
-    # only — it may not put mtm/raw or control, so it cannot command the robot
-    "patient-sensor": (wire.PSM_RAW,),
-    "router": (),
-}
-# who may subscribe to what (the subscriptions the services declare, see their modules)
-SUBSCRIBE = {
-    "surgeon-console": (),
-    "network-shaper": (wire.PSM_RAW, wire.MTM_RAW, wire.CONTROL, wire.SHAPER_SET),
-    "patient-estimator": (wire.MTM_NET, wire.PSM_NET, wire.CONTROL),
-    "monitor": (wire.PSM_RAW, wire.PSM_NET, wire.MTM_NET, wire.ESTIMATE, wire.CONTROL, f"{wire.STATS}/**"),
-    "patient-sensor": (wire.CONTROL,),  # it follows the trials the console announces
-    "router": (),
-}
-ROLES = tuple(PUBLISH)  # the common names the ACL knows; any other name may do nothing
+# THE permission table: the one place that says who may do what; the router's ACL (acl()), the default certificates
+# and client configs, the tests and the README's table all follow it. Rows: roles (certificate common names);
+# columns: keys, each a stream under tikf/<session>/. A cell is put, read, put+read or - (nothing); "read" is
+# subscribing. In stats/* and alive/* (the liveliness token) a role puts on its own name only (stats/<role>,
+# alive/<role>) and reads everyone's. A common name not in the table may do nothing at all.
+# patient-sensor: `surgeon-console --follow` on the patient host, the robot's sensor: feedback only, it cannot
+# command the robot. operator: a person changing the network condition at run time (shaper/set).
+TABLE_TEXT = """
+role               mtm/raw  psm/raw  mtm/net  psm/net  estimate  control  shaper/set  stats/*   alive/*
+surgeon-console    put      put      -        -        -         put      -           put       put+read
+patient-sensor     -        put      -        -        -         read     -           put       put+read
+network-shaper     read     read     put      put      -         read     read        put       put+read
+patient-estimator  -        -        read     read     put       read     -           put       put+read
+monitor            -        read     read     read     read      read     -           put+read  put+read
+operator           -        -        -        -        -         -        put         -         read
+router             -        -        -        -        -         -        -           put       put+read
+"""
+PUT, READ = "put", "read"
+STATS_KEY, ALIVE_KEY = f"{wire.STATS}/*", f"{wire.ALIVE}/*"
+OWN_KEYS = {STATS_KEY: wire.STATS, ALIVE_KEY: wire.ALIVE}  # put on the own name, read everyone's
+_STREAM = re.compile(r"[A-Za-z0-9_-]+(?:/[A-Za-z0-9_-]+)*")
+_ROLE = re.compile(r"[A-Za-z0-9_.-]+")  # as make_certs accepts for a common name
+_CELLS = {"-": frozenset(), PUT: frozenset({PUT}), READ: frozenset({READ}), f"{PUT}+{READ}": frozenset({PUT, READ})}
+
+
+def parse_table(text: str, what: str = "TABLE_TEXT") -> tuple[tuple[str, ...], dict[str, dict[str, frozenset]]]:
+    """``(keys, {role: {key: {"put", "read"} subset}})`` from a whitespace-aligned table like :data:`TABLE_TEXT`."""
+    rows = [line.split() for line in text.strip().splitlines() if line.strip()]
+    if not rows or rows[0][0] != "role" or len(rows[0]) < 2:
+        raise ConfigError(f"{what}: the first line must be 'role KEY ...'")
+    keys = tuple(rows[0][1:])
+    bad = [k for k in keys if (k not in OWN_KEYS and not _STREAM.fullmatch(k)) or keys.count(k) > 1]
+    if bad:
+        raise ConfigError(f"{what}: bad or repeated key(s) {', '.join(bad)} (streams like mtm/raw)")
+    table: dict[str, dict[str, frozenset]] = {}
+    for row in rows[1:]:
+        role, cells = row[0], row[1:]
+        if not _ROLE.fullmatch(role):
+            raise ConfigError(f"{what}: role {role!r}: use letters, digits, '-', '_' or '.'")
+        if role in table:
+            raise ConfigError(f"{what}: role {role!r} appears twice")
+        if len(cells) != len(keys):
+            raise ConfigError(f"{what}: row {role!r}: {len(cells)} cells for {len(keys)} keys")
+        unknown = sorted(set(cells) - set(_CELLS))
+        if unknown:
+            raise ConfigError(f"{what}: row {role!r}: cell(s) {', '.join(unknown)} (use {', '.join(_CELLS)})")
+        table[role] = {k: _CELLS[c] for k, c in zip(keys, cells, strict=True)}
+    return keys, table
+
+
+KEYS, TABLE = parse_table(TABLE_TEXT)
+ROLES = tuple(TABLE)  # the common names the ACL knows; any other name may do nothing
+
+
+def may(role: str, key: str, action: str) -> bool:
+    """Whether the table lets ``role`` ``action`` (``"put"`` or ``"read"``) on ``key`` (a column of the table)."""
+    if action not in (PUT, READ):
+        raise ValueError(f"action {action!r}: expected {PUT!r} or {READ!r}")
+    return action in TABLE.get(role, {}).get(key, ())
 
 
 # --------------------------------------------------------------------------------------------- zenoh configs
 
-def _keys(streams: Iterable[str]) -> list[str]:
-    return [wire.key("*", s) for s in streams]
+def _ke(key: str, role: str, action: str) -> str:
+    """The ACL key expression for ``key``: ``tikf/*/<stream>``; ``stats/*``, ``alive/*``: own name or ``**``."""
+    stream = OWN_KEYS.get(key)
+    if stream is None:
+        return wire.key("*", key)
+    return wire.key("*", f"{stream}/{role}" if action == PUT else f"{stream}/**")
 
 
-def _rule(rule_id: str, messages: list[str], flows: list[str], streams: Iterable[str]) -> dict:
-    return {"id": rule_id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": _keys(streams)}
+def _rule(rule_id: str, messages: list[str], flow: str, key_exprs: Iterable[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages,
+            "key_exprs": sorted(set(key_exprs))}
+
+
+def _role_rules(role: str) -> tuple[list[dict], bool]:
+    """``role``'s own rules from the table, and whether it may read liveliness (the shared rules)."""
+    data = [k for k in KEYS if k != ALIVE_KEY]  # liveliness has its own messages, below
+    put = [k for k in data if may(role, k, PUT)]
+    read = [k for k in data if may(role, k, READ)]
+    rules = []
+    if put:
+        rules += [_rule(f"{role}/put", ["put"], "ingress", (_ke(k, role, PUT) for k in put)),
+                  # a declared publisher sends only while it knows of a matching subscriber (e.g. on stats/**)
+                  _rule(f"{role}/matching", ["declare_subscriber"], "egress", (_ke(k, role, READ) for k in put))]
+    if read:  # subscribing (ingress) and receiving (egress put) on the same keys; neither allows putting
+        rules += [_rule(f"{role}/subscribe", ["declare_subscriber"], "ingress", (_ke(k, role, READ) for k in read)),
+                  _rule(f"{role}/receive", ["put"], "egress", (_ke(k, role, READ) for k in read))]
+    if may(role, ALIVE_KEY, PUT):
+        rules.append(_rule(f"{role}/token", ["liveliness_token"], "ingress", [_ke(ALIVE_KEY, role, PUT)]))
+    return rules, may(role, ALIVE_KEY, READ)
 
 
 def acl(roles: Sequence[str] = ROLES) -> dict:
-    """The router's ``access_control`` section: deny by default, then per common name only its role.
+    """The router's ``access_control`` section from :data:`TABLE`: deny by default, then per common name its row.
 
-    Per role ``R`` (a subject matching the certificate common name ``R``):
+    Per role ``R`` (a subject matching the certificate common name ``R``), each rule on ``tikf/*/<key>``:
 
-    - ``R/put``: ingress ``put`` on what R publishes (:data:`PUBLISH`) and on its ``stats/R``;
-    - ``R/matching``: egress ``declare_subscriber`` on the same keys, with ``stats/**`` for ``stats/R`` (the
-      monitor subscribes to ``stats/**``) — a Zenoh publisher made by ``declare_publisher`` sends only while it
-      knows of a matching subscriber, so without this its puts are dropped at the source;
-    - ``R/token``: ingress ``liveliness_token`` on ``alive/R``;
-    - ``R/subscribe``: ingress ``declare_subscriber`` on what R subscribes to (:data:`SUBSCRIBE`);
+    - ``R/put``: ingress ``put`` on the keys R may put (``stats/R`` for ``stats/*``);
+    - ``R/matching``: egress ``declare_subscriber`` on the same keys (``stats/**`` for ``stats/*``, as the monitor
+      subscribes) — a Zenoh publisher made by ``declare_publisher`` sends only while it knows of a matching
+      subscriber, so without this its puts are dropped at the source;
+    - ``R/subscribe``: ingress ``declare_subscriber`` on the keys R may read (``stats/**`` for ``stats/*``);
     - ``R/receive``: egress ``put`` on the same keys — a subscriber receives data through the router's egress
-      towards it (kept apart from ``R/subscribe`` so that subscribing to a stream never allows putting on it);
-    - ``liveliness/read`` and ``liveliness/notify`` (every role): ingress ``declare_liveliness_subscriber`` and
-      ``liveliness_query``, egress ``liveliness_token``, on ``alive/**``.
+      towards it (kept apart from ``R/put`` so that reading a stream never allows putting on it);
+    - ``R/token``: ingress ``liveliness_token`` on ``alive/R`` if R may put ``alive/*``;
+    - ``liveliness/read`` and ``liveliness/notify`` (shared, for every R that may read ``alive/*``): ingress
+      ``declare_liveliness_subscriber`` and ``liveliness_query``, egress ``liveliness_token``, on ``alive/**``.
 
-    Every key is ``tikf/*/<stream>``. A name not in ``roles`` matches no subject and is denied everything.
+    A name not in ``roles`` matches no subject and is denied everything.
     """
-    rules: list[dict] = [_rule("liveliness/read", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
-                               [f"{wire.ALIVE}/**"]),
-                         _rule("liveliness/notify", ["liveliness_token"], ["egress"], [f"{wire.ALIVE}/**"])]
+    every = wire.key("*", f"{wire.ALIVE}/**")
+    shared = [_rule("liveliness/read", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [every]),
+              _rule("liveliness/notify", ["liveliness_token"], "egress", [every])]
+    rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
     for role in roles:
-        if role not in PUBLISH:
-            raise ConfigError(f"ACL: unknown role {role!r} (known: {', '.join(PUBLISH)})")
-        pub = [*PUBLISH[role], f"{wire.STATS}/{role}"]
-        mine = [_rule(f"{role}/put", ["put"], ["ingress"], pub),
-                _rule(f"{role}/matching", ["declare_subscriber"], ["egress"], [*PUBLISH[role], f"{wire.STATS}/**"]),
-                _rule(f"{role}/token", ["liveliness_token"], ["ingress"], [f"{wire.ALIVE}/{role}"])]
-        if SUBSCRIBE[role]:
-            mine += [_rule(f"{role}/subscribe", ["declare_subscriber"], ["ingress"], SUBSCRIBE[role]),
-                     _rule(f"{role}/receive", ["put"], ["egress"], SUBSCRIBE[role])]
+        if role not in TABLE:
+            raise ConfigError(f"ACL: unknown role {role!r} (known: {', '.join(ROLES)})")
+        mine, live = _role_rules(role)
+        ids = [r["id"] for r in mine] + ([r["id"] for r in shared] if live else [])
+        if not ids:
+            continue  # a role with an empty row is the same as an unknown name
         rules += mine
         subjects.append({"id": role, "cert_common_names": [role]})
-        policies.append({"id": f"{role}/policy", "subjects": [role],
-                         "rules": ["liveliness/read", "liveliness/notify", *(r["id"] for r in mine)]})
+        policies.append({"id": f"{role}/policy", "subjects": [role], "rules": ids})
+    used = {i for p in policies for i in p["rules"]}
+    rules = [r for r in shared if r["id"] in used] + rules
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -160,10 +221,11 @@ def _check_dialled(connect: list[str], certs_dir) -> None:
 
 
 def write_configs(out_dir, listen: str | Iterable[str], connect: str | Iterable[str], certs_dir,
-                  services: Sequence[str] = ("surgeon-console", "network-shaper", "patient-estimator", "monitor",
-                                             "patient-sensor")) -> dict[str, Path]:
-    """Write ``router.json5`` and ``<service>.json5`` (for ``--zenoh-config``) into ``out_dir``; returns the paths."""
+                  services: Sequence[str] | None = None) -> dict[str, Path]:
+    """Write ``router.json5`` and ``<service>.json5`` (for ``--zenoh-config``; ``services`` defaults to every role
+    of :data:`TABLE` but the router) into ``out_dir``; returns the paths."""
     connect = _endpoints(connect, "connect")
+    services = [r for r in ROLES if r != "router"] if services is None else services
     docs = {"router": router_config(listen, certs_dir)}
     _check_dialled(connect, certs_dir)
     for name in services:
