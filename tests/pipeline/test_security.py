@@ -393,6 +393,34 @@ def test_a_malformed_table_is_refused_by_row(text, match):
         security.parse_table(text, "T")
 
 
+def _readme_table() -> str:
+    """The role × key table of the README's security section, as the text parse_table reads (pipes removed)."""
+    text = (ROOT / "README.md").read_text()
+    lines = text[text.index("**Security.**"):text.index("**Faults.**")].splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("| role |")), len(lines))
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        if not set(line) <= set("|-: "):  # the |---| line
+            rows.append(" ".join(c.strip().strip("`") for c in line.strip().strip("|").split("|")))
+    return "\n".join(rows)
+
+
+def test_the_readme_states_the_table_of_the_code():
+    """The README's security section holds the permission table, row for row and cell for cell as in acl.py."""
+    want = "\n".join(["| role | " + " | ".join(f"`{k}`" for k in security.KEYS) + " |",
+                      "|---" * (len(security.KEYS) + 1) + "|",
+                      *("| " + " | ".join([r, *("+".join(a for a in (security.PUT, security.READ) if a in cells) or "-"
+                                                for cells in security.TABLE[r].values())]) + " |"
+                        for r in security.ROLES)])
+    try:
+        keys, table = security.parse_table(_readme_table(), "README.md")
+    except ConfigError as e:
+        pytest.fail(f"{e}; README.md should hold:\n{want}")
+    assert (keys, table) == (security.KEYS, security.TABLE), f"README.md should hold:\n{want}"
+
+
 def test_make_certs_reuses_the_ca_and_names_a_corrupt_ca(tmp_path):
     """make_certs keeps an existing CA and valid certificates, re-issues a certificate whose SANs changed, makes a
     new CA only with force, and turns a corrupt CA file into a ConfigError naming that file."""
