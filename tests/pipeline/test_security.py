@@ -292,7 +292,7 @@ def _put_all(sessions: dict) -> list:
                 pubs[role, k] = sessions[role].declare_publisher(_put_key(k, role))
     allowed = {rk: security.may(*rk, security.PUT) for rk in pubs}
     deadline = time.monotonic() + MATRIX_DEADLINE_S
-    while not all(p.matching_status.matching for rk, p in pubs.items() if allowed[rk]):  # bounded: asserts below
+    while not all(p.matching_status.matching for rk, p in pubs.items() if allowed[rk]):  # bounded by the assert
         unmatched = [rk for rk, p in pubs.items() if allowed[rk] and not p.matching_status.matching]
         assert time.monotonic() < deadline, f"allowed publishers that never saw a subscriber: {unmatched}"
         time.sleep(0.01)
@@ -333,7 +333,8 @@ def test_the_router_enforces_the_whole_table(certs, variant):
     """For every (role, key) of the table, with a real mutual-TLS router: a role's put (declared publisher and
     session.put, or its liveliness token) reaches exactly the readers the table allows, a role's subscription
     receives exactly from the publishers the table allows, and forged stats or tokens reach no one — also when
-    subscriber declarations are let through everywhere, so the router's put rules alone enforce it."""
+    subscriber declarations are let through everywhere, so that the router's put rules alone (ingress from the
+    sender, egress to the reader) enforce it."""
     doc = security.acl()
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
