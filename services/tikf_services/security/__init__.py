@@ -1,10 +1,11 @@
 """Security for separate hosts: certificates, a mutual-TLS router with an access-control list, client configs.
 
-Only the surgeon-console may command the robot. Every service connects to the router over TLS with its own
-certificate (common name = the service name, signed by the project's CA); the router refuses anyone without
-such a certificate, and its ACL (``default_permission: "deny"``) lets each common name put, subscribe and
-declare liveliness only on the key expressions of its role (see :func:`acl`). An unknown but CA-signed name
-(e.g. ``intruder``) may do nothing at all.
+Only the surgeon-console may command the robot, only the operator may change the network condition. Every
+service connects to the router over TLS with its own certificate (common name = the role name, signed by the
+project's CA); the router refuses anyone without such a certificate, and its ACL (``default_permission: "deny"``)
+lets each common name put, read and declare liveliness only as its row of the one permission table
+:data:`~tikf_services.security.acl.TABLE_TEXT` says (see :func:`acl`). An unknown but CA-signed name (e.g.
+``intruder``) may do nothing at all.
 
 Usage::
 
@@ -24,15 +25,21 @@ import sys
 
 from tikf.errors import TikfError
 from tikf_services.security.acl import (  # noqa: F401  (the package's API)
-    PUBLISH,
+    ALIVE_KEY,
+    KEYS,
+    PUT,
+    READ,
     ROLES,
-    SUBSCRIBE,
+    STATS_KEY,
+    TABLE,
     acl,
     client_config,
+    may,
+    parse_table,
     router_config,
     write_configs,
 )
-from tikf_services.security.certs import DEFAULT_SANS, SERVICES, make_certs  # noqa: F401
+from tikf_services.security.certs import DEFAULT_SANS, cert_sans, default_services, make_certs  # noqa: F401
 
 # --------------------------------------------------------------------------------------------- command line
 
@@ -44,7 +51,7 @@ def main(argv=None) -> int:
     mc.add_argument("sans", nargs="*", metavar="SAN",
                     help=f"subjectAltName entries, IP:<addr> or DNS:<name> (default: {' '.join(DEFAULT_SANS)})")
     mc.add_argument("--service", action="append", dest="services", metavar="NAME",
-                    help=f"a service to certify (repeatable; default: {' '.join(SERVICES)})")
+                    help=f"a service to certify (repeatable; default: {' '.join(default_services())})")
     mc.add_argument("--force", action="store_true", help="make a new CA even if out_dir holds one")
     wc = sub.add_parser("write-configs", help="router.json5 and <service>.json5 for --zenoh-config")
     wc.add_argument("out_dir")
@@ -55,7 +62,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "make-certs":
-            r = make_certs(args.out_dir, services=tuple(args.services or SERVICES),
+            r = make_certs(args.out_dir, services=args.services,
                            sans=tuple(args.sans or DEFAULT_SANS), force=args.force)
             print(f"ca: {r['ca']}")
             for name, f in r["services"].items():
