@@ -1,14 +1,13 @@
-"""Benchmarks of the science core: ``python benchmarks/run.py [--json] [--seeds N] [--data DIR] [--live] [--quick]``.
-
-A thin wrapper: the benchmarks live in :mod:`tikf.bench` (``tikf bench`` runs the same), so they also work
-from an installed package.
-"""
+"""The benchmark suite, as ``tikf bench``: ``python benchmarks/run.py [--json] [--seeds N] [--data DIR] [--no-live]
+[--quick]``."""
 
 from __future__ import annotations
 
 import sys
-
-from tikf.bench import main
+from pathlib import Path
 
 if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, so that `benchmarks` imports
+    from benchmarks.suite import main
+
     sys.exit(main())

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 
@@ -10,8 +12,8 @@ import numpy as np
 import pytest
 from support import ROOT  # noqa: E402
 
-from tikf import bench
-from tikf.bench import filterpy_delay_aware, filterpy_paper
+from benchmarks import suite as bench
+from benchmarks.oracles import filterpy_delay_aware, filterpy_paper
 from tikf.evaluate import _scores, evaluate
 from tikf.filters import Arrays, run_offline
 from tikf.metrics import error_mm, fit_percent
@@ -54,8 +56,25 @@ def test_bench_quick_json():
     assert "filter step, n = 12" in text and "1 kHz, one session" in text and "sessions per patient-estimator" in text
 
 
+def test_bench_outside_a_source_checkout(tmp_path):
+    """`tikf bench` from an installed package (tikf and tikf_services with no benchmarks/ beside them) exits 2
+    with one line saying it needs a source checkout, never a traceback; its --help still works."""
+    for root in ("shared", "services"):
+        shutil.copytree(ROOT / root, tmp_path / root, ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import sys, tikf_services.cli as c; assert c.__file__.startswith(sys.argv[1]), c.__file__; "
+            "sys.exit(c.main(sys.argv[2:]))")
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'shared'}{os.pathsep}{tmp_path / 'services'}"}
+    run = lambda *a: subprocess.run([sys.executable, "-c", code, str(tmp_path), *a], capture_output=True,  # noqa: E731
+                                    text=True, timeout=120, env=env, cwd=tmp_path)
+    p = run("bench", "--quick", "--no-live")
+    assert p.returncode == 2, p.stderr
+    assert "source checkout" in p.stderr and str(tmp_path) in p.stderr and "Traceback" not in p.stderr
+    assert p.stderr.count("\n") == 1
+    assert run("bench", "--help").returncode == 0
+
+
 def test_live_section_outside_a_checkout(monkeypatch):
-    """From an installed package (no benchmarks/ folder) the pipeline sections are reported as skipped."""
+    """Without the benchmarks/ folder's scripts the pipeline sections are reported as skipped."""
     monkeypatch.setattr(bench, "source_root", lambda: None)
     assert bench.bench_live(True) == {"skipped": "run from a source checkout"}
     assert bench.bench_script("khz", True) == {"skipped": "run from a source checkout"}

@@ -146,8 +146,38 @@ def cmd_synth(args) -> int:
 
 
 # --------------------------------------------------------------------------------------------- bench
+BENCH_HELP = ("benchmarks: filter step and offline Monte Carlo vs filterpy (ratios from one run), then the live "
+              "pipeline at 30 Hz and 1 kHz and sessions per estimator (--no-live skips those); from a source checkout")
+
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``tikf bench`` (and ``python benchmarks/run.py``)."""
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.add_argument("--seeds", type=int, default=None, help="network seeds per trial and condition (default 20; "
+                   "3 with --quick)")
+    p.add_argument("--data", metavar="DIR", default=None, help="JIGSAWS root (default: ../shared/jigsaws beside "
+                   "the project, else the synthetic dataset)")
+    p.add_argument("--no-live", action="store_true", help="skip the pipeline benchmarks (30 Hz latency, 1 kHz, "
+                   "sessions per estimator: benchmarks/live.py, khz.py, sessions.py)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, fewer steps and repeats")
+
+
+def source_checkout() -> Path | None:
+    """The source checkout this ``tikf`` runs from (an editable install): the folder holding ``benchmarks/``
+    beside ``services/``; None for an installed package."""
+    root = Path(__file__).resolve().parents[3]
+    return root if (root / "benchmarks" / "suite.py").is_file() and (root / "pyproject.toml").is_file() else None
+
+
 def cmd_bench(args) -> int:
-    from tikf.bench import run
+    root = source_checkout()
+    if root is None:
+        raise TikfError(f"bench: no source checkout beside this tikf ({Path(__file__).resolve().parents[3]} holds "
+                        "no benchmarks/): the benchmarks are not part of the installed package; clone the "
+                        "repository, `pip install -e .` in it and run `tikf bench` there")
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    from benchmarks.suite import run
 
     return run(args)
 
@@ -190,11 +220,7 @@ def add_commands(sub) -> None:
     g.add_argument("--rate-hz", type=float, default=30.0)
     g.set_defaults(func=cmd_synth)
 
-    from tikf.bench import add_arguments
-
-    b = sub.add_parser("bench", help="benchmarks: filter step and offline Monte Carlo vs filterpy (ratios from "
-                       "one run), then the live pipeline at 30 Hz and 1 kHz and sessions per estimator (--no-live "
-                       "skips those)")
-    add_arguments(b)
+    b = sub.add_parser("bench", help=BENCH_HELP)
+    add_bench_arguments(b)
     b.set_defaults(func=cmd_bench)
 

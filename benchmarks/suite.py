@@ -1,4 +1,5 @@
-"""Benchmarks of the science core (``tikf bench``), each figure beside its baseline measured in the same run.
+"""The benchmark suite of ``tikf bench`` (and ``python benchmarks/run.py``), each figure beside its baseline
+measured in the same run; the filterpy baselines are in :mod:`benchmarks.oracles`.
 
 Ratios measured in one run hold on a noisy machine; absolute times do not, so every timing here is paired
 with its baseline, interleaved where the two are short.
@@ -8,10 +9,10 @@ with its baseline, interleaved where the two are short.
    untimed pass must agree with filterpy to 1e-9. Target ≥ 10×.
 2. **Offline Monte Carlo**: ``evaluate`` over table1 × every Suturing trial × N seeds, all three filters
    (tikf, paper, zoh), on every core, against filterpy loops doing the same filtering work: the paper's
-   Algorithm 1 and a delay-aware filter written on filterpy (:class:`FilterpyDelayAware`: saved filterpy
-   states, re-run from each late sample). filterpy is timed on a subset of the very same runs (same network
-   draws), per filter step, and scaled to the full run's steps; the subset also gives a one-thread ratio on
-   identical work, interleaved run by run. Targets: ≥ 30× and the full run under 60 s.
+   Algorithm 1 and a delay-aware filter written on filterpy (:class:`~benchmarks.oracles.FilterpyDelayAware`:
+   saved filterpy states, re-run from each late sample). filterpy is timed on a subset of the very same runs
+   (same network draws), per filter step, and scaled to the full run's steps; the subset also gives a one-thread
+   ratio on identical work, interleaved run by run. Targets: ≥ 30× and the full run under 60 s.
 3. **Pipeline** (from a source checkout, unless ``--no-live``): ``benchmarks/live.py`` (30 Hz end-to-end
    latency beside a raw TCP socket), ``benchmarks/khz.py`` (one session at 1 kHz) and
    ``benchmarks/sessions.py`` (sessions per patient-estimator), each ``--json`` in a subprocess.
@@ -28,6 +29,23 @@ import sys
 import time
 from pathlib import Path
 
+import filterpy
+import numba
+import numpy as np
+
+from benchmarks.oracles import filterpy_delay_aware, filterpy_kf, filterpy_paper
+from tikf import __version__
+from tikf.data.jigsaws import load_dataset
+from tikf.data.synthetic import generate_dataset
+from tikf.errors import TikfError
+from tikf.evaluate import default_workers, evaluate
+from tikf.filters import Arrays, TikfFilter, run_offline
+from tikf.metrics import fit_percent
+from tikf.model import from_arrays, output_column
+from tikf.network import LinkModel, delivery_ticks, history_for, load_conditions, run_seed
+from tikf.sysid import loo_models
+from tikf_services.tools.offline import BENCH_HELP, add_bench_arguments
+
 STEP_SIZES = (3, 6, 12)
 STEP_TARGET = 10.0
 REPRODUCE_TARGET = 30.0
@@ -36,8 +54,8 @@ TOL = 1e-9
 
 
 def source_root() -> Path | None:
-    """The project checkout this package is imported from (it holds ``benchmarks/``), or None."""
-    root = Path(__file__).resolve().parents[2]
+    """The project checkout holding this ``benchmarks/`` folder, or None."""
+    root = Path(__file__).resolve().parents[1]
     return root if (root / "benchmarks").is_dir() and (root / "pyproject.toml").is_file() else None
 
 
@@ -57,10 +75,6 @@ def _cores() -> int:
 
 # ------------------------------------------------------------------------------------------- filter step
 def _random_model(n: int, seed: int = 0):
-    import numpy as np
-
-    from tikf.model import from_arrays
-
     rng = np.random.default_rng(seed)
     A = np.eye(n) * 0.95 + 0.01 * rng.standard_normal((n, n))
     B = 0.1 * rng.standard_normal((n, 3))
@@ -70,24 +84,9 @@ def _random_model(n: int, seed: int = 0):
     return from_arrays("bench", 30.0, ["mtm_left.pos.delta"], ["x", "y", "z"], A, B, C, Q, R)
 
 
-def _filterpy_kf(ar, z0):
-    import numpy as np
-    from filterpy.kalman import KalmanFilter
-
-    kf = KalmanFilter(dim_x=ar.A.shape[0], dim_z=ar.C.shape[0], dim_u=ar.B.shape[1])
-    kf.F, kf.B, kf.H, kf.Q, kf.R = ar.A, ar.B, ar.C, ar.Q, np.diag(ar.Rd)
-    kf.x = (np.linalg.pinv(ar.C) @ z0).reshape(-1, 1)
-    kf.P = ar.P0.copy()
-    return kf
-
-
 def bench_step(n: int, steps: int = 10_000, repeats: int = 7, verify_steps: int = 2_000) -> dict:
     """Median of ``repeats`` interleaved (tikf, filterpy) timings of ``steps`` steps; agreement of every step
     of an untimed pass (each 5th measurement lost: predict only) to 1e-9."""
-    import numpy as np
-
-    from tikf.filters import Arrays, TikfFilter
-
     model = _random_model(n)
     ar = Arrays.of(model)
     rng = np.random.default_rng(1)
@@ -99,7 +98,7 @@ def bench_step(n: int, steps: int = 10_000, repeats: int = 7, verify_steps: int 
 
     # agreement first (untimed): every step's position and output variance
     f.start(0, raw[0], Z[0])
-    kf = _filterpy_kf(ar, Z[0])
+    kf = filterpy_kf(ar, Z[0])
     err = 0.0
     for k in range(1, min(steps, verify_steps)):
         z = None if k % 5 == 0 else Z[k]
@@ -120,7 +119,7 @@ def bench_step(n: int, steps: int = 10_000, repeats: int = 7, verify_steps: int 
         return time.perf_counter() - t
 
     def run_fp():
-        kf = _filterpy_kf(ar, Z[0])
+        kf = filterpy_kf(ar, Z[0])
         predict, update = kf.predict, kf.update
         t = time.perf_counter()
         for k in range(1, steps):
@@ -139,129 +138,19 @@ def bench_step(n: int, steps: int = 10_000, repeats: int = 7, verify_steps: int 
             "target_ratio": STEP_TARGET}
 
 
-# ------------------------------------------------------------------------------ filterpy offline baselines
-def filterpy_paper(ar, U, Z, z_sample, z_tick):
-    """The paper's Algorithm 1 on filterpy: per tick k predict with u[k], then update with the measurement
-    that arrived last at tick k, or (none arrived) the previous one again. Returns the position per tick."""
-    import numpy as np
-
-    N = len(Z)
-    kf = _filterpy_kf(ar, Z[0])
-    Ucol, Zcol = U[:, :, None], Z[:, :, None]
-    C = ar.C
-    Y = np.empty((N, C.shape[0]))
-    Y[0] = (C @ kf.x).ravel()
-    z = Zcol[0]
-    e, n_ev = 0, len(z_tick)
-    while e < n_ev and z_tick[e] <= 0:
-        e += 1
-    predict, update = kf.predict, kf.update
-    for k in range(1, N):
-        while e < n_ev and z_tick[e] == k:
-            z = Zcol[z_sample[e]]
-            e += 1
-        predict(u=Ucol[k])
-        update(z)
-        Y[k] = (C @ kf.x).ravel()
-    return Y
-
-
-class FilterpyDelayAware:
-    """The delay-aware (out-of-sequence-correct) filter written on filterpy, as one would without tikf.
-
-    It keeps the filterpy state (x, P) and the measurement of each of the last ``history`` steps. A late
-    measurement is stored at the step it was taken; the filter goes back to the saved state before that
-    step and re-runs predict (+ update where a measurement is held) up to now. Measurements older than the
-    history, for future steps, for step 0 or duplicated are dropped, as :func:`tikf.filters.kernels.tikf_tick`
-    does. The master stream is undelayed (the paper's experiment), so u[k] is known at tick k.
-    """
-
-    def __init__(self, ar, U, z0, history: int):
-        self.kf = _filterpy_kf(ar, z0)
-        self.H = H = int(history)
-        self.U = U[:, :, None]
-        self.xs = [None] * H
-        self.Ps = [None] * H
-        self.zs = [None] * H
-        self.xs[0], self.Ps[0] = self.kf.x.copy(), self.kf.P.copy()
-        self.k = 0
-        self.replayed = 0
-
-    def tick(self, k: int, arrivals) -> None:
-        """Advance to step ``k`` with ``arrivals``: (sample step, measurement column) that arrived by now."""
-        H, kf, zs = self.H, self.kf, self.zs
-        for i in range(self.k + 1, k + 1):
-            zs[i % H] = None
-        start = self.k + 1
-        oldest = k - H + 2
-        for j, z in arrivals:
-            if j > k or j < oldest or j <= 0 or zs[j % H] is not None:
-                continue
-            zs[j % H] = z
-            start = min(start, j)
-        if start <= self.k:  # late data: back to the saved state before it
-            kf.x = self.xs[(start - 1) % H].copy()
-            kf.P = self.Ps[(start - 1) % H].copy()
-            self.replayed += self.k + 1 - start
-        for i in range(start, k + 1):
-            kf.predict(u=self.U[i])
-            z = zs[i % H]
-            if z is not None:
-                kf.update(z)
-            self.xs[i % H] = kf.x.copy()
-            self.Ps[i % H] = kf.P.copy()
-        self.k = k
-
-
-def filterpy_delay_aware(ar, U, Z, z_sample, z_tick, history: int):
-    """:class:`FilterpyDelayAware` over a whole trial; the position it publishes at each tick, and the number
-    of steps it re-ran."""
-    import numpy as np
-
-    N = len(Z)
-    f = FilterpyDelayAware(ar, U, Z[0], history)
-    Zcol = Z[:, :, None]
-    C = ar.C
-    Y = np.empty((N, C.shape[0]))
-    Y[0] = (C @ f.kf.x).ravel()
-    e, n_ev = 0, len(z_tick)
-    while e < n_ev and z_tick[e] <= 0:
-        e += 1
-    for k in range(1, N):
-        b = e
-        while b < n_ev and z_tick[b] == k:
-            b += 1
-        f.tick(k, [(int(j), Zcol[j]) for j in z_sample[e:b]])
-        e = b
-        Y[k] = (C @ f.kf.x).ravel()
-    return Y, f.replayed
-
-
 # ------------------------------------------------------------------------------------- offline Monte Carlo
 def _load_trials(data: Path | None):
-    from tikf.errors import TikfError
-
     if data is not None:
-        from tikf.data.jigsaws import load_dataset
-
         res = load_dataset(data, task="Suturing")
         if not res.trials:
             raise TikfError(f"--data {data}: no usable Suturing trials")
         return res.trials, str(data), len(res.errors)
-    from tikf.data.synthetic import generate_dataset
-
     return generate_dataset(seed=0, users="BCDEF", trials_per_user=5), "synthetic (seed 0, 25 trials)", 0
 
 
 def _subset_run(tr, model, ci: int, cond, seed: int, conds) -> dict:
     """One run of the full Monte Carlo (same network draw), filtered by tikf (``run_offline``: tikf, paper,
     zoh) and by the two filterpy loops, interleaved; their times and outputs."""
-    import numpy as np
-
-    from tikf.filters import Arrays, run_offline
-    from tikf.model import output_column
-    from tikf.network import LinkModel, delivery_ticks, history_for
-
     ar = Arrays.of(model)
     raw = ar.raw(tr.kin)
     U = ar.inputs(raw)
@@ -285,13 +174,6 @@ def _subset_run(tr, model, ci: int, cond, seed: int, conds) -> dict:
 
 def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers: int | None = None) -> dict:
     """The whole offline Monte Carlo on every core, and the same work (by filter step) done by filterpy."""
-    import numpy as np
-
-    from tikf.evaluate import default_workers, evaluate
-    from tikf.metrics import fit_percent
-    from tikf.network import load_conditions, run_seed
-    from tikf.sysid import loo_models
-
     trials, source, bad_files = _load_trials(data)
     conds = load_conditions("table1")
     workers = default_workers() if workers is None else workers
@@ -369,8 +251,7 @@ def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers:
 
 
 # ---------------------------------------------------------------------------------------------------- live
-# The pipeline benchmarks start a router and the services as processes; they live in the source checkout's
-# benchmarks/ folder (this library knows nothing of Zenoh) and print one JSON document each.
+# The pipeline benchmarks start a router and the services as processes and print one JSON document each.
 LIVE = {
     "live": ("live.py", ["--duration-s", "60"], ["--duration-s", "10"], 60.0),
     "khz": ("khz.py", ["--duration-s", "60"], ["--duration-s", "10"], 90.0),
@@ -409,25 +290,8 @@ def bench_live(enabled: bool, quick: bool = False) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ all
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of ``tikf bench`` (and ``benchmarks/run.py``)."""
-    p.add_argument("--json", action="store_true", help="print one JSON document")
-    p.add_argument("--seeds", type=int, default=None, help="network seeds per trial and condition (default 20; "
-                   "3 with --quick)")
-    p.add_argument("--data", metavar="DIR", default=None, help="JIGSAWS root (default: ../shared/jigsaws beside "
-                   "the project, else the synthetic dataset)")
-    p.add_argument("--no-live", action="store_true", help="skip the pipeline benchmarks (30 Hz latency, 1 kHz, "
-                   "sessions per estimator: benchmarks/live.py, khz.py, sessions.py; source checkout only)")
-    p.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, fewer steps and repeats")
-
-
 def run(args) -> int:
     """Run every benchmark for parsed ``args`` and print the table (or JSON); 1 if a check failed."""
-    import numpy as np
-
-    from tikf import __version__
-    from tikf.errors import TikfError
-
     seeds = args.seeds if args.seeds is not None else (3 if args.quick else 20)
     if not 1 <= seeds <= 10_000:
         raise TikfError(f"--seeds {seeds}: must be between 1 and 10000")
@@ -437,9 +301,6 @@ def run(args) -> int:
             raise TikfError(f"--data {args.data}: not a directory")
     else:
         data = default_data()
-    import filterpy
-    import numba
-
     res = {"tikf": __version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": platform.processor() or platform.machine(), "cores": _cores(),
            "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
@@ -567,18 +428,12 @@ def format_report(res: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python benchmarks/run.py`` / ``python -m tikf.bench``: the same as ``tikf bench``."""
-    from tikf.errors import TikfError
-
-    p = argparse.ArgumentParser(prog="tikf bench", description=__doc__.splitlines()[0])
-    add_arguments(p)
+    """``python benchmarks/run.py``: the same as ``tikf bench``, with the same flags."""
+    p = argparse.ArgumentParser(prog="benchmarks/run.py", description=BENCH_HELP)
+    add_bench_arguments(p)
     args = p.parse_args(argv)
     try:
         return run(args)
     except TikfError as e:
         print(f"tikf: error: {e}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
