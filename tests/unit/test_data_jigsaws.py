@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gzip
-import time
 from pathlib import Path
 
 import numpy as np
@@ -83,18 +82,16 @@ def test_load_kinematics_crlf_and_no_final_newline(tmp_path):
     np.testing.assert_array_equal(load_kinematics(_write(tmp_path / "a.txt", text)), kin)
 
 
-def test_load_kinematics_is_fast(tmp_path):
-    """A 5,000-line plain JIGSAWS-formatted file loads in well under 50 ms."""
-    path = _write(tmp_path / "big.txt", _text(_kin(5000)))
-    load_kinematics(path)
-    best = min(_timed(load_kinematics, path) for _ in range(5))
-    assert best < 0.05, f"load took {best * 1e3:.1f} ms"
+def test_load_kinematics_large_file(tmp_path):
+    """A 5,000-line plain JIGSAWS-formatted file loads exactly (its speed is benchmarks/loader.py's)."""
+    kin = _kin(5000)
+    np.testing.assert_array_equal(load_kinematics(_write(tmp_path / "big.txt", _text(kin))), kin)
 
 
-def _timed(fn, *args) -> float:
-    t0 = time.perf_counter()
-    fn(*args)
-    return time.perf_counter() - t0
+def test_trailing_blank_lines_are_ignored(tmp_path):
+    """Blank lines after the last data line are not rows and not an error."""
+    kin = _kin(5)
+    np.testing.assert_array_equal(load_kinematics(_write(tmp_path / "a.txt", _text(kin) + "\n \n\n")), kin)
 
 
 def test_empty_file(tmp_path):

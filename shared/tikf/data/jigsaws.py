@@ -7,6 +7,7 @@ Layout: ``<root>/<Task>/kinematics/AllGestures/<Task>_<User><NNN>.txt[.gz]`` (76
 from __future__ import annotations
 
 import gzip
+import io
 import math
 import re
 import zlib
@@ -49,13 +50,14 @@ def load_kinematics(path: str | Path) -> np.ndarray:
     """The (N, 76) float64 kinematics of one ``.txt`` or ``.txt.gz`` file; DataError names any fault."""
     path = Path(path)
     data = _read_bytes(path)
-    if not data.strip():
+    if not data or data.isspace():
         raise DataError(path, "file is empty")
-    kin = _parse_fixed_width(data)
-    if kin is None:
-        kin = _parse_split(data)
-    if kin is None or not np.isfinite(kin).all():
-        kin = _parse_slow(path, data)
+    try:  # numpy's parser; it skips blank lines, hence the row count check
+        kin = np.loadtxt(io.BytesIO(data), dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        kin = None
+    if kin is None or kin.shape != (data.rstrip().count(b"\n") + 1, N_COLUMNS) or not np.isfinite(kin).all():
+        kin = _parse_slow(path, data)  # names the first fault
     return kin
 
 
@@ -78,72 +80,11 @@ def _read_bytes(path: Path) -> bytes:
     return raw
 
 
-def _parse_fixed_width(data: bytes) -> np.ndarray | None:
-    """Fast path for JIGSAWS-formatted text (equal lines, 76 fields like ``%15.8f``); None if not that."""
-    first = data.find(b"\n")
-    if first <= 0:
-        return None
-    length = first + 1
-    body = data if data.endswith(b"\n") else data + b"\n"
-    if len(body) % length:
-        return None
-    rows = np.frombuffer(body, np.uint8).reshape(-1, length)
-    width = length - 1 - (data[first - 1] == 13)
-    if (rows[:, width:] != rows[0, width:]).any():
-        return None
-    w = -(-width // N_COLUMNS)  # field width; the first field may be short (separators between fields)
-    pad = w * N_COLUMNS - width
-    if pad > w - 3:
-        return None
-    dot = data.find(b".", 0, w - pad) + pad
-    k = w - dot - 1  # digits after the point
-    if dot < 2 or not 0 < k <= 8 or w > 17:  # <= 15 digits: the integer mantissa is exact in float64
-        return None
-    cols = np.full((w, len(rows) * N_COLUMNS), 32, np.uint8)  # cols[c]: character c of every field
-    fields = cols.reshape(w, len(rows), N_COLUMNS)
-    fields[pad:, :, 0] = rows[:, : w - pad].T
-    fields[:, :, 1:] = rows[:, w - pad : width].reshape(len(rows), -1, w).transpose(2, 0, 1)
-    if (cols[0] != 32).any() or (cols[dot] != 46).any():
-        return None
-    mant = np.zeros(cols.shape[1])
-    neg = np.zeros(cols.shape[1], bool)
-    started = np.zeros(cols.shape[1], bool)  # a sign or a digit seen
-    for c in range(1, w):
-        if c == dot:
-            continue
-        digit = cols[c] - np.uint8(48)
-        isdig = digit < 10
-        if c > dot or c == dot - 1:
-            if not isdig.all():
-                return None
-        else:
-            minus = cols[c] == 45
-            if not (isdig | minus | (cols[c] == 32)).all() or (started & ~isdig).any():
-                return None
-            neg |= minus
-            started |= isdig | minus
-        mant = mant * 10.0 + np.where(isdig, digit, 0)
-    val = mant / 10.0**k  # exact integer / exact power of ten: correctly rounded, as float() would
-    val[neg] *= -1.0
-    return val.reshape(len(rows), N_COLUMNS)
-
-
 def _data_lines(data: bytes) -> list[bytes]:
     lines = data.splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     return lines
-
-
-def _parse_split(data: bytes) -> np.ndarray | None:
-    """General path: split every line, check 76 fields each, convert; None on any problem."""
-    rows = [line.split() for line in _data_lines(data)]
-    if not rows or any(len(r) != N_COLUMNS for r in rows):
-        return None
-    try:
-        return np.array(rows, dtype=np.float64)
-    except ValueError:
-        return None
 
 
 def _parse_slow(path: Path, data: bytes) -> np.ndarray:
