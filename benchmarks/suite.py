@@ -13,7 +13,7 @@ with its baseline, interleaved where the two are short.
    saved filterpy states, re-run from each late sample). filterpy is timed on a subset of the very same runs
    (same network draws), per filter step, and scaled to the full run's steps; the subset also gives a one-thread
    ratio on identical work, interleaved run by run. Targets: ≥ 30× and the full run under 60 s.
-3. **Pipeline** (from a source checkout, unless ``--no-live``): ``benchmarks/live.py`` (30 Hz end-to-end
+3. **Pipeline** (unless ``--no-live``): ``benchmarks/live.py`` (30 Hz end-to-end
    latency beside a raw TCP socket), ``benchmarks/khz.py`` (one session at 1 kHz) and
    ``benchmarks/sessions.py`` (sessions per patient-estimator), each ``--json`` in a subprocess.
 """

@@ -162,19 +162,12 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, fewer steps and repeats")
 
 
-def source_checkout() -> Path | None:
-    """The source checkout this ``tikf`` runs from (an editable install): the folder holding ``benchmarks/``
-    beside ``services/``; None for an installed package."""
-    root = Path(__file__).resolve().parents[3]
-    return root if (root / "benchmarks" / "suite.py").is_file() and (root / "pyproject.toml").is_file() else None
-
-
 def cmd_bench(args) -> int:
-    root = source_checkout()
-    if root is None:
-        raise TikfError(f"bench: no source checkout beside this tikf ({Path(__file__).resolve().parents[3]} holds "
-                        "no benchmarks/): the benchmarks are not part of the installed package; clone the "
-                        "repository, `pip install -e .` in it and run `tikf bench` there")
+    root = Path(__file__).resolve().parents[3]  # the source checkout, for an editable install
+    if not (root / "benchmarks" / "suite.py").is_file():
+        raise TikfError(f"bench: no source checkout beside this tikf ({root} holds no benchmarks/): the "
+                        "benchmarks are not part of the installed package; clone the repository, "
+                        "`pip install -e .` in it and run `tikf bench` there")
     if str(root) not in sys.path:
         sys.path.insert(0, str(root))
     from benchmarks.suite import run
