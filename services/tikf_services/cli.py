@@ -46,7 +46,8 @@ DELEGATED = {
     "certs": ("tikf_services.security", "make certificates and secured Zenoh configs (make-certs, write-configs)"),
     "router": ("tikf_services.router", "service: the Zenoh router"),
     "surgeon-console": ("tikf_services.surgeon_console", "service: the master's samples and trial announcements"),
-    "network-shaper": ("tikf_services.network_shaper", "service: delay, jitter and loss on each packet"),
+    "network-shaper": ("tikf_services.network_shaper", "service: delay, jitter and loss on each packet, per link"),
+    "patient-robot": ("tikf_services.patient_robot", "service: executes the newest command received, reports back"),
     "patient-estimator": ("tikf_services.patient_estimator", "service: the delay-aware filter in real time"),
     "monitor": ("tikf_services.monitor", "service: live accuracy, report, dashboard, recording"),
 }

@@ -15,21 +15,24 @@ from typing import Annotated, ClassVar, Literal
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-VERSION = 1
+VERSION = 2
 PREFIX = "tikf"
 
-# streams under tikf/<session>/
-MTM_RAW = "mtm/raw"  # surgeon-console → network-shaper: master samples
-PSM_RAW = "psm/raw"  # surgeon-console (as the patient-side robot's sensor) → shaper, monitor (truth)
-MTM_NET = "mtm/net"  # network-shaper → patient-estimator: master samples after the network
-PSM_NET = "psm/net"  # network-shaper → patient-estimator, monitor: PSM samples after the network
-ESTIMATE = "estimate"  # patient-estimator → monitor
+# streams under tikf/<session>/ — the two-way loop: surgeon side (console, estimator), patient side (robot)
+MTM_RAW = "mtm/raw"  # surgeon-console → network-shaper (forward link) and the patient-estimator (local): commands
+MTM_NET = "mtm/net"  # network-shaper → patient-robot: the commands as the forward link delivers them
+PSM_RAW = "psm/raw"  # patient-robot → network-shaper (backward link): PSM samples with the command they had applied
+PSM_NET = "psm/net"  # network-shaper → patient-estimator, monitor: the PSM samples after the backward link
+TRUTH = "truth"  # patient-robot → monitor only (outside the shaped path): where the instrument actually is
+ESTIMATE = "estimate"  # patient-estimator → monitor: now, commanded, and the baselines beside them
 CONTROL = "control"  # surgeon-console → everyone: trial start / end
 STATS = "stats"  # every service: tikf/<session>/stats/<service>
-SHAPER_SET = "shaper/set"  # anyone allowed → network-shaper: new condition at run time
+SHAPER_SET = "shaper/set"  # the operator → network-shaper: a new condition of a link at run time
 ALIVE = "alive"  # liveliness tokens: tikf/<session>/alive/<service>
 
-SERVICES = ("router", "surgeon-console", "network-shaper", "patient-estimator", "monitor")
+SERVICES = ("router", "surgeon-console", "network-shaper", "patient-robot", "patient-estimator", "monitor")
+BACKWARD, FORWARD = 0, 1  # the links: PSM samples patient → surgeon, commands surgeon → patient (seed streams)
+LINKS = {BACKWARD: "backward", FORWARD: "forward"}
 
 MAX_PAYLOAD_BYTES = 64 * 1024
 # sample times beyond ~11.6 days or publish times outside 2020..2100 are absurd
@@ -64,12 +67,12 @@ Session = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
     STREAM: ClassVar[str] = ""
-    v: Literal[1] = VERSION
+    v: Literal[2] = VERSION
     session: Session
 
 
 class MtmSample(_Msg):
-    """One master sample: both MTM arms, 19 columns each (JIGSAWS columns 1–38)."""
+    """One master sample — a command to the robot: both MTM arms, 19 columns each (JIGSAWS columns 1–38)."""
 
     STREAM: ClassVar[str] = MTM_RAW
     seq: SeqNo  # the sample index k in the trial
@@ -80,31 +83,57 @@ class MtmSample(_Msg):
 
 
 class PsmSample(_Msg):
-    """One patient-side sensor sample: both PSM arms, 19 columns each (JIGSAWS columns 39–76)."""
+    """One patient-side sensor sample: both PSM arms, 19 columns each (JIGSAWS columns 39–76), taken at the robot's
+    tick ``seq`` while command ``command_seq`` was in force (the echo the surgeon side learns the forward link from).
+    """
 
     STREAM: ClassVar[str] = PSM_RAW
-    seq: SeqNo
+    seq: SeqNo  # the robot's tick
+    command_seq: SeqNo  # the command in force at that tick
     sample_time_ns: SampleTime
     publish_time_ns: WallTime
     psm: list[Finite] = Field(min_length=38, max_length=38)
     injected_delay_ns: int = Field(0, ge=0, le=60 * 10**9)
 
 
+class Truth(_Msg):
+    """Where the instrument actually is at the robot's tick ``seq`` (command ``command_seq`` in force), and where it
+    would be had every command arrived (``psm_commanded``, the recording at ``seq``): for the monitor only."""
+
+    STREAM: ClassVar[str] = TRUTH
+    seq: SeqNo
+    command_seq: SeqNo
+    sample_time_ns: SampleTime
+    publish_time_ns: WallTime
+    psm: list[Finite] = Field(min_length=38, max_length=38)
+    psm_commanded: list[Finite] = Field(min_length=38, max_length=38)
+
+
 STALE = 1  # Estimate.flags bit: the newest measurement is older than watchdog_ms
 NO_DATA = 2  # no trial running / no measurement yet
 
 
+Pos = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
 class Estimate(_Msg):
-    """The estimator's output for one tick: the instrument position at sample ``step``."""
+    """The estimator's output for tick ``step`` (the surgeon side): ``pos`` — where the instrument is now (the
+    commands sent since still in flight) — and ``commanded_pos``, where it will be once they are executed; beside
+    them what a display would show without an estimator: ``zoh_pos`` (the newest sample) and ``dr_pos`` (it plus the
+    master's motion since)."""
 
     STREAM: ClassVar[str] = ESTIMATE
     seq: SeqNo  # tick counter
-    step: SeqNo  # sample index the estimate is for
+    step: SeqNo  # the tick (sample index) the estimate is for
     sample_time_ns: SampleTime
     publish_time_ns: WallTime
     filter: Literal["tikf", "paper", "zoh"]
-    pos: list[Finite] = Field(min_length=3, max_length=3)  # metres
-    var: list[Finite] = Field(min_length=3, max_length=3)  # m², diag(C P Cᵀ)
+    pos: Pos  # metres: now
+    var: Pos  # m²: its variance per axis (calibrated)
+    commanded_pos: Pos  # metres
+    commanded_var: Pos  # m²
+    zoh_pos: Pos  # metres
+    dr_pos: Pos  # metres
     age_ms: Finite  # age of the newest measurement at this tick
     flags: int = Field(0, ge=0)
     late_ns: int = Field(0, ge=-10**12, le=10**12)  # tick start minus its schedule
@@ -155,12 +184,12 @@ class ShaperSet(_Msg):
     """A new network condition for the shaper at run time (a :class:`tikf.network.Condition` as a dict)."""
 
     STREAM: ClassVar[str] = SHAPER_SET
-    path: Literal["feedback", "command", "both"] = "both"
+    path: Literal["backward", "forward", "both"] = "both"
     condition: dict
     publish_time_ns: WallTime
 
 
-MESSAGES = (MtmSample, PsmSample, Estimate, TrialControl, ServiceStats, ShaperSet)
+MESSAGES = (MtmSample, PsmSample, Truth, Estimate, TrialControl, ServiceStats, ShaperSet)
 
 
 def encode(msg: _Msg) -> bytes:
@@ -168,15 +197,15 @@ def encode(msg: _Msg) -> bytes:
     return msgpack.packb(msg.model_dump(), use_bin_type=True)
 
 
-def encode_estimate(session: str, seq: int, step: int, sample_time_ns: int, publish_time_ns: int, filter: str,
-                    pos: list[float], var: list[float], age_ms: float, flags: int, late_ns: int, compute_ns: int,
-                    trial: str) -> bytes:
-    """The bytes of ``encode(Estimate(...))`` without building the model, for the estimator's hot path (its
-    fields come from the estimator itself; tests check both give the same bytes and that it decodes)."""
-    return msgpack.packb({"v": VERSION, "session": session, "seq": seq, "step": step,
-                          "sample_time_ns": sample_time_ns, "publish_time_ns": publish_time_ns, "filter": filter,
-                          "pos": pos, "var": var, "age_ms": age_ms, "flags": flags, "late_ns": late_ns,
-                          "compute_ns": compute_ns, "trial": trial}, use_bin_type=True)
+def encode_fields(cls: type[_Msg], session: str, **fields) -> bytes:
+    """The bytes of ``encode(cls(session=session, **fields))`` without building (or validating) the model, for the
+    real-time loops whose fields come from the service itself (tests check both give the same bytes); a field left
+    out takes its default."""
+    doc = {"v": VERSION, "session": session}
+    for name, f in cls.model_fields.items():
+        if name not in doc:
+            doc[name] = fields[name] if name in fields else f.get_default(call_default_factory=True)
+    return msgpack.packb(doc, use_bin_type=True)
 
 
 def decode(cls: type[_Msg], payload: bytes, session: str | None = None):

@@ -39,12 +39,15 @@ def live_dashboard():
             t = time.time_ns()
             psm = [0.0] * 38
             psm[19:22] = [0.01 * math.sin(k / 10), 0.01 * math.cos(k / 13), 0.001 * (k % 20)]
-            m = wire.PsmSample(session="demo", seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t, psm=psm)
-            e = wire.Estimate(session="demo", seq=k, step=k, sample_time_ns=k * 33_333_333, publish_time_ns=t,
-                              filter="tikf", pos=[psm[19] + 1e-4, psm[20], psm[21]], var=[1e-9] * 3, age_ms=0.0,
-                              trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
+            common = dict(session="demo", seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t)
+            m = wire.PsmSample(**common, command_seq=k, psm=psm)
+            truth = wire.Truth(**common, command_seq=k, psm=psm, psm_commanded=psm)
+            y = [psm[19] + 1e-4, psm[20], psm[21]]
+            e = wire.Estimate(**common, step=k, filter="tikf", pos=y, var=[1e-9] * 3, commanded_pos=y,
+                              commanded_var=[1e-9] * 3, zoh_pos=[psm[19] - 2e-3, psm[20], psm[21]], dr_pos=y,
+                              age_ms=0.0, trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
             with lock:
-                core.on_truth(m, t)
+                core.on_truth(truth, t)
                 if k % 5:
                     core.on_net_psm(m.model_copy(update={"injected_delay_ns": 7_000_000}), t + 7_000_000)
                 core.on_estimate(e, t + 20_000_000)

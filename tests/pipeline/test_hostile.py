@@ -20,21 +20,24 @@ from tikf_services.launch import TIKF, free_port
 SESSION = "x"
 PER_KEY = 10_000
 # every key some service subscribes to, and which services receive it
-KEYS = {wire.PSM_RAW: {"network-shaper", "monitor"}, wire.MTM_RAW: {"network-shaper"},
-        wire.PSM_NET: {"patient-estimator", "monitor"}, wire.MTM_NET: {"patient-estimator", "monitor"},
-        wire.CONTROL: {"network-shaper", "patient-estimator", "monitor"}, wire.SHAPER_SET: {"network-shaper"},
-        wire.ESTIMATE: {"monitor"}, f"{wire.STATS}/intruder": {"monitor"}}
+KEYS = {wire.PSM_RAW: {"network-shaper"}, wire.MTM_RAW: {"network-shaper", "patient-estimator"},
+        wire.PSM_NET: {"patient-estimator", "monitor"}, wire.MTM_NET: {"patient-robot", "monitor"},
+        wire.TRUTH: {"monitor"}, wire.CONTROL: {"network-shaper", "patient-robot", "patient-estimator", "monitor"},
+        wire.SHAPER_SET: {"network-shaper"}, wire.ESTIMATE: {"monitor"}, f"{wire.STATS}/intruder": {"monitor"}}
 
 
 def payloads(n: int, seed: int) -> list[bytes]:
     """Random bytes and crafted near-misses of every message (all must be refused)."""
     rng = np.random.default_rng(seed)
     now = time.time_ns()
-    base = wire.PsmSample(session=SESSION, seq=1, sample_time_ns=0, publish_time_ns=now, psm=[0.0] * 38).model_dump()
+    base = wire.PsmSample(session=SESSION, seq=1, command_seq=1, sample_time_ns=0, publish_time_ns=now,
+                          psm=[0.0] * 38).model_dump()
+    zero = [0.0] * 3
     est = wire.Estimate(session=SESSION, seq=1, step=1, sample_time_ns=0, publish_time_ns=now, filter="tikf",
-                        pos=[0.0] * 3, var=[0.0] * 3, age_ms=0.0).model_dump()
+                        pos=zero, var=zero, commanded_pos=zero, commanded_var=zero, zoh_pos=zero, dr_pos=zero,
+                        age_ms=0.0).model_dump()
     crafted = [
-        {**base, "v": 2}, {**base, "v": "1"}, {**base, "session": "other"}, {**base, "psm": [math.nan] * 38},
+        {**base, "v": 1}, {**base, "v": "2"}, {**base, "session": "other"}, {**base, "psm": [math.nan] * 38},
         {**base, "psm": [math.inf] * 38}, {**base, "psm": [0.0] * 39}, {**base, "psm": "x"}, {**base, "seq": -1},
         {**base, "seq": 2**60}, {**base, "seq": 1.5}, {**base, "publish_time_ns": 0},
         {**base, "publish_time_ns": 2**62},
@@ -70,7 +73,7 @@ def _start(name, *args, log_dir=None):
 
 
 def test_ten_thousand_hostile_payloads_per_key(tmp_path):
-    """With a trial running, 10,000 random and crafted payloads on each of the 8 subscribed keys: no service
+    """With a trial running, 10,000 random and crafted payloads on each of the 9 subscribed keys: no service
     crashes, every payload is counted as rejected by every service that receives it, and the live accuracy
     still matches the offline evaluation of the same trial, condition and seed."""
     from tikf.data.source import select_trial
@@ -78,6 +81,8 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     from tikf.model import default_model
     from tikf.network import Condition
     from tikf_services.config import ServiceConfig
+    from tikf_services.patient_estimator import EstimatorConfig
+    from tikf_services.patient_robot import RobotConfig
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -86,6 +91,7 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     procs = [_start("router", "--session", SESSION, "--listen", ep, *RT, log_dir=tmp_path)]
     time.sleep(0.5)
     procs += [_start("network-shaper", *common, *RT, log_dir=tmp_path),
+              _start("patient-robot", *common, "--duration-s", "50", *RT, log_dir=tmp_path),
               _start("patient-estimator", *common, *RT, log_dir=tmp_path),
               _start("monitor", *common, "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials", "1",
                      log_dir=tmp_path)]
@@ -108,7 +114,7 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     sub = s.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/*"), on_stats)
     try:
         deadline = time.monotonic() + 60
-        targets = ("network-shaper", "patient-estimator", "monitor")
+        targets = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
         while time.monotonic() < deadline and not all(t in stats for t in targets):
             time.sleep(0.2)
         duration = 50
@@ -132,7 +138,7 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
         expected = {t: PER_KEY * sum(t in rx for rx in KEYS.values()) for t in targets}
         got = {t: rejected(t) - before[t] for t in targets}
         assert got == expected, (got, expected, blast_s)
-        procs[3].wait(duration + 30)
+        procs[4].wait(duration + 30)
         report = json.loads((tmp_path / "report.json").read_text())
     finally:
         sub.undeclare()
@@ -146,7 +152,8 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
     trial = select_trial(duration_s=duration)
-    off = evaluate(default_model(), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0)
+    off = evaluate(default_model(), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
+                   tick_phase=EstimatorConfig().tick_phase, robot_phase=RobotConfig().robot_phase)
     # the stream of rejects costs CPU on a 2-core machine (ticks run a little late), not accuracy
     assert report["accuracy"]["fit_percent"] > 99.0
     assert abs(report["accuracy"]["fit_percent"] - off.runs[0].fit["tikf"]) <= 0.5
@@ -199,7 +206,8 @@ class _Shaper:
             time.sleep(0.05)
 
     def sample(self, seq: int) -> bytes:
-        return wire.encode(wire.PsmSample(session=SESSION, seq=seq, sample_time_ns=0, publish_time_ns=time.time_ns(),
+        return wire.encode(wire.PsmSample(session=SESSION, seq=seq, command_seq=seq, sample_time_ns=0,
+                                          publish_time_ns=time.time_ns(),
                                           psm=[0.0] * 38))
 
     @staticmethod

@@ -87,7 +87,7 @@ def _wait_alive(s, names, timeout=30):
     raise AssertionError(f"not alive: {set(names) - alive}")
 
 
-SERVICES = ("network-shaper", "patient-estimator", "monitor", "surgeon-console")
+SERVICES = ("network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console")
 STATE: dict = {}
 
 
@@ -98,7 +98,8 @@ def pipeline():
     procs = [_start("router", "--session", "h", "--listen", ep)]
     common = ["--session", "h", "--connect", ep]
     http = f"127.0.0.1:{free_port()}"
-    procs += [_start("network-shaper", *common), _start("patient-estimator", *common),
+    procs += [_start("network-shaper", *common), _start("patient-robot", *common, "--duration-s", "4"),
+              _start("patient-estimator", *common),
               _start("monitor", *common, "--no-display", "--report-dir", "/tmp/tikf-test-monitor-h", "--http", http),
               _start("surgeon-console", *common, "--duration-s", "4", "--lead-s", "0.5")]
     s = _client(ep)
@@ -127,12 +128,13 @@ def test_hostile_payloads_are_counted_not_fatal(pipeline):
     receives them, and no service crashes."""
     _, s, procs = pipeline
     now = time.time_ns()
-    good = wire.PsmSample(session="h", seq=1, sample_time_ns=0, publish_time_ns=now, psm=[0.0] * 38).model_dump()
+    good = wire.PsmSample(session="h", seq=1, command_seq=1, sample_time_ns=0, publish_time_ns=now,
+                          psm=[0.0] * 38).model_dump()
     payloads = [b"", b"\xc1", os.urandom(64), msgpack.packb([1, 2]), msgpack.packb({**good, "v": 9}),
                 msgpack.packb({**good, "psm": [float("nan")] * 38}), msgpack.packb({**good, "publish_time_ns": 1}),
                 msgpack.packb({**good, "extra": True}), msgpack.packb({**good, "session": "other"})]
-    keys = [wire.PSM_RAW, wire.MTM_RAW, wire.PSM_NET, wire.MTM_NET, wire.CONTROL, wire.SHAPER_SET, wire.ESTIMATE,
-            f"{wire.STATS}/x"]
+    keys = [wire.PSM_RAW, wire.MTM_RAW, wire.PSM_NET, wire.MTM_NET, wire.TRUTH, wire.CONTROL, wire.SHAPER_SET,
+            wire.ESTIMATE, f"{wire.STATS}/x"]
     stats = {}
     sub = s.declare_subscriber("tikf/h/stats/*", lambda smp: stats.__setitem__(
         str(smp.key_expr).rsplit("/", 1)[1], wire.decode(wire.ServiceStats, smp.payload.to_bytes())))
@@ -151,9 +153,10 @@ def test_hostile_payloads_are_counted_not_fatal(pipeline):
         def rejected(svc):
             return sum(v for c, v in stats[svc].counters.items() if c.startswith("rejected_"))
         n = rounds * len(payloads)
-        assert rejected("network-shaper") >= 3 * n  # psm/raw, mtm/raw, control (+ shaper/set)
-        assert rejected("patient-estimator") >= 3 * n  # psm/net, mtm/net, control
-        assert rejected("monitor") >= 5 * n
+        assert rejected("network-shaper") >= 4 * n  # psm/raw, mtm/raw, control, shaper/set
+        assert rejected("patient-robot") >= 2 * n  # mtm/net, control
+        assert rejected("patient-estimator") >= 3 * n  # mtm/raw, psm/net, control
+        assert rejected("monitor") >= 6 * n  # truth, psm/net, mtm/net, control, estimate, stats
     finally:
         sub.undeclare()
 
@@ -170,15 +173,15 @@ def test_condition_changes_at_run_time_and_sessions_are_isolated(pipeline):
             s.declare_subscriber("tikf/h/stats/network-shaper", lambda smp: stats.__setitem__(
                 "shaper", wire.decode(wire.ServiceStats, smp.payload.to_bytes())))]
     try:
-        msg = wire.ShaperSet(session="h", path="feedback", condition={"delay_ms": 42.0, "loss": 0.05},
+        msg = wire.ShaperSet(session="h", path="backward", condition={"delay_ms": 42.0, "loss": 0.05},
                              publish_time_ns=time.time_ns())
         s.put("tikf/h/shaper/set", wire.encode(msg))
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and (stats.get("shaper") is None
-                                               or stats["shaper"].gauges.get("feedback_delay_ms") != 42.0):
+                                               or stats["shaper"].gauges.get("backward_delay_ms") != 42.0):
             time.sleep(0.1)
         g = stats["shaper"].gauges
-        assert g["feedback_delay_ms"] == 42.0 and g["feedback_loss"] == 0.05
+        assert g["backward_delay_ms"] == 42.0 and g["backward_loss"] == 0.05 and g["forward_delay_ms"] == 0.0
         assert stats["shaper"].counters.get("condition_changes") == 1
         time.sleep(1.0)
         assert got["other"] == 0
@@ -201,7 +204,8 @@ def test_demo_ctrl_c_stops_every_child(tmp_path):
     _, err = p.communicate(timeout=30)
     assert p.returncode == 130 and "Traceback" not in err
     pids = json.loads((out / "children.json").read_text())
-    assert set(pids) == {"router", "network-shaper", "patient-estimator", "monitor", "surgeon-console"}
+    assert set(pids) == {"router", "network-shaper", "patient-robot", "patient-estimator", "monitor",
+                         "surgeon-console"}
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

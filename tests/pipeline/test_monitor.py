@@ -30,18 +30,26 @@ def ctl(event="start", n=100, rate=100.0, arm="right", trial="t1", run_=0, start
                              publish_time_ns=start, arm=arm, run=run_)
 
 
-def psm(k, pub, pos=None, arm="right", cls=wire.PsmSample):
+def psm(k, pub, pos=None, arm="right", cls=wire.Truth):
+    """Sample k as ``cls``: the truth (default; the command in force is k, as on a perfect forward link), a PSM
+    sample or a master sample."""
     vals = [9.0] * 38
     sl = slice(0, 3) if arm == "left" else slice(19, 22)
     vals[sl] = truth_pos(k) if pos is None else pos
+    common = dict(session=S, seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub)
     if cls is wire.MtmSample:
-        return cls(session=S, seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, mtm=vals)
-    return cls(session=S, seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, psm=vals)
+        return cls(**common, mtm=vals)
+    if cls is wire.Truth:
+        return cls(**common, command_seq=k, psm=vals, psm_commanded=vals)
+    return cls(**common, command_seq=k, psm=vals)
 
 
-def est(k, pos, flags=0, late_ns=0, trial="t1"):
+def est(k, pos, flags=0, late_ns=0, trial="t1", var=(0.0,) * 3, zoh=None):
+    """The estimate of tick k: ``pos`` now and commanded, ``zoh`` (default: pos) as zoh and dr."""
+    z = pos if zoh is None else zoh
     return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS, publish_time_ns=T0 + k * 10 * MS,
-                         filter="tikf", pos=pos, var=[0.0] * 3, age_ms=0.0, flags=flags, late_ns=late_ns, trial=trial)
+                         filter="tikf", pos=pos, var=list(var), commanded_pos=pos, commanded_var=list(var), zoh_pos=z,
+                         dr_pos=z, age_ms=0.0, flags=flags, late_ns=late_ns, trial=trial)
 
 
 def pub(k):
@@ -119,7 +127,7 @@ def test_network_loss_delay_reorder_duplicates():
     for k in range(100):
         core.on_truth(psm(k, pub(k)), pub(k))
     for k in order + [50]:
-        core.on_net_psm(psm(k, pub(k)), pub(k) + (10 if k % 2 else 30) * MS)
+        core.on_net_psm(psm(k, pub(k), cls=wire.PsmSample), pub(k) + (10 if k % 2 else 30) * MS)
     fb = core.report()["network"]["feedback"]
     assert fb["loss"] == pytest.approx(0.02) and fb["loss_basis"] == 100
     assert (fb["received"], fb["distinct"], fb["reordered"], fb["duplicates"]) == (99, 98, 1, 1)
@@ -134,7 +142,7 @@ def test_live_loss_counts_only_seqs_old_enough():
     for k in range(100):  # truth every 10 ms; net arrives for the first 50 only
         core.on_truth(psm(k, pub(k)), pub(k))
         if k < 50:
-            core.on_net_psm(psm(k, pub(k)), pub(k) + MS)
+            core.on_net_psm(psm(k, pub(k), cls=wire.PsmSample), pub(k) + MS)
     assert core.snapshot(pub(99))["loss"] == 0.0  # seqs 0..49 are old enough, all arrived
     assert core.snapshot(pub(99) + 10**9)["loss"] == pytest.approx(0.5)
 
@@ -187,20 +195,27 @@ def stats(service, pid=1, **counters):
 
 
 def test_accounting_counts_since_trial_start():
-    """Accounting takes the console/shaper/estimator counters minus their values at the trial's start
-    (a new pid means a restarted service, counted from zero); only the estimator's refusals of well-formed PSM
-    samples count as rejected (garbage on the wire is not part of the stream)."""
+    """Accounting takes the robot/shaper/estimator counters (feedback) and the console/shaper/robot counters
+    (commands, ``forward``) minus their values at the trial's start (a new pid means a restarted service, counted
+    from zero); only the receiver's refusals of well-formed samples count as rejected (garbage on the wire is not
+    part of the stream)."""
     core = MonitorCore()
-    core.on_stats(stats("surgeon-console", published_psm=100))
-    core.on_stats(stats("network-shaper", dropped_psm=7))
+    core.on_stats(stats("patient-robot", published_psm=100, received_mtm=90))
+    core.on_stats(stats("network-shaper", dropped_psm=7, dropped_mtm=3))
+    core.on_stats(stats("surgeon-console", published_mtm=100))
     core.on_control(ctl(), T0)
-    core.on_stats(stats("surgeon-console", published_psm=200))
-    core.on_stats(stats("network-shaper", dropped_psm=12))
+    core.on_stats(stats("patient-robot", published_psm=200, received_mtm=185, rejected_future_mtm=1))
+    core.on_stats(stats("network-shaper", dropped_psm=12, dropped_mtm=7))
+    core.on_stats(stats("surgeon-console", published_mtm=200))
     core.on_stats(stats("patient-estimator", pid=2, received_psm=93, rejected_schema=5, rejected_duplicate_psm=1,
                         rejected_future_psm=1, rejected_future_mtm=4))
-    assert core.report()["accounting"] == {"published": 100, "delivered": 93, "dropped_by_shaper": 5,
-                                           "rejected": 2, "unaccounted": 0}
-    assert core.report()["services"]["network-shaper"]["counters"] == {"dropped_psm": 12}
+    acct = core.report()["accounting"]
+    assert {k: v for k, v in acct.items() if k != "forward"} == {"published": 100, "delivered": 93,
+                                                                 "dropped_by_shaper": 5, "rejected": 2,
+                                                                 "unaccounted": 0}
+    assert acct["forward"] == {"published": 100, "delivered": 95, "dropped_by_shaper": 4, "rejected": 1,
+                               "unaccounted": 0}
+    assert core.report()["services"]["network-shaper"]["counters"] == {"dropped_psm": 12, "dropped_mtm": 7}
 
 
 def test_trials_in_a_row():
@@ -244,7 +259,7 @@ def test_write_report_writes_both_files_atomically(tmp_path):
     and leaves no temporary file behind."""
     r = trial_core(offset=(0.003, 0.004, 0.0)).report()
     j, m = write_report(r, tmp_path / "out")
-    assert json.loads(j.read_text()) == r and "| RMSE | 5.000 mm |" in m.read_text()
+    assert json.loads(j.read_text()) == r and "| 5.000 mm | 5.000 mm |" in m.read_text()
     assert (tmp_path / "out" / "report-0.json").is_file() and (tmp_path / "out" / "report-0.md").is_file()
     before = j.read_text()
     with pytest.raises(ValueError):
@@ -305,7 +320,7 @@ def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/2
         up = threading.Event()
         sub = sess.declare_subscriber(wire.key(S, f"{wire.STATS}/monitor"), lambda _s: up.set())
         tokens = [sess.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/{name}"))
-                  for name in ("surgeon-console", "network-shaper", "patient-estimator")]
+                  for name in ("surgeon-console", "network-shaper", "patient-robot", "patient-estimator")]
         th.start()
         assert up.wait(10), "the monitor never published its stats"
         if before:
@@ -316,18 +331,18 @@ def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/2
         time.sleep(0.2)
         pubs = [time.time_ns() for _ in range(n)]
         for k in range(n):
-            put(wire.PSM_RAW, psm(k, pubs[k]))
+            put(wire.TRUTH, psm(k, pubs[k]))
         net = [k for k in range(n) if k not in (10, 20, 30)]
         if n > 41:
             i, j = net.index(40), net.index(41)
             net[i], net[j] = 41, 40
         for k in net + [50]:
-            put(wire.PSM_NET, psm(k, pubs[k] - 20 * MS))
+            put(wire.PSM_NET, psm(k, pubs[k] - 20 * MS, cls=wire.PsmSample))
             put(wire.MTM_NET, psm(k, pubs[k] - 20 * MS, cls=wire.MtmSample))
         for k in range(n):
             put(wire.ESTIMATE, est(k, list(np.add(truth_pos(k), (0.001, 0, 0))), trial="live",
                                    flags=wire.STALE if 5 <= k < 10 else 0))
-        for svc, counters in (("surgeon-console", {"published_psm": n}), ("network-shaper", {"dropped_psm": 3}),
+        for svc, counters in (("patient-robot", {"published_psm": n}), ("network-shaper", {"dropped_psm": 3}),
                               ("patient-estimator", {"received_psm": n - 3})):
             put(f"{wire.STATS}/{svc}", stats(svc, **counters))
         time.sleep(0.3)
@@ -356,15 +371,15 @@ def test_run_live_trial_writes_report_and_exits(router, tmp_path):
     assert fb["loss"] == pytest.approx(3 / 60) and (fb["reordered"], fb["duplicates"]) == (1, 1)
     assert 20.0 <= fb["delay_ms"]["p50"] < 500.0 and r["network"]["command"]["distinct"] == 57
     assert [(i["start_step"], i["end_step"]) for i in r["stale"]["intervals"]] == [(5, 9)]
-    assert r["accounting"] == {"published": 60, "delivered": 57, "dropped_by_shaper": 3, "rejected": 0,
-                               "unaccounted": 0}
+    assert {k: v for k, v in r["accounting"].items() if k != "forward"} == {
+        "published": 60, "delivered": 57, "dropped_by_shaper": 3, "rejected": 0, "unaccounted": 0}
     assert all(r["liveliness"][s]["alive"] for s in MonitorConfig().expect_services)
 
 
 def test_run_counts_garbage_as_rejected(router, tmp_path):
     """Garbage bytes on every subscribed key are counted as rejected (by reason and stream) and do not stop
     the monitor, which still reports the trial that follows."""
-    streams = [wire.PSM_RAW, wire.PSM_NET, wire.MTM_NET, wire.ESTIMATE, wire.CONTROL, f"{wire.STATS}/x"]
+    streams = [wire.TRUTH, wire.PSM_NET, wire.MTM_NET, wire.ESTIMATE, wire.CONTROL, f"{wire.STATS}/x"]
 
     def garbage(sess):
         for stream in streams:

@@ -33,7 +33,15 @@ def pos(k: int) -> list[float]:
 def psm(k: int, pub: int, session: str = S) -> wire.PsmSample:
     vals = [0.5] * 38
     vals[19:22] = pos(k)
-    return wire.PsmSample(session=session, seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, psm=vals)
+    return wire.PsmSample(session=session, seq=k, command_seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub,
+                          psm=vals)
+
+
+def truth(k: int, pub: int) -> wire.Truth:
+    vals = [0.5] * 38
+    vals[19:22] = pos(k)
+    return wire.Truth(session=S, seq=k, command_seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, psm=vals,
+                      psm_commanded=vals)
 
 
 def mtm(k: int, pub: int, delay_ns: int = 0) -> wire.MtmSample:
@@ -42,9 +50,10 @@ def mtm(k: int, pub: int, delay_ns: int = 0) -> wire.MtmSample:
 
 
 def est(k: int, pub: int, flags: int = 0, trial: str = "rec-trial") -> wire.Estimate:
+    y = [p + (0.001 if i == 0 else 0.0) for i, p in enumerate(pos(k))]
     return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, filter="tikf",
-                         pos=[p + (0.001 if i == 0 else 0.0) for i, p in enumerate(pos(k))], var=[1e-6] * 3,
-                         age_ms=12.5, flags=flags, late_ns=k * 1000, compute_ns=20_000, trial=trial)
+                         pos=y, var=[1e-6] * 3, commanded_pos=y, commanded_var=[1e-6] * 3, zoh_pos=pos(k),
+                         dr_pos=pos(k), age_ms=12.5, flags=flags, late_ns=k * 1000, compute_ns=20_000, trial=trial)
 
 
 def ctl(event: str, n: int, start: int, pub: int) -> wire.TrialControl:
@@ -60,13 +69,14 @@ def stats(svc: str, pub: int, **counters) -> wire.ServiceStats:
 
 
 def shaper_set(pub: int) -> wire.ShaperSet:
-    return wire.ShaperSet(session=S, path="feedback", condition={"name": "lossy", "delay_ms": 20.0, "loss": 0.1},
+    return wire.ShaperSet(session=S, path="backward", condition={"name": "lossy", "delay_ms": 20.0, "loss": 0.1},
                           publish_time_ns=pub)
 
 
 def one_of_each(t: int = T0) -> list[tuple[str, object]]:
     """(stream, message) for every wire message type on every stream it travels on."""
     return [(wire.CONTROL, ctl("start", 10, t, t)), (wire.PSM_RAW, psm(0, t + 1)), (wire.PSM_NET, psm(0, t + 1)),
+            (wire.TRUTH, truth(0, t + 1)),
             (wire.MTM_RAW, mtm(0, t + 2)), (wire.MTM_NET, mtm(0, t + 2, delay_ns=7 * MS)),
             (wire.ESTIMATE, est(0, t + 3, flags=wire.STALE)), (f"{wire.STATS}/network-shaper",
                                                              stats("network-shaper", t + 4, dropped_psm=3)),
@@ -202,7 +212,8 @@ t0, k = time.monotonic(), 0
 while True:
     now = time.time_ns()
     vals = [float(k)] * 38
-    msg = wire.PsmSample(session="kill", seq=k, sample_time_ns=k * 10**7, publish_time_ns=now, psm=vals)
+    msg = wire.PsmSample(session="kill", seq=k, command_seq=k, sample_time_ns=k * 10**7, publish_time_ns=now,
+                         psm=vals)
     record_sample(rec, "tikf/kill/psm/raw", wire.encode(msg), now)
     if k == 0:
         print("recording", flush=True)
@@ -342,13 +353,14 @@ def recorded(router_ep, tmp_path_factory):
             pubs[k] = time.time_ns()
             put(wire.MTM_RAW, mtm(k, pubs[k]))
             put(wire.PSM_RAW, psm(k, pubs[k]))
+            put(wire.TRUTH, truth(k, pubs[k]))
             time.sleep(0.002)
         for k in net:
             put(wire.PSM_NET, psm(k, pubs[k]))
             put(wire.MTM_NET, mtm(k, pubs[k], delay_ns=5 * MS))
         for k in range(n):
             put(wire.ESTIMATE, est(k, time.time_ns(), flags=wire.STALE if 8 <= k < 12 else 0))
-        for svc, counters in (("surgeon-console", {"published_psm": n}), ("network-shaper", {"dropped_psm": 2}),
+        for svc, counters in (("patient-robot", {"published_psm": n}), ("network-shaper", {"dropped_psm": 2}),
                               ("patient-estimator", {"received_psm": n - 2})):
             put(f"{wire.STATS}/{svc}", stats(svc, time.time_ns(), **counters))
         put(wire.SHAPER_SET, shaper_set(time.time_ns()))

@@ -34,12 +34,15 @@ def _mtm(seq: int) -> bytes:
 
 
 def _psm(seq: int) -> bytes:
-    return wire.encode(wire.PsmSample(session=S, seq=seq, sample_time_ns=seq, publish_time_ns=NOW, psm=[0.0] * 38))
+    return wire.encode(wire.PsmSample(session=S, seq=seq, command_seq=seq, sample_time_ns=seq, publish_time_ns=NOW,
+                                      psm=[0.0] * 38))
 
 
 def _estimate(seq: int) -> bytes:
+    zero = [0.0] * 3
     return wire.encode(wire.Estimate(session=S, seq=seq, step=seq, sample_time_ns=seq, publish_time_ns=NOW,
-                                     filter="tikf", pos=[0.0] * 3, var=[0.0] * 3, age_ms=0.0))
+                                     filter="tikf", pos=zero, var=zero, commanded_pos=zero, commanded_var=zero,
+                                     zoh_pos=zero, dr_pos=zero, age_ms=0.0))
 
 
 def _control(trial: str) -> bytes:
@@ -88,7 +91,7 @@ class Net:
         self.certs_dir = certs_dir
         self.port = free_port()
         self.endpoint = f"tls/127.0.0.1:{self.port}"
-        names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-sensor", "intruder")
+        names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-robot", "intruder")
         self.paths = security.write_configs(cfg_dir, self.endpoint, self.endpoint, certs_dir, services=names)
         self.sessions: list = []
 
@@ -137,10 +140,9 @@ def _publish(session, stream: str, payloads) -> None:
 
 
 def test_allowed_roles_reach_their_subscribers(net):
-    """With valid certificates the pipeline flows: console psm/raw and control → monitor and patient-sensor,
-    patient-sensor psm/raw → monitor, shaper psm/net → estimator, estimator estimate → monitor, and the monitor
-    sees every service's liveliness token."""
-    names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-sensor")
+    """With valid certificates the loop flows: console control → patient-robot, robot psm/raw → monitor, shaper
+    psm/net → estimator, estimator estimate → monitor, and the monitor sees every service's liveliness token."""
+    names = ("surgeon-console", "network-shaper", "patient-estimator", "monitor", "patient-robot")
     console, shaper, estimator, monitor, sensor = (net.client(n) for n in names)
     truth, est, net_psm = Inbox(wire.PsmSample), Inbox(wire.Estimate), Inbox(wire.PsmSample)
     ctl = Inbox(wire.TrialControl, "trial")
@@ -155,8 +157,7 @@ def test_allowed_roles_reach_their_subscribers(net):
     tokens = [s.liveliness().declare_token(wire.key(S, f"{wire.ALIVE}/{n}")) for n, s in zip(names, (
         console, shaper, estimator, monitor, sensor), strict=True)]
     time.sleep(SETTLE_S)
-    _publish(console, wire.PSM_RAW, [_psm(i) for i in range(4)])
-    _publish(sensor, wire.PSM_RAW, [_psm(100 + i) for i in range(4)])
+    _publish(sensor, wire.PSM_RAW, [_psm(i) for i in range(4)] + [_psm(100 + i) for i in range(4)])
     _publish(console, wire.CONTROL, [_control("t1")])
     _publish(shaper, wire.PSM_NET, [_psm(i) for i in range(4)])
     _publish(estimator, wire.ESTIMATE, [_estimate(i) for i in range(4)])
@@ -499,7 +500,7 @@ def test_write_configs_refuses_plain_tcp_and_addresses_missing_from_the_sans(cer
         security.write_configs(tmp_path, "tls/0.0.0.0:7447", "tls/198.18.0.9:7447", certs)
     paths = security.write_configs(tmp_path, "tls/127.0.0.1:7447", "tls/localhost:7447", certs)
     assert set(paths) == {"router", "surgeon-console", "network-shaper", "patient-estimator", "monitor",
-                          "patient-sensor", "operator"}
+                          "patient-robot", "operator"}
 
 
 def test_make_certs_script(tmp_path):

@@ -289,3 +289,38 @@ def test_impossible_echoes_are_ignored_in_bounded_work():
     assert ls[TW.LS_J] == 0 and ls[TW.LS_C] == 0
     assert TW.law_learn(law, ls, 100, 0, 100, 64)  # a real but extreme lag: counted in the last bin
     assert law[TW.NO, 10] == 100 - 10 and law[TW.NO, :10].sum() == 10
+
+
+def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
+    """The per-tick objects the live estimator runs on whole wire rows (SurgeonFilter, Baselines) give the offline
+    run's now, commanded, variances, zoh and dr exactly — the master row anywhere among the PSM rows (which come in
+    their order of arrival, with their echoes)."""
+    from tikf.filters import Arrivals, Baselines, SurgeonFilter
+
+    model = _model()
+    ar, raw, Z = _trial(model, N=200)
+    run = simulate(len(Z), DT_NS, Condition(delay_ms=70, jitter_ms=40, loss=0.2), (3, 4), profile="two-way")
+    off = run_loop(ar, raw, Z, run, history=24)
+    rng = np.random.default_rng(1)
+    in_cols, z_cols = np.array([30, 2, 17]), np.array([9, 0, 37])
+    wide_in, wide_z = rng.standard_normal((len(Z), 38)), rng.standard_normal((len(Z), 38))
+    wide_in[:, in_cols], wide_z[:, z_cols] = raw, Z
+    f, b = SurgeonFilter(model, history=24), Baselines(model, history=24)
+    f.start(0, raw[0], Z[0])
+    b.start(0, raw[0], Z[0])
+    arr = Arrivals(in_cols, z_cols, width=38, capacity=2)
+    for k in range(1, len(Z)):
+        rows = [(1, int(j), int(c), wide_z[c]) for j, c, t in zip(run.z_seq, run.z_echo, run.z_tick, strict=True)
+                if t == k]
+        rows.insert(int(rng.integers(0, len(rows) + 1)), (0, k, k, wide_in[k]))
+        for kind, step, echo, row in rows:
+            arr.add(kind, step, row.tolist(), echo=echo)
+        out, age = f.advance_loop(k, arr)
+        zoh, dr = b.advance(k, arr)
+        arr.clear()
+        for got, want in ((out[0], off["tikf"]["y"][k]), (out[1], off["tikf"]["var"][k]),
+                          (out[2], off["tikf"]["y_commanded"][k]), (out[3], off["tikf"]["var_commanded"][k]),
+                          (zoh, off["zoh"]["y"][k])):
+            np.testing.assert_array_equal(got, want)
+        np.testing.assert_allclose(dr, off["dr"]["y"][k], atol=TOL, rtol=0)
+        assert age == off["tikf"]["age"][k]

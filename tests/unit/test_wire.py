@@ -13,10 +13,13 @@ from tikf_services import wire
 NOW = time.time_ns()
 GOOD = {
     wire.MtmSample: dict(session="s1", seq=3, sample_time_ns=100, publish_time_ns=NOW, mtm=[0.1] * 38),
-    wire.PsmSample: dict(session="s1", seq=3, sample_time_ns=100, publish_time_ns=NOW, psm=[0.1] * 38,
-                         injected_delay_ns=5_000_000),
+    wire.PsmSample: dict(session="s1", seq=3, command_seq=2, sample_time_ns=100, publish_time_ns=NOW,
+                         psm=[0.1] * 38, injected_delay_ns=5_000_000),
+    wire.Truth: dict(session="s1", seq=3, command_seq=2, sample_time_ns=100, publish_time_ns=NOW, psm=[0.1] * 38,
+                     psm_commanded=[0.2] * 38),
     wire.Estimate: dict(session="s1", seq=1, step=3, sample_time_ns=100, publish_time_ns=NOW, filter="tikf",
-                        pos=[0.1, 0.2, 0.3], var=[1e-9] * 3, age_ms=33.3, flags=wire.STALE),
+                        pos=[0.1, 0.2, 0.3], var=[1e-9] * 3, commanded_pos=[0.1, 0.2, 0.4], commanded_var=[2e-9] * 3,
+                        zoh_pos=[0.0] * 3, dr_pos=[0.1] * 3, age_ms=33.3, flags=wire.STALE),
     wire.TrialControl: dict(session="s1", event="start", trial="Synthetic_S001", rate_hz=30.0, n_samples=10,
                             start_time_ns=NOW, publish_time_ns=NOW, initial_mtm=[0.0] * 38, initial_psm=[0.0] * 38),
     wire.ServiceStats: dict(session="s1", service="monitor", pid=12, publish_time_ns=NOW, counters={"a": 1},
@@ -44,9 +47,9 @@ def _bad(cls, **change):
     (b"\xc1\xff garbage", "not_msgpack"),
     (b"", "not_msgpack"),
     (msgpack.packb([1, 2, 3]), "not_a_map"),
-    (_bad(wire.PsmSample, v=2), "version"),
+    (_bad(wire.PsmSample, v=1), "version"),
     (_bad(wire.PsmSample, extra=1), "schema"),
-    (msgpack.packb({"v": 1, "session": "s1"}), "schema"),
+    (msgpack.packb({"v": wire.VERSION, "session": "s1"}), "schema"),
     (_bad(wire.PsmSample, psm=[math.nan] * 38), "non_finite"),
     (_bad(wire.PsmSample, psm=[math.inf] * 38), "non_finite"),
     (_bad(wire.PsmSample, psm=[0.0] * 37), "schema"),
@@ -70,11 +73,14 @@ def test_keys():
     assert wire.key("or3", wire.PSM_NET) == "tikf/or3/psm/net"
 
 
-def test_encode_estimate_gives_the_model_s_bytes():
-    """The estimator's fast encoder writes exactly the bytes of ``encode(Estimate(...))``, which decode."""
-    fields = dict(session="s-1", seq=7, step=3, sample_time_ns=100, publish_time_ns=NOW, filter="paper",
-                  pos=[0.1, -0.2, 0.3], var=[1e-9, 2e-9, 3e-9], age_ms=33.25, flags=wire.STALE | wire.NO_DATA,
-                  late_ns=-12, compute_ns=4567, trial="Synthetic_S001")
-    fast = wire.encode_estimate(**fields)
-    assert fast == wire.encode(wire.Estimate(**fields))
-    assert wire.decode(wire.Estimate, fast, "s-1") == wire.Estimate(**fields)
+@pytest.mark.parametrize("cls", [wire.Estimate, wire.PsmSample, wire.Truth])
+def test_encode_fields_gives_the_model_s_bytes(cls):
+    """The real-time loops' fast encoder writes exactly the bytes of ``encode(cls(...))`` (defaults filled in),
+    which decode to the same message."""
+    fields = {k: v for k, v in GOOD[cls].items() if k != "session"}
+    fast = wire.encode_fields(cls, "s1", **fields)
+    assert fast == wire.encode(cls(session="s1", **fields))
+    assert wire.decode(cls, fast, "s1") == cls(session="s1", **fields)
+    if cls is wire.PsmSample:  # a field left out takes its default
+        del fields["injected_delay_ns"]
+        assert wire.decode(cls, wire.encode_fields(cls, "s1", **fields)).injected_delay_ns == 0

@@ -13,7 +13,7 @@ from collections import Counter
 
 import numpy as np
 
-from tikf.metrics import error_mm, fit_percent
+from tikf.metrics import error_mm, fit_from_sums, fit_percent
 from tikf_services import wire
 
 log = logging.getLogger("tikf.monitor")
@@ -102,6 +102,46 @@ class _Stream:
         return out
 
 
+class _Scored:
+    """One estimate's error against its truth over the trial: per tick the estimate (first one wins), and running
+    sums over the ticks where both are known, so the live figures cost O(1)."""
+
+    def __init__(self, n: int):
+        self.pos = np.zeros((n, 3))
+        self.has = np.zeros(n, bool)
+        self.n, self.sum, self.sum2, self.sse, self.emax = 0, np.zeros(3), np.zeros(3), np.zeros(3), 0.0
+        self.hits = self.axes = 0  # per-axis errors within ±2σ, axes scored (estimates with a variance)
+        self.nees_sum = 0.0
+
+    def add(self, y: np.ndarray, yhat: np.ndarray, var=None) -> None:
+        d2 = (y - yhat) ** 2
+        self.n += 1
+        self.sum += y
+        self.sum2 += y * y
+        self.sse += d2
+        self.emax = max(self.emax, float(np.sqrt(d2.sum())))
+        if var is not None:
+            v = np.asarray(var)
+            self.hits += int(np.count_nonzero(d2 <= 4.0 * v))
+            self.axes += 3
+            pos = v > 0
+            self.nees_sum += float((d2[pos] / v[pos]).sum()) + (np.inf if np.any(d2[~pos] > 0) else 0.0)
+
+    def live(self) -> dict:
+        """fit %, RMSE and max error (mm) from the running sums."""
+        if not self.n:
+            return {"fit_percent": None, "rmse_mm": None, "max_error_mm": None}
+        return {"fit_percent": fit_from_sums(self.n, self.sum, self.sum2, self.sse) if self.n >= 2 else None,
+                "rmse_mm": 1000.0 * math.sqrt(self.sse.sum() / self.n), "max_error_mm": 1000.0 * self.emax}
+
+    def calibration(self) -> dict:
+        return {"coverage_2sigma": self.hits / self.axes if self.axes else None,
+                "nees": self.nees_sum / (self.axes / 3) if self.axes else None}
+
+
+BASELINES = ("commanded", "zoh", "dr")  # scored beside ``now``: (estimate field, truth)
+
+
 class MonitorCore:
     """The monitor's state and figures for the current trial (pure logic: feed it decoded messages)."""
 
@@ -128,7 +168,9 @@ class MonitorCore:
         n = min(trial.n_samples, self.max_samples) if trial else 0
         self.n = n
         self.pos = ARM_POS[trial.arm] if trial else ARM_POS["right"]
-        self.truth_pos = np.zeros((n, 3))
+        self.truth_pos = np.zeros((n, 3))  # where the instrument is (the command in force)
+        self.truth_cmd = np.zeros((n, 3))  # where it would be with every command executed
+        self.truth_echo = np.zeros(n, np.int64)
         self.truth_pub = np.zeros(n, np.int64)
         self.truth_recv = np.zeros(n, np.int64)
         self.truth_has = np.zeros(n, bool)
@@ -136,13 +178,14 @@ class MonitorCore:
         self.truth_max = -1
         self.psm_net = _Stream(n)
         self.mtm_net = _Stream(n)
-        self.est_pos = np.zeros((n, 3))
+        self.est_pos = np.zeros((n, 3))  # now
+        self.est_var = np.zeros((n, 3))
         self.est_recv = np.zeros(n, np.int64)
         self.est_has = np.zeros(n, bool)
         self.est_max = -1
-        # running sums over the aligned steps, so the live fit / RMSE cost O(1): n, Σy, Σy², Σ(y−ŷ)² per axis
-        self.al_n, self.al_max, self.al_emax = 0, -1, 0.0
-        self.al_sum, self.al_sum2, self.al_sse = np.zeros(3), np.zeros(3), np.zeros(3)
+        self.other = {b: np.zeros((n, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
+        self.scored = {b: _Scored(0) for b in ("now", *BASELINES)}  # running sums (their arrays are the ones above)
+        self.al_max = -1
         self.ticks = self.late = self.stale = self.no_data = 0
         cap = n + 10_000 if n else 0
         self.late_ns = np.zeros(min(cap, self.max_samples), np.int64)
@@ -174,13 +217,15 @@ class MonitorCore:
         else:
             self.ignored["control_end_of_other_trial"] += 1
 
-    def on_truth(self, m: wire.PsmSample, recv_ns: int) -> None:
+    def on_truth(self, m: wire.Truth, recv_ns: int) -> None:
         if not self._in_trial(m.seq, "truth"):
             return
         if self.truth_has[m.seq]:
             self.truth_dup += 1
             return
         self.truth_pos[m.seq] = m.psm[self.pos]
+        self.truth_cmd[m.seq] = m.psm_commanded[self.pos]
+        self.truth_echo[m.seq] = m.command_seq
         self.truth_pub[m.seq] = m.publish_time_ns
         self.truth_recv[m.seq] = recv_ns
         self.truth_has[m.seq] = True
@@ -236,6 +281,9 @@ class MonitorCore:
             self.ignored["estimate_repeated_step"] += 1  # the first estimate of a step is the one scored
             return
         self.est_pos[e.step] = e.pos
+        self.est_var[e.step] = e.var
+        for b, v in (("commanded", e.commanded_pos), ("zoh", e.zoh_pos), ("dr", e.dr_pos)):
+            self.other[b][e.step] = v
         self.est_recv[e.step] = recv_ns
         self.est_has[e.step] = True
         self.est_max = max(self.est_max, e.step)
@@ -243,14 +291,13 @@ class MonitorCore:
             self._align(e.step)
 
     def _align(self, k: int) -> None:
-        y = self.truth_pos[k]
-        d2 = (y - self.est_pos[k]) ** 2
-        self.al_n += 1
+        """Tick k has its truth and its estimate: score now (with its variance) and the others."""
         self.al_max = max(self.al_max, k)
-        self.al_sum += y
-        self.al_sum2 += y * y
-        self.al_sse += d2
-        self.al_emax = max(self.al_emax, float(np.sqrt(d2.sum())))
+        y = self.truth_pos[k]
+        self.scored["now"].add(y, self.est_pos[k], self.est_var[k])
+        self.scored["commanded"].add(self.truth_cmd[k], self.other["commanded"][k])
+        self.scored["zoh"].add(y, self.other["zoh"][k])
+        self.scored["dr"].add(y, self.other["dr"][k])
 
     def on_stats(self, s: wire.ServiceStats) -> None:
         self.stats[s.service] = s
@@ -292,30 +339,34 @@ class MonitorCore:
         out, self._ready = self._ready, []
         return out
 
+    def _aligned_idx(self, lo: int = 0) -> np.ndarray:
+        hi = self.al_max + 1
+        return lo + np.flatnonzero(self.truth_has[lo:hi] & self.est_has[lo:hi])
+
     def _accuracy(self, live: bool = False) -> dict:
-        """Fit %, windowed fit %, RMSE / max error and end-to-end latency over the aligned steps. ``live``: the
-        running figures from the running sums and the latency over the newest LIVE_TAIL steps (cheap)."""
-        out = {"aligned": self.al_n, "fit_percent": None, "window_fit_percent": None, "window_s": self.window_s,
-               "rmse_mm": None, "max_error_mm": None, "latency_ms": _dist([])}
-        if not self.al_n:
+        """``now`` (the headline): fit %, windowed fit %, RMSE / max error, 2σ coverage, NEES and end-to-end latency
+        over the aligned ticks; and the same for ``commanded`` (against where the instrument will be), ``zoh`` and
+        ``dr`` (against where it is). ``live``: the running figures from the running sums and the latency over the
+        newest LIVE_TAIL ticks (cheap)."""
+        now = self.scored["now"]
+        out = {"aligned": now.n, "fit_percent": None, "window_fit_percent": None, "window_s": self.window_s,
+               "rmse_mm": None, "max_error_mm": None, **now.calibration(), "latency_ms": _dist([]),
+               **{b: self.scored[b].live() for b in BASELINES}}
+        if not now.n:
             return out
         win = max(0, self.al_max + 1 - max(2, round(self.window_s * self.trial.rate_hz)))
-        lo = min(win, max(0, self.al_max + 1 - LIVE_TAIL)) if live else 0
-        idx = lo + np.flatnonzero(self.truth_has[lo:self.al_max + 1] & self.est_has[lo:self.al_max + 1])
+        idx = self._aligned_idx(min(win, max(0, self.al_max + 1 - LIVE_TAIL)) if live else 0)
         if live:
-            n = self.al_n
-            out["rmse_mm"], out["max_error_mm"] = 1000.0 * math.sqrt(self.al_sse.sum() / n), 1000.0 * self.al_emax
-            if n >= 2:
-                sst = np.maximum(self.al_sum2 - self.al_sum**2 / n, 0.0)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ax = np.where(sst > 0, 100.0 * (1.0 - np.sqrt(self.al_sse / sst)),
-                                  np.where(self.al_sse == 0, 100.0, -np.inf))
-                out["fit_percent"] = float(ax.mean())
+            out.update(now.live())
         else:
-            y, yh = self.truth_pos[idx], self.est_pos[idx]
-            out["rmse_mm"], out["max_error_mm"] = error_mm(y, yh)
+            out["rmse_mm"], out["max_error_mm"] = error_mm(self.truth_pos[idx], self.est_pos[idx])
             if idx.size >= 2:
-                out["fit_percent"] = fit_percent(y, yh)
+                out["fit_percent"] = fit_percent(self.truth_pos[idx], self.est_pos[idx])
+                for b in BASELINES:
+                    truth = self.truth_cmd if b == "commanded" else self.truth_pos
+                    out[b] = {"fit_percent": fit_percent(truth[idx], self.other[b][idx]),
+                              **dict(zip(("rmse_mm", "max_error_mm"), error_mm(truth[idx], self.other[b][idx]),
+                                         strict=True))}
         w = idx[idx >= win]
         if w.size >= 2:
             out["window_fit_percent"] = fit_percent(self.truth_pos[w], self.est_pos[w])
@@ -341,22 +392,39 @@ class MonitorCore:
         base = self._baseline.get(service)
         return s.counters[name] - (base[1].get(name, 0) if base and base[0] == s.pid else 0)
 
-    def _accounting(self) -> dict:
-        # the PSM stream is published by the console, or by the patient-side sensor on split hosts
-        pubs = [c for c in (self._counter(svc, "published_psm") for svc in set(self.stats) | set(self.trial_stats))
-                if c is not None]
-        published = sum(pubs) if pubs else None
-        delivered = self._counter("patient-estimator", "received_psm")
-        dropped = self._counter("network-shaper", "dropped_psm")
-        # well-formed PSM samples of the trial that the estimator refused (duplicates, out of range); garbage on
-        # the wire is counted apart, by reason, in each service's counters
-        est = self.trial_stats.get("patient-estimator") or self.stats.get("patient-estimator")
-        names = set(est.counters) if est is not None else set()
-        rejected = sum(self._counter("patient-estimator", c) or 0 for c in names
-                       if c.startswith("rejected_") and c.endswith("_psm"))
+    def _rejected(self, service: str, suffix: str) -> int:
+        """Well-formed messages of the trial a service refused (``rejected_…<suffix>``: duplicates, out of range,
+        implausible); garbage on the wire is counted apart, by reason, in each service's counters."""
+        st = self.trial_stats.get(service) or self.stats.get(service)
+        names = set(st.counters) if st is not None else set()
+        return sum(self._counter(service, c) or 0 for c in names if c.startswith("rejected_") and c.endswith(suffix))
+
+    def _link_accounting(self, published: int | None, receiver: str, kind: str) -> dict:
+        delivered = self._counter(receiver, f"received_{kind}")
+        late = self._counter(receiver, f"arrived_after_end_{kind}")  # the robot's: commands after its last tick
+        if delivered is not None and late:
+            delivered += late
+        dropped = self._counter("network-shaper", f"dropped_{kind}")
+        rejected = self._rejected(receiver, f"_{kind}")
         known = None not in (published, delivered, dropped)
         return {"published": published, "delivered": delivered, "dropped_by_shaper": dropped, "rejected": rejected,
                 "unaccounted": published - delivered - dropped - rejected if known else None}
+
+    def _accounting(self) -> dict:
+        """The feedback (backward link) stream's published / delivered / dropped / rejected since the trial started
+        (top level), and the same for the commands on the forward link (``forward``)."""
+        pubs = [c for c in (self._counter(svc, "published_psm") for svc in set(self.stats) | set(self.trial_stats))
+                if c is not None]
+        out = self._link_accounting(sum(pubs) if pubs else None, "patient-estimator", "psm")
+        out["forward"] = self._link_accounting(self._counter("surgeon-console", "published_mtm"), "patient-robot",
+                                               "mtm")
+        return out
+
+    def _loop(self) -> dict:
+        """How far behind the commands sent the robot ran: ticks between each robot tick and the command it
+        executed (0 on a perfect forward link)."""
+        k = np.flatnonzero(self.truth_has)
+        return {"robot_ticks": int(k.size), "ticks_behind": _dist(k - self.truth_echo[k])}
 
     def _liveliness(self) -> dict:
         out = {}
@@ -384,7 +452,11 @@ class MonitorCore:
             "trial": t.trial if t else None, "run": t.run if t else None, "state": self._state(),
             "k": self.truth_max, "n_samples": t.n_samples if t else None, "estimates": self.ticks,
             "fit_percent": acc["fit_percent"], "window_fit_percent": acc["window_fit_percent"],
-            "rmse_mm": acc["rmse_mm"], "max_error_mm": acc["max_error_mm"], "loss": net["loss"],
+            "rmse_mm": acc["rmse_mm"], "max_error_mm": acc["max_error_mm"],
+            "coverage_2sigma": acc["coverage_2sigma"], "zoh_rmse_mm": acc["zoh"]["rmse_mm"],
+            "dr_rmse_mm": acc["dr"]["rmse_mm"], "commanded_rmse_mm": acc["commanded"]["rmse_mm"],
+            "commanded_fit_percent": acc["commanded"]["fit_percent"], "zoh_fit_percent": acc["zoh"]["fit_percent"],
+            "loss": net["loss"],
             "delay_mean_ms": net["delay_ms"]["mean"], "delay_p50_ms": net["delay_ms"]["p50"],
             "delay_p99_ms": net["delay_ms"]["p99"], "jitter_ms": net["jitter_ms"],
             "latency_p50_ms": acc["latency_ms"]["p50"], "latency_p99_ms": acc["latency_ms"]["p99"],
@@ -394,7 +466,8 @@ class MonitorCore:
 
     def report(self) -> dict:
         """The figures of the current trial in plain JSON types: ``trial`` (what was run), ``samples`` (counts),
-        ``accuracy`` (fit %, windowed fit %, RMSE / max mm), ``network`` (feedback and command streams: loss, delay,
+        ``accuracy`` (of ``now``: fit %, windowed fit %, RMSE / max mm, 2σ coverage, NEES; and of ``commanded``,
+        ``zoh`` and ``dr``), ``network`` (feedback and command streams: loss, delay,
         jitter, reorders, duplicates), ``latency`` (end to end), ``timing`` (late ticks), ``stale`` (alarm
         intervals), ``liveliness`` (alive and gaps), ``services`` (latest stats), ``accounting`` (the feedback
         stream's published / delivered / dropped / rejected since the start), ``rejects`` (the monitor's own)."""
@@ -415,7 +488,9 @@ class MonitorCore:
             "samples": {"truth": self.truth_count, "truth_duplicates": self.truth_dup, "estimates": self.ticks,
                         "no_data_estimates": self.no_data, "aligned": acc["aligned"], "ignored": dict(self.ignored)},
             "accuracy": acc,
-            "network": {"feedback": self.psm_net.figures(self._eligible(None)), "command": self.mtm_net.figures()},
+            "network": {"feedback": self.psm_net.figures(self._eligible(None)),
+                        "command": self.mtm_net.figures(self._eligible(None))},
+            "loop": self._loop(),
             "latency": {"e2e_ms": lat},
             "timing": {"ticks": self.ticks, "late_1ms": self.late, "late_p99_ms": late["p99"],
                        "late_max_ms": late["max"], "compute_p50_ms": comp["p50"], "compute_p99_ms": comp["p99"]},

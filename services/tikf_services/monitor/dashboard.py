@@ -21,23 +21,32 @@ SERIES_N = 600  # samples of each plotted series (20 s at 30 Hz)
 
 
 def series(core, n: int = SERIES_N) -> dict:
-    """The newest ``n`` samples: step, truth and estimate (mm), error (mm), feedback delay (ms)."""
+    """The newest ``n`` ticks: time (s), truth (where the instrument is), the estimate ``now`` with its ±2σ band,
+    ``commanded`` and zoh (mm), the errors of now and zoh (mm), the feedback delay (ms)."""
+    empty = [[], [], []]
     if core.trial is None or core.truth_max < 0:
-        return {"step": [], "truth": [[], [], []], "est": [[], [], []], "err": [], "delay": []}
+        return {"step": [], "t_s": [], "truth": empty, "est": empty, "lo": empty, "hi": empty, "commanded": empty,
+                "zoh": empty, "err": [], "zoh_err": [], "delay": []}
     hi = max(core.truth_max, core.est_max) + 1
     lo = max(0, hi - n)
     idx = np.arange(lo, hi)
     both = core.truth_has[lo:hi] & core.est_has[lo:hi]
+    est_has = core.est_has[lo:hi, None]
     t = np.where(core.truth_has[lo:hi, None], core.truth_pos[lo:hi] * 1000, np.nan)
-    e = np.where(core.est_has[lo:hi, None], core.est_pos[lo:hi] * 1000, np.nan)
-    err = np.where(both, np.linalg.norm(t - e, axis=1), np.nan)
+    e = np.where(est_has, core.est_pos[lo:hi] * 1000, np.nan)
+    band = np.where(est_has, 2000 * np.sqrt(np.maximum(core.est_var[lo:hi], 0.0)), np.nan)
+    z = np.where(est_has, core.other["zoh"][lo:hi] * 1000, np.nan)
+    c = np.where(est_has, core.other["commanded"][lo:hi] * 1000, np.nan)
     d = np.where(core.psm_net.seen[lo:hi], core.psm_net.delay_ms[lo:hi], np.nan)
 
     def clean(a):
         return [None if not np.isfinite(v) else round(float(v), 4) for v in a]
 
-    return {"step": idx.tolist(), "rate_hz": core.trial.rate_hz, "truth": [clean(t[:, i]) for i in range(3)],
-            "est": [clean(e[:, i]) for i in range(3)], "err": clean(err), "delay": clean(d)}
+    axes = lambda a: [clean(a[:, i]) for i in range(3)]  # noqa: E731
+    return {"step": idx.tolist(), "rate_hz": core.trial.rate_hz, "t_s": clean(idx / core.trial.rate_hz),
+            "truth": axes(t), "est": axes(e), "lo": axes(e - band), "hi": axes(e + band), "commanded": axes(c),
+            "zoh": axes(z), "err": clean(np.where(both, np.linalg.norm(t - e, axis=1), np.nan)),
+            "zoh_err": clean(np.where(both, np.linalg.norm(t - z, axis=1), np.nan)), "delay": clean(d)}
 
 
 class _Collector:

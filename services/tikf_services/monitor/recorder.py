@@ -25,7 +25,8 @@ from tikf_services import wire
 log = logging.getLogger("tikf.recorder")
 
 REORDER_WINDOW_NS = 1_000_000_000  # messages are written in receive order, give or take threads: 1 s is plenty
-_STREAMS = {wire.PSM_RAW: wire.PsmSample, wire.PSM_NET: wire.PsmSample, wire.ESTIMATE: wire.Estimate,
+_STREAMS = {wire.PSM_RAW: wire.PsmSample, wire.PSM_NET: wire.PsmSample, wire.TRUTH: wire.Truth,
+            wire.ESTIMATE: wire.Estimate,
             wire.CONTROL: wire.TrialControl, wire.SHAPER_SET: wire.ShaperSet}
 _WALL_FIELDS = ("publish_time_ns", "start_time_ns")  # the wall-clock fields a replay re-times
 
@@ -191,7 +192,7 @@ def replay(path, session: str | None, publisher_factory: Callable[[str], object]
 
 # --- report ----------------------------------------------------------------------------------------------
 def _feed(core, stream: str, msg, recv_ns: int) -> None:
-    if stream == wire.PSM_RAW:
+    if stream == wire.TRUTH:
         core.on_truth(msg, recv_ns)
     elif stream == wire.PSM_NET:
         core.on_net_psm(msg, recv_ns)
@@ -203,7 +204,7 @@ def _feed(core, stream: str, msg, recv_ns: int) -> None:
         core.on_control(msg, recv_ns)
     elif stream.startswith(f"{wire.STATS}/"):
         core.on_stats(msg)
-    # mtm/raw and shaper/set are recorded but the monitor computes nothing from them
+    # mtm/raw, psm/raw and shaper/set are recorded but the monitor computes nothing from them
 
 
 def reports_from_recording(path, window_s: float = 5.0, expect_services=None, grace_s: float = 1.0,

@@ -26,14 +26,22 @@ def _markdown(r: dict) -> str:
     lines = [f"# tikf monitor report — trial {t.get('name', '–')} (run {t.get('run', '–')})", "",
              f"arm {t.get('arm', '–')}, {fmt(t.get('rate_hz'), ' Hz', 1)}, {t.get('n_samples', '–')} samples, "
              f"ended: {fmt(t.get('ended'))}, filters: {t.get('filters', {})}", "",
-             "## Accuracy", "", "| figure | value |", "|---|---|",
-             f"| fit % (all {acc['aligned']} aligned samples) | {fmt(acc['fit_percent'])} |",
-             f"| fit % (last {acc['window_s']:g} s) | {fmt(acc['window_fit_percent'])} |",
-             f"| RMSE | {fmt(acc['rmse_mm'], ' mm', 3)} |", f"| max error | {fmt(acc['max_error_mm'], ' mm', 3)} |",
-             f"| end-to-end latency p50 / p99 | {fmt(lat['p50'], ' ms')} / {fmt(lat['p99'], ' ms')} |", "",
+             "## Accuracy (each estimate published at a tick against the truth at that tick)", "",
+             "| estimate | fit % | RMSE | max error |", "|---|---|---|---|",
+             f"| now (where the instrument is; {acc['aligned']} ticks) | {fmt(acc['fit_percent'])} | "
+             f"{fmt(acc['rmse_mm'], ' mm', 3)} | {fmt(acc['max_error_mm'], ' mm', 3)} |",
+             *(f"| {label} | {fmt(acc[b]['fit_percent'])} | {fmt(acc[b]['rmse_mm'], ' mm', 3)} | "
+               f"{fmt(acc[b]['max_error_mm'], ' mm', 3)} |" for b, label in
+               (("commanded", "commanded (once the commands sent arrive)"), ("zoh", "zoh (newest sample)"),
+                ("dr", "dr (dead reckoner)"))), "",
+             f"now: fit % over the last {acc['window_s']:g} s {fmt(acc['window_fit_percent'])}; ±2σ coverage "
+             f"{fmt(None if acc.get('coverage_2sigma') is None else 100 * acc['coverage_2sigma'], ' %', 1)}, "
+             f"mean NEES {fmt(acc.get('nees'))}; end-to-end latency p50 / p99 {fmt(lat['p50'], ' ms')} / "
+             f"{fmt(lat['p99'], ' ms')}", "",
              "## Network", "", "| stream | received | distinct | loss | delay mean / p50 / p99 | jitter | reordered "
              "| duplicates |", "|---|---|---|---|---|---|---|---|"]
-    for name, s, loss in (("feedback (psm/net)", fb, fmt(pct, " %")), ("command (mtm/net)", cmd, "–")):
+    cpct = None if cmd.get("loss") is None else 100 * cmd["loss"]
+    for name, s, loss in (("feedback (psm/net)", fb, fmt(pct, " %")), ("command (mtm/net)", cmd, fmt(cpct, " %"))):
         d = s["delay_ms"]
         lines.append(f"| {name} | {s['received']} | {s['distinct']} | {loss} | {fmt(d['mean'])} / {fmt(d['p50'])} "
                      f"/ {fmt(d['p99'])} ms | {fmt(s['jitter_ms'], ' ms')} | {s['reordered']} | {s['duplicates']} |")

@@ -106,7 +106,7 @@ def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
 
             subs.append(svc.session.declare_subscriber(svc.key(stream), callback))
 
-        subscribe(wire.PSM_RAW, wire.PsmSample, core.on_truth)
+        subscribe(wire.TRUTH, wire.Truth, core.on_truth)
         subscribe(wire.PSM_NET, wire.PsmSample, core.on_net_psm)
         subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
         subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
@@ -114,6 +114,7 @@ def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
         subscribe(f"{wire.STATS}/**", wire.ServiceStats, lambda m, _t: core.on_stats(m))
         if recorder is not None:  # recorded only: the monitor computes nothing from these
             subscribe(wire.MTM_RAW, wire.MtmSample, lambda _m, _t: None)
+            subscribe(wire.PSM_RAW, wire.PsmSample, lambda _m, _t: None)
             subscribe(wire.SHAPER_SET, wire.ShaperSet, lambda _m, _t: None)
 
         def on_alive(sample):

@@ -1,5 +1,7 @@
-"""The patient-estimator without Zenoh: :class:`EstimatorCore` takes decoded messages and ticks the filter;
-:class:`Lane` runs one session's trial schedule around it."""
+"""The patient-estimator without Zenoh — it sits at the **surgeon side**, where the master is local: the commands
+come straight from the console (``mtm/raw``), the PSM samples, with the command they had applied, over the
+backward link (``psm/net``). :class:`EstimatorCore` takes decoded messages and ticks the filter; :class:`Lane`
+runs one session's trial schedule around it and publishes ``now``, ``commanded`` and the baselines each tick."""
 
 from __future__ import annotations
 
@@ -9,12 +11,13 @@ import numpy as np
 from pydantic import Field
 
 from tikf.data.columns import column_slice
-from tikf.evaluate import output_column
-from tikf.filters import LIVE, Arrays, Arrivals
-from tikf.model import StateSpaceModel
+from tikf.filters import LIVE, Arrays, Arrivals, Baselines
+from tikf.model import StateSpaceModel, output_column
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.runtime import Service, log, ticks_to_skip
+
+MASTER, PSM = 0, 1  # the kinds of rows the estimator takes
 
 
 class EstimatorConfig(ServiceConfig):
@@ -22,8 +25,12 @@ class EstimatorConfig(ServiceConfig):
                               "for the synthetic generator)")
     filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$", description="estimator")
     watchdog_ms: float = Field(100.0, gt=0, le=60_000, description="STALE when the newest measurement is older")
-    history_s: float = Field(1.0, gt=0, le=60, description="how far back a late sample is still applied")
-    tick_phase: float = Field(0.5, ge=0, lt=1, description="tick k runs at (k + phase) sample periods")
+    history_s: float = Field(3.0, gt=0, le=60, description="how far back a late sample is still applied (both "
+                             "links' delays: a sample comes back after the forward and the backward one)")
+    tick_phase: float = Field(0.25, ge=0, lt=1, description="tick k runs at (k + phase) sample periods and estimates "
+                              "tick k (after the robot's tick, at --robot-phase 0.1, and the hops back)")
+    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a sample whose sequence number lies more "
+                                "than this ahead of this estimator's tick is counted (rejected_future) and skipped")
     sessions: list[str] = Field([], description="serve several sessions from this one process (default: --session)")
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks "
                                "that fell due at once (late); after a longer one, skip to the current sample")
@@ -32,9 +39,27 @@ class EstimatorConfig(ServiceConfig):
                                    "1 for several — a lone put wakes Zenoh's sender, one in a burst is far cheaper)")
 
 
-# counter names by kind (0 master, 1 PSM): made once, not per message
+# counter names by kind: made once, not per message
 _RECEIVED = ("received_mtm", "received_psm")
-_REJECTED = (("rejected_duplicate_mtm", "rejected_future_mtm"), ("rejected_duplicate_psm", "rejected_future_psm"))
+_DUPLICATE = ("rejected_duplicate_mtm", "rejected_duplicate_psm")
+_FUTURE = ("rejected_future_mtm", "rejected_future_psm")
+_STALE = ("rejected_stale_mtm", "rejected_stale_psm")
+
+
+class Seen:
+    """Which sequence numbers of one stream arrived, over the newest ``window`` of them: O(1) per message and a
+    memory fixed by the window, whatever numbers come (a ring holding the number last seen in each slot)."""
+
+    def __init__(self, window: int):
+        self.ring = np.full(window, -1, np.int64)
+
+    def add(self, seq: int) -> bool:
+        """Mark ``seq``; False when it had already come."""
+        i = seq % self.ring.size
+        if self.ring[i] == seq:
+            return False
+        self.ring[i] = seq
+        return True
 
 
 class EstimatorCore:
@@ -47,8 +72,7 @@ class EstimatorCore:
         self.counters = counters
         self.trial: wire.TrialControl | None = None
         self.pending: wire.TrialControl | None = None
-        self.filter = None
-        self.seen: dict[int, set] = {0: set(), 1: set()}
+        self.filter = self.baselines = None
         self._mtm_cols = self.ar.columns  # raw master columns, all < 38
         out = output_column(model)  # "psm_right.pos"
         sl = column_slice(out)
@@ -57,6 +81,9 @@ class EstimatorCore:
         # what arrived since the last tick, as whole wire rows (the filter reads its columns)
         self.arrivals = Arrivals(self._mtm_cols, self._psm_cols, width=38)
         self.done = True
+        self.k = 0  # the current tick (the window's centre for sequence numbers)
+        self.ahead = self.window = 1
+        self.seen = (Seen(1), Seen(1))
         self.last_mtm: tuple[int, object] | None = None
 
     # messages ---------------------------------------------------------------------------------
@@ -80,25 +107,34 @@ class EstimatorCore:
         # an "end" changes nothing here: the loop ends the trial after its last sample's tick
 
     def on_sample(self, kind: int, msg) -> None:
-        """kind 0: master, 1: PSM. Counted as received, or rejected as a duplicate or beyond the trial; held
-        for the next tick while the trial runs (after its end only counted). Before any trial: ignored."""
+        """A master row (kind MASTER) or a PSM sample (PSM): counted as received, or rejected — beyond the trial or
+        too far ahead of this tick (future), older than the window (stale), already come (duplicate), an echo after
+        its own sample (echo) — and held for the next tick while the trial runs (after its end only counted).
+        Before any trial: ignored. Every check is O(1) in the numbers the message carries."""
         if self.trial is None:
             return
         seq = msg.seq
-        seen = self.seen[kind]
-        if seq >= self.trial.n_samples or seq in seen:
-            self.counters.inc(_REJECTED[kind][seq >= self.trial.n_samples])
+        if seq >= self.trial.n_samples or seq > self.k + self.ahead:
+            self.counters.inc(_FUTURE[kind])
             return
-        seen.add(seq)
+        if seq < self.k - self.window + self.ahead + 1:
+            self.counters.inc(_STALE[kind])
+            return
+        if kind == PSM and msg.command_seq > seq:
+            self.counters.inc("rejected_echo_psm")
+            return
+        if not self.seen[kind].add(seq):
+            self.counters.inc(_DUPLICATE[kind])
+            return
         self.counters.inc(_RECEIVED[kind])
         if self.done:
             return
-        if kind == 0:
-            self.arrivals.add(0, seq, msg.mtm)
+        if kind == MASTER:
+            self.arrivals.add(MASTER, seq, msg.mtm)
             if self.last_mtm is None or seq > self.last_mtm[0]:
                 self.last_mtm = (seq, msg.mtm)
         else:
-            self.arrivals.add(1, seq, msg.psm)
+            self.arrivals.add(PSM, seq, msg.psm, echo=msg.command_seq)
 
     # the loop ----------------------------------------------------------------------------------
     def begin(self, msg: wire.TrialControl, first_step: int = 0) -> None:
@@ -107,21 +143,28 @@ class EstimatorCore:
         self.trial = msg
         self.pending = None
         rate = msg.rate_hz
-        self.filter = LIVE[self.cfg.filter](self.model, history=max(8, int(np.ceil(self.cfg.history_s * rate)) + 2))
+        H = max(8, int(np.ceil(self.cfg.history_s * rate)) + 2)
+        self.filter = LIVE[self.cfg.filter](self.model, history=H)
+        self.baselines = Baselines(self.model, history=H)
+        self.ahead = int(self.cfg.max_ahead_ms * 1e-3 * rate) + 1
+        self.window = H + self.ahead
+        self.seen = (Seen(self.window), Seen(self.window))
+        self.k = first_step
         self.started = first_step == 0
         if self.started:
             raw0 = np.asarray(msg.initial_mtm, dtype=np.float64)[self._mtm_cols]
             z0 = np.asarray(msg.initial_psm, dtype=np.float64)[self._psm_cols]
             self.filter.start(0, raw0, z0)
+            self.baselines.start(0, raw0, z0)
         self.first_step = first_step
-        self.seen = {0: set(), 1: set()}
         self.done = False
         self.arrivals.clear()
         self.last_mtm = None
 
     def _join(self) -> bool:
-        """Start the filter from the newest measurement when joining a running trial."""
-        (in_s, in_v), (z_s, z_v) = self.arrivals.held(0), self.arrivals.held(1)
+        """Start the filter from the newest measurement when joining a running trial (at its echo: the command
+        index it measures)."""
+        (in_s, in_v), (z_s, z_v) = self.arrivals.held(MASTER), self.arrivals.held(PSM)
         if not z_s.size:
             return False
         j = int(np.argmax(z_s))
@@ -134,25 +177,28 @@ class EstimatorCore:
         else:
             return False
         self.filter.start(step, raw, z_v[j])
+        self.baselines.start(step, raw, z_v[j])
         self.started = True
         self.counters.inc("joined_mid_trial")
         return True
 
-    def tick(self, k: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """Apply what arrived and advance to sample k; returns (pos, var, age_steps, compute_ns) — pos and var
-        are the filter's buffers, valid until the next tick."""
+    def tick(self, k: int):
+        """Apply what arrived and advance to tick k; returns (rows now, var now, commanded, var commanded — the
+        filter's buffer —, zoh, dr, age in ticks, compute ns), or None for the estimates before the first sample."""
         t = time.thread_time_ns()  # CPU time: the work itself, not preemption by others
+        self.k = k
         if not self.started and not self._join():
             self.arrivals.clear()
-            return None, None, None, time.thread_time_ns() - t
-        pos, var, age = self.filter.advance_rows(max(k, self.filter.k), self.arrivals)
+            return None, None, None, None, time.thread_time_ns() - t
+        out, age = self.filter.advance_loop(max(k, self.filter.k), self.arrivals)
+        zoh, dr = self.baselines.advance(k, self.arrivals)
         self.arrivals.clear()
-        return pos, var, age, time.thread_time_ns() - t
+        return out, zoh, dr, age, time.thread_time_ns() - t
 
 
 class Lane:
     """One session served by the estimator: its core, its Service (stats, liveliness), its publisher and the
-    schedule of its current trial (tick k at start + (k + phase)·dt estimates sample k)."""
+    schedule of its current trial (tick k at start + (k + phase)·dt estimates tick k)."""
 
     def __init__(self, cfg: EstimatorConfig, svc: Service, core: EstimatorCore, pub):
         self.cfg, self.svc, self.core, self.pub = cfg, svc, core, pub
@@ -178,10 +224,31 @@ class Lane:
                  self.k, (self.t0 + self.k * self.period_ns - now_mono) / 1e9)
         return self.t0 + self.k * self.period_ns
 
+    def _payload(self, k: int, late: int) -> tuple[bytes | None, float, int, int]:
+        """Tick k's estimate as bytes (None when not finite), its age (ms), flags and compute time (ns)."""
+        cfg, trial = self.cfg, self.trial
+        out, zoh, dr, age, compute = self.core.tick(k)
+        if out is None:  # joined mid-trial, no measurement yet
+            zero = [0.0, 0.0, 0.0]
+            rows, age_ms, flags = (zero, zero, zero, zero, zero, zero), 0.0, wire.NO_DATA | wire.STALE
+        else:
+            age_ms = age * 1e3 / trial.rate_hz
+            flags = wire.STALE if age_ms > cfg.watchdog_ms else 0
+            rows = (*out.tolist(), zoh.tolist(), dr.tolist())
+        if not all(wire.finite(r) for r in rows):
+            return None, age_ms, flags, compute
+        pos, var, cpos, cvar, zpos, dpos = rows
+        payload = wire.encode_fields(wire.Estimate, cfg.session, seq=next(self.counter), step=k,
+                                     sample_time_ns=k * self.period_ns, publish_time_ns=time.time_ns(),
+                                     filter=cfg.filter, pos=pos, var=var, commanded_pos=cpos, commanded_var=cvar,
+                                     zoh_pos=zpos, dr_pos=dpos, age_ms=age_ms, flags=flags, late_ns=late,
+                                     compute_ns=compute, trial=trial.trial)
+        return payload, age_ms, flags, compute
+
     def tick(self, now_mono: int, outbox: list | None = None) -> int | None:
         """Run the due tick (skipping ahead after a stall of more than a period); the next due time or None.
         The estimate is put at once, or appended to ``outbox`` as (publisher, payload) for the caller to put."""
-        cfg, svc, core, trial = self.cfg, self.svc, self.core, self.trial
+        svc, core, trial = self.svc, self.core, self.trial
         due = self.t0 + self.k * self.period_ns
         late = now_mono - due
         jump = ticks_to_skip(late, self.period_ns, self.catch_up_ns)
@@ -189,28 +256,18 @@ class Lane:
             self.skipped += jump
             svc.counters.inc("skipped", jump)
             self.k += jump
-            due = self.t0 + self.k * self.period_ns
-            late = now_mono - due
-        k = self.k
-        if k >= trial.n_samples or core.pending is not None:
+            late = now_mono - (self.t0 + self.k * self.period_ns)
+        if self.k >= trial.n_samples or core.pending is not None:
             return self.finish()
-        pos, var, age, compute = core.tick(k)
-        if pos is None:  # joined mid-trial, no measurement yet
-            pos, var, age_ms, flags = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, wire.NO_DATA | wire.STALE
-        else:
-            age_ms = age * 1e3 / trial.rate_hz
-            flags = wire.STALE if age_ms > cfg.watchdog_ms else 0
-            pos, var = pos.tolist(), var.tolist()
-        if wire.finite(pos) and wire.finite(var):
-            payload = wire.encode_estimate(cfg.session, next(self.counter), k, k * self.period_ns, time.time_ns(),
-                                           cfg.filter, pos, var, age_ms, flags, late, compute, trial.trial)
-            if outbox is None:
-                self.pub.put(payload)
-            else:
-                outbox.append((self.pub, payload))
-            svc.counters.inc("published")
-        else:  # a diverged filter: nothing to send, the watchdog and the monitor see the gap
+        payload, age_ms, flags, compute = self._payload(self.k, late)
+        if payload is None:  # a diverged filter: nothing to send, the watchdog and the monitor see the gap
             svc.counters.inc("nonfinite_estimates")
+        elif outbox is None:
+            self.pub.put(payload)
+        else:
+            outbox.append((self.pub, payload))
+        if payload is not None:
+            svc.counters.inc("published")
         if late > 1_000_000:
             svc.counters.inc("late")
         if flags & wire.STALE:
@@ -234,5 +291,3 @@ class Lane:
                  trial.run, self.k, self.skipped)
         self.trial = None
         return None
-
-

@@ -19,17 +19,19 @@ from tikf_services.security.certs import cert_sans
 # columns: keys, each a stream under tikf/<session>/. A cell is put, read, put+read or - (nothing); "read" is
 # subscribing. In stats/* and alive/* (the liveliness token) a role puts on its own name only (stats/<role>,
 # alive/<role>) and reads everyone's. A common name not in the table may do nothing at all.
-# patient-sensor: `surgeon-console --follow` on the patient host, the robot's sensor: feedback only, it cannot
-# command the robot. operator: a person changing the network condition at run time (shaper/set).
+# The two-way loop: the surgeon side (console, estimator) reads the commands at once; the patient-robot gets them
+# through the forward link (mtm/net) and is the only one that reports the instrument (psm/raw, and truth for the
+# monitor). operator: a person changing a link's condition at run time (shaper/set). The monitor reads what it scores
+# and, to record a session whole, both ends of each link.
 TABLE_TEXT = """
-role               mtm/raw  psm/raw  mtm/net  psm/net  estimate  control  shaper/set  stats/*   alive/*
-surgeon-console    put      put      -        -        -         put      -           put       put+read
-patient-sensor     -        put      -        -        -         read     -           put       put+read
-network-shaper     read     read     put      put      -         read     read        put       put+read
-patient-estimator  -        -        read     read     put       read     -           put       put+read
-monitor            -        read     read     read     read      read     -           put+read  put+read
-operator           -        -        -        -        -         -        put         -         read
-router             -        -        -        -        -         -        -           put       put+read
+role               mtm/raw  psm/raw  mtm/net  psm/net  truth  estimate  control  shaper/set  stats/*   alive/*
+surgeon-console    put      -        -        -        -      -         put      -           put       put+read
+patient-robot      -        put      read     -        put    -         read     -           put       put+read
+network-shaper     read     read     put      put      -      -         read     read        put       put+read
+patient-estimator  read     -        -        read     -      put       read     -           put       put+read
+monitor            read     read     read     read     read   read      read     read        put+read  put+read
+operator           -        -        -        -        -      -         -        put         -         read
+router             -        -        -        -        -      -         -        -           put       put+read
 """
 PUT, READ = "put", "read"
 STATS_KEY, ALIVE_KEY = f"{wire.STATS}/*", f"{wire.ALIVE}/*"

@@ -1,5 +1,5 @@
-"""The offline subcommands of ``tikf``: ``reproduce``, ``sysid``, ``synth`` and ``bench``, each a thin layer that
-parses its flags and calls the library."""
+"""The offline subcommands of ``tikf``: ``sysid``, ``synth`` and ``bench`` (``reproduce`` and ``results`` are in
+:mod:`.reproduce`), each a thin layer that parses its flags and calls the library."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import json
 import sys
 from pathlib import Path
 
-from tikf import __version__
 from tikf.errors import TikfError
 
 DEFAULT_OUT = "tikf-out"
@@ -54,65 +53,6 @@ def load_trials(args) -> list:
             raise TikfError(f"--rate-hz {args.rate_hz:g}: must be in (0, 20000]")
         trials = [resample(t, args.rate_hz) for t in trials]
     return trials
-
-
-# ----------------------------------------------------------------------------------------- reproduce
-def cmd_reproduce(args) -> int:
-    from tikf.evaluate import evaluate, format_table
-    from tikf.model import StateSpaceModel
-    from tikf.network import load_conditions
-    from tikf.plots import plot_conditions, plot_example
-    from tikf.sysid import loo_models
-
-    if args.seeds < 1 or args.seeds > 10_000:
-        raise TikfError(f"--seeds {args.seeds}: must be between 1 and 10000")
-    if not 0 <= args.robot_phase <= args.tick_phase < 1:
-        raise TikfError(f"--robot-phase {args.robot_phase:g} / --tick-phase {args.tick_phase:g}: need 0 ≤ robot phase "
-                        "≤ tick phase < 1 (fractions of a period)")
-    conditions = load_conditions(args.conditions)
-    trials = load_trials(args)
-    if args.model:
-        model = StateSpaceModel.load(args.model)
-        models = model
-        model_info = {"file": args.model, "family": model.family, "training_trials": model.training_trials}
-    else:
-        per_user = loo_models(trials, arm=args.arm, family=args.family)
-        models = lambda t: per_user[t.user]  # noqa: E731
-        any_model = next(iter(per_user.values()))
-        model_info = {"leave_one_user_out": True, "family": any_model.family, "inputs": any_model.inputs,
-                      "users": sorted(per_user)}
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    example = min(trials, key=lambda t: t.name).name
-    ev = evaluate(models, trials, conditions, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
-                  profile=args.profile, progress=not args.json and sys.stderr.isatty(), keep_example=example,
-                  tick_phase=args.tick_phase, robot_phase=args.robot_phase)
-    fig = out_dir / "reproduce.png"
-    shown = plot_example(ev, fig)
-    fig_conditions = out_dir / "conditions.png"
-    plot_conditions(ev, fig_conditions)
-    doc = {"tikf": __version__, "command": "reproduce", "seed": args.seed, "seeds": args.seeds,
-           "schedule": args.schedule, "profile": args.profile, "conditions_set": args.conditions,
-           "tick_phase": args.tick_phase, "robot_phase": args.robot_phase,
-           "estimator_side": "surgeon (master local, PSM feedback delayed)",
-           "data": {"source": args.data or f"synthetic(seed={args.data_seed})", "task": trials[0].task,
-                    "arm": args.arm, "rate_hz": trials[0].rate_hz, "trials": [t.name for t in trials]},
-           "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
-           "figure": str(fig), "figure_condition": shown,
-           "figure_conditions": str(fig_conditions), "conditions": ev.summary()}
-    (out_dir / "reproduce.json").write_text(json.dumps(doc, indent=1) + "\n")
-    if args.json:
-        print(json.dumps(doc, indent=1))
-    else:
-        print(f"tikf reproduce: {len(trials)} trials ({doc['data']['source']}, {trials[0].task}, PSM {args.arm}) × "
-              f"{len(conditions)} conditions × {args.seeds} seeds, base seed {args.seed}, "
-              f"schedule {args.schedule}, profile {args.profile}, ticks at phase {args.tick_phase:g} (robot "
-              f"{args.robot_phase:g}); the estimator sits at the surgeon side")
-        print(f"model: {model_info}")
-        print(format_table(ev))
-        print(f"{len(ev.runs)} runs in {ev.seconds:.1f} s; figures {fig} (condition {shown}), {fig_conditions}; "
-              f"JSON {out_dir / 'reproduce.json'}")
-    return 0
 
 
 # --------------------------------------------------------------------------------------------- sysid
@@ -183,31 +123,10 @@ def cmd_bench(args) -> int:
 
 
 def add_commands(sub) -> None:
-    """The offline subcommands (reproduce, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
-    r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
-                       "paper, zoh and the dead reckoner under network conditions, on identical draws")
-    _add_data_flags(r)
-    r.add_argument("--model", metavar="MODEL.json", help="model to use (default: identify leave-one-user-out)")
-    r.add_argument("--family", default="ss", help="model family when identifying (default ss: the exportable family "
-                   "`tikf sysid` ranks first)")
-    r.add_argument("--conditions", default="table1",
-                   help="table1 | table1-wan | bursty | FILE.json (a JSON list of conditions)")
-    r.add_argument("--seeds", type=int, default=20, help="network seeds per trial and condition")
-    r.add_argument("--seed", type=int, default=0, help="base seed of every random draw (reported)")
-    r.add_argument("--schedule", default="packet", choices=("packet", "paper"),
-                   help="packet: each sample delayed/lost as a packet (live pipeline); paper: Algorithm 1's "
-                   "per-tick index draw")
-    r.add_argument("--profile", default="paper", choices=("paper", "two-way"),
-                   help="paper: a perfect forward link, only the feedback delayed (the paper's experiment); two-way: "
-                   "commands and feedback both impaired with the condition, independent seeds")
-    r.add_argument("--tick-phase", type=float, default=0.0, help="the estimator ticks at this fraction of each "
-                   "period after the sample instant (default 0: scored honestly at the instant; 0.5 with --schedule "
-                   "paper is the paper's schedule)")
-    r.add_argument("--robot-phase", type=float, default=0.0, help="the robot executes commands at this fraction of "
-                   "each period (≤ --tick-phase)")
-    r.add_argument("--out", default=DEFAULT_OUT, help="folder for the figure and JSON")
-    r.add_argument("--json", action="store_true", help="print one JSON document")
-    r.set_defaults(func=cmd_reproduce)
+    """The offline subcommands (reproduce, results, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
+    from tikf_services.tools.reproduce import add_reproduce_commands
+
+    add_reproduce_commands(sub, _add_data_flags)
 
     s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model")
     _add_data_flags(s, arms=("right", "left", "both"))

@@ -79,9 +79,10 @@ def _tick_then_estimate(self, step, in_steps, in_vals, z_steps, z_vals):
 
 class Arrivals:
     """What arrived since the last tick: whole wire rows (``width`` values) of the master (kind 0) and the PSM
-    (kind 1) by sample step. :meth:`add` only keeps a reference; :meth:`pack` copies everything added into
-    one reused buffer (rows of kind, step, values; doubled when full) in a single copy per tick, from which
-    the compiled tick reads the model's columns ``in_cols`` (master) and ``z_cols`` (PSM)."""
+    (kind 1) by sample step — a PSM row with its echo, the sequence number of the command in force when it was taken
+    (a master row's echo is its step). :meth:`add` only keeps a reference; :meth:`pack` copies everything added into
+    one reused buffer (rows of kind, step, echo, values; doubled when full) in a single copy per tick, from which the
+    compiled tick reads the model's columns ``in_cols`` (master) and ``z_cols`` (PSM)."""
 
     def __init__(self, in_cols, z_cols, width: int = 38, capacity: int = 16):
         self.in_cols = np.ascontiguousarray(in_cols, dtype=np.int64)
@@ -95,14 +96,16 @@ class Arrivals:
         self.n = 0  # rows packed
 
     def _alloc(self, cap: int) -> None:
-        self.buf = np.zeros((cap, 2 + self.width))
-        # the kernel's scratch: each kind's steps and read columns
+        self.buf = np.zeros((cap, K.ROW_VALUES + self.width))
+        # the kernel's scratch: each kind's steps (and the PSM rows' echoes) and read columns
         self.in_steps, self.in_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.in_cols.size))
-        self.z_steps, self.z_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.z_cols.size))
+        self.z_seq, self.z_echo, self.z_tmp = np.zeros(cap, np.int64), np.zeros(cap, np.int64), \
+            np.zeros((cap, self.z_cols.size))
 
-    def add(self, kind: int, step: int, row) -> None:
-        """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM."""
-        self._added.append((kind, step, *row))
+    def add(self, kind: int, step: int, row, echo: int | None = None) -> None:
+        """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM (``echo``: the command in
+        force when it was taken; by default its own step, as on a perfect forward link)."""
+        self._added.append((kind, step, step if echo is None else echo, *row))
 
     def pack(self) -> None:
         """Copy the rows added since the last :meth:`clear` into ``buf``; ``n`` is their number. A row of
@@ -119,11 +122,26 @@ class Arrivals:
         self.n = 0
 
     def held(self, kind: int) -> tuple[np.ndarray, np.ndarray]:
-        """(steps, the read columns of the rows) of ``kind`` added since the last clear, as new arrays."""
+        """(steps, the read columns of the rows) of ``kind`` added since the last clear, as new arrays; a PSM row's
+        step is its echo (the command index it measures)."""
         self.pack()
         b = self.buf[:self.n]
         b = b[b[:, 0] == kind]
-        return b[:, 1].astype(np.int64), np.ascontiguousarray(b[:, 2:][:, self.z_cols if kind else self.in_cols])
+        return b[:, 2 if kind else 1].astype(np.int64), \
+            np.ascontiguousarray(b[:, K.ROW_VALUES:][:, self.z_cols if kind else self.in_cols])
+
+    def kernel_args(self) -> tuple:
+        """What the compiled ticks read: the packed rows, their number, the columns and the scratch."""
+        return (self.buf, self.n, self.in_cols, self.z_cols, self.in_steps, self.in_tmp, self.z_seq, self.z_echo,
+                self.z_tmp)
+
+
+def _advance_loop_single(self, step: int, arr: Arrivals) -> tuple[np.ndarray, int]:
+    """``advance_loop`` for the filters with one estimate: ``commanded`` is their estimate too."""
+    y, v, age = self.advance_rows(step, arr)
+    out = np.empty((4, y.size))
+    out[0], out[1], out[2], out[3] = y, v, y, v
+    return out, age
 
 
 def _advance_rows_via_advance(self, step: int, arr: Arrivals):
@@ -260,8 +278,7 @@ class TikfFilter:
         """:meth:`advance` with what ``arr`` holds (it is not cleared); the position and variance returned
         are this filter's buffers, overwritten by the next call."""
         arr.pack()
-        age = K.packed_advance_rows(self._sf, self._si, int(step), arr.buf, arr.n, arr.in_cols, arr.z_cols,
-                                    arr.in_steps, arr.in_tmp, arr.z_steps, arr.z_tmp, self._ya, self._va)
+        age = K.packed_advance_rows(self._sf, self._si, int(step), *arr.kernel_args(), self._ya, self._va)
         return self._ya, self._va, int(age)
 
     @property
@@ -278,6 +295,70 @@ class TikfFilter:
         keys = ("too_old", "future", "duplicate", "replayed")
         return {k: int(self.st[i]) for k, i in zip(keys, (K.ST_TOO_OLD, K.ST_FUTURE, K.ST_DUP, K.ST_REPLAYED),
                                                     strict=True)}
+
+
+class SurgeonFilter(TikfFilter):
+    """The surgeon-side estimator of the two-way loop, one tick at a time (live use): :class:`TikfFilter` in command
+    index, plus the forward law learnt from the echoes and the calibrated mixture over the command in force (see
+    :mod:`tikf.filters.twoway`). :meth:`advance_loop` gives ``now`` and ``commanded``; the same compiled tick as
+    :func:`run_loop`, so live and offline give the same numbers."""
+
+    def __init__(self, model: StateSpaceModel, history: int = 64, memory: int = LAW_MEMORY):
+        super().__init__(model, history)
+        p = self._p
+        self.memory = int(memory)
+        self.law = np.zeros((3, self.H))
+        self.ls = np.zeros(TW.LS_LEN, np.int64)
+        self.cal = np.zeros(2)
+        self.pub = np.zeros((self.H, 2 * p))
+        self.out = np.zeros((4, p))
+        self._w, self._ym, self._vm = np.zeros(self.H), np.zeros((self.H, p)), np.zeros((self.H, p))
+
+    def start(self, step: int, raw0: np.ndarray, z0: np.ndarray) -> None:
+        super().start(step, raw0, z0)
+        TW.law_reset(self.law, self.ls)
+        self.ls[TW.LS_J] = self.ls[TW.LS_C] = int(step)
+        self.cal[:] = 0.0
+        self.pub[:] = 0.0
+
+    def advance_loop(self, step: int, arr: Arrivals) -> tuple[np.ndarray, int]:
+        """Apply what ``arr`` holds (not cleared) and advance to ``step``; returns (rows now, var now, commanded,
+        var commanded — this filter's buffer, overwritten by the next call — and the age in ticks of the newest
+        sample)."""
+        arr.pack()
+        age = TW.surgeon_advance_rows(self._sf, self._si, self.law, self.ls, self.cal, self.pub, int(step),
+                                      *arr.kernel_args(), self.memory, self.out, self._w, self._ym, self._vm)
+        return self.out, int(age)
+
+    def counters(self) -> dict[str, int]:
+        return {**super().counters(), "variance_scale_milli": int(round(1000 * np.exp(self.cal[0])))}
+
+
+class Baselines:
+    """zoh and the dead reckoner at each live tick, beside any estimator (the figures a surgeon's display would show
+    without one): the newest sample received, and it plus the master's motion since its tick through the model's
+    static gain — as :func:`run_loop`'s ``zoh`` and ``dr``."""
+
+    def __init__(self, model: StateSpaceModel, history: int = 64):
+        a = Arrays.of(model)
+        self.gain = a.static_gain(rate_hz=model.rate_hz)
+        self.is_delta = a.is_delta
+        self.raws = np.zeros((int(history), a.B.shape[1]))
+        self.state = np.zeros(2, np.int64)
+        self.z_best = np.zeros(a.C.shape[0])
+        self.zoh, self.dr = np.zeros(a.C.shape[0]), np.zeros(a.C.shape[0])
+
+    def start(self, step: int, raw0: np.ndarray, z0: np.ndarray) -> None:
+        self.raws[:] = np.asarray(raw0, dtype=np.float64)
+        self.state[:] = int(step)
+        self.z_best[:] = np.asarray(z0, dtype=np.float64)
+
+    def advance(self, step: int, arr: Arrivals) -> tuple[np.ndarray, np.ndarray]:
+        """(zoh, dr) at ``step`` after what ``arr`` holds (packed, not cleared) — buffers overwritten next call."""
+        arr.pack()
+        TW.baselines_rows(*arr.kernel_args(), int(step), self.raws, self.state, self.z_best, self.gain, self.is_delta,
+                          self.zoh, self.dr)
+        return self.zoh, self.dr
 
 
 class PaperFilter:
@@ -325,6 +406,7 @@ class PaperFilter:
 
     advance = _tick_then_estimate
     advance_rows = _advance_rows_via_advance
+    advance_loop = _advance_loop_single
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, int]:
         K._out(self.ar.C, self.x, self.P, self._y, self._v)
@@ -358,6 +440,7 @@ class ZohFilter:
 
     advance = _tick_then_estimate
     advance_rows = _advance_rows_via_advance
+    advance_loop = _advance_loop_single
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, int]:
         return self.z.copy(), self._zero.copy(), self.k - self.newest
@@ -366,7 +449,7 @@ class ZohFilter:
         return {}
 
 
-LIVE = {"tikf": TikfFilter, "paper": PaperFilter, "zoh": ZohFilter}
+LIVE = {"tikf": SurgeonFilter, "paper": PaperFilter, "zoh": ZohFilter}
 
 
 def warm_up(name: str, model: StateSpaceModel) -> None:
@@ -378,5 +461,9 @@ def warm_up(name: str, model: StateSpaceModel) -> None:
     f.advance(2, np.array([1], np.int64), np.zeros((1, m)), np.array([1], np.int64), np.zeros((1, p)))
     arr = Arrivals(np.arange(m), np.arange(p), width=max(m, p, 1))
     arr.add(0, 3, np.zeros(arr.width))
-    arr.add(1, 3, np.zeros(arr.width))
+    arr.add(1, 3, np.zeros(arr.width), echo=2)
     f.advance_rows(4, arr)
+    f.advance_loop(5, arr)
+    b = Baselines(model, history=8)
+    b.start(0, np.zeros(m), np.zeros(p))
+    b.advance(5, arr)

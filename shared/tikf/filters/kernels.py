@@ -499,22 +499,34 @@ def packed_advance(sf, si, k_new, in_steps, in_vals, z_steps, z_vals, y, pv):
     return st[ST_K] - st[ST_NEWEST]
 
 
+ROW_VALUES = 3  # an Arrivals row: kind, step, echo, then the values
+
+
 @njit(cache=True)
-def packed_advance_rows(sf, si, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_steps, z_tmp, y, pv):
-    """:func:`packed_advance` on whole wire rows: the first ``n`` rows of ``buf`` are (kind, step, values…),
-    kind 0 a master row, 1 a PSM row; the model reads columns ``in_cols`` / ``z_cols`` of the values
-    (gathered into the scratch ``in_steps``/``in_tmp`` and ``z_steps``/``z_tmp``, at least ``n`` rows each)."""
+def gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp):
+    """Split the first ``n`` rows of ``buf`` (kind, step, echo, values…; kind 0 a master row, 1 a PSM row) into the
+    master rows' steps and read columns ``in_cols`` and the PSM rows' own steps, echoes and columns ``z_cols``;
+    returns (number of master rows, number of PSM rows)."""
     n_in = 0
     n_z = 0
     for e in range(n):
         if buf[e, 0] == 0.0:
             in_steps[n_in] = np.int64(buf[e, 1])
             for c in range(in_cols.shape[0]):
-                in_tmp[n_in, c] = buf[e, 2 + in_cols[c]]
+                in_tmp[n_in, c] = buf[e, ROW_VALUES + in_cols[c]]
             n_in += 1
         else:
-            z_steps[n_z] = np.int64(buf[e, 1])
+            z_seq[n_z] = np.int64(buf[e, 1])
+            z_echo[n_z] = np.int64(buf[e, 2])
             for c in range(z_cols.shape[0]):
-                z_tmp[n_z, c] = buf[e, 2 + z_cols[c]]
+                z_tmp[n_z, c] = buf[e, ROW_VALUES + z_cols[c]]
             n_z += 1
-    return packed_advance(sf, si, k_new, in_steps[:n_in], in_tmp[:n_in], z_steps[:n_z], z_tmp[:n_z], y, pv)
+    return n_in, n_z
+
+
+@njit(cache=True)
+def packed_advance_rows(sf, si, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, y, pv):
+    """:func:`packed_advance` on whole wire rows (:func:`gather_rows`; each PSM row is a measurement at its echo,
+    the command index it measures)."""
+    n_in, n_z = gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
+    return packed_advance(sf, si, k_new, in_steps[:n_in], in_tmp[:n_in], z_echo[:n_z], z_tmp[:n_z], y, pv)

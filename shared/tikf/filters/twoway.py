@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tikf.filters.kernels import ST_K, _out, _tikf_tick, tikf_init
+from tikf.filters.kernels import ST_K, _out, _tikf_tick, _views, gather_rows, tikf_init
 
 YES, NO, G = 0, 1, 2  # rows of ``law``
 # ints of the law's state ``ls``
@@ -313,3 +313,47 @@ def known_law(delay_ns: np.ndarray, lost: np.ndarray, dt_ns: int, M: int, phase:
     for l in range(M + 1):
         law[G, l] = float(np.mean(ok & (lag <= l)))
     return law
+
+
+@njit(cache=True)
+def surgeon_advance_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo,
+                         z_tmp, memory, out, w, ym, vm):
+    """The live tick on whole wire rows: :func:`loop_tick` on the packed model and ring (``sf``, ``si`` as
+    :func:`tikf.filters.kernels.packed_advance`). ``out`` (4 × p) receives now, its variance, commanded and its
+    variance. Returns the age in ticks of the newest sample."""
+    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
+    n_in, n_z = gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
+    return loop_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps[:n_in],
+                     in_tmp[:n_in], z_seq[:n_z], z_echo[:n_z], z_tmp[:n_z], memory, True, u, AP, Pc, out[0], out[1],
+                     out[2], out[3], w, ym, vm)
+
+
+@njit(cache=True)
+def baselines_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain,
+                   is_delta, zoh, dr):
+    """zoh (the newest sample received, by its own tick) and dr (it plus the model's static gain × the master's
+    motion since that tick) at tick ``k``, from the rows that arrived. ``raws`` (H × m) rings the master rows by step;
+    ``state`` holds the newest sample's tick and the newest master step; ``z_best`` its value."""
+    H = raws.shape[0]
+    n_in, n_z = gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
+    for e in range(n_in):
+        s = in_steps[e]
+        if k - H < s <= k:
+            raws[s % H] = in_tmp[e]
+            if s > state[1]:
+                state[1] = s
+    for e in range(n_z):
+        j = z_seq[e]
+        if j > state[0] and 0 <= z_echo[e] <= j <= k:
+            state[0] = j
+            z_best[:] = z_tmp[e]
+    ref = state[0] if state[0] > k - H else k - H + 1
+    now = state[1]
+    p = z_best.shape[0]
+    for a in range(p):
+        zoh[a] = z_best[a]
+        s = z_best[a]
+        for b in range(raws.shape[1]):
+            if is_delta[b]:
+                s += gain[a, b] * (raws[now % H, b] - raws[ref % H, b])
+        dr[a] = s

@@ -1,0 +1,198 @@
+"""``tikf reproduce`` (one task and arm under a set of conditions, one profile) and ``tikf results`` (every task,
+arm, profile and condition set, with a markdown summary): the paper's Table I and the two-way loop, every estimator
+on identical draws, leave-one-user-out by default."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tikf import __version__
+from tikf.errors import TikfError
+
+DEFAULT_OUT = "tikf-out"
+TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
+
+
+def _check(args) -> None:
+    if args.seeds < 1 or args.seeds > 10_000:
+        raise TikfError(f"--seeds {args.seeds}: must be between 1 and 10000")
+    if not 0 <= args.robot_phase <= args.tick_phase < 1:
+        raise TikfError(f"--robot-phase {args.robot_phase:g} / --tick-phase {args.tick_phase:g}: need 0 ≤ robot phase "
+                        "≤ tick phase < 1 (fractions of a period)")
+
+
+def models_for(trials, arm: str, family: str, model_file: str | None = None):
+    """(model or per-trial function, what it is): one model file, or leave-one-user-out identification."""
+    from tikf.model import StateSpaceModel
+    from tikf.sysid import loo_models
+
+    if model_file:
+        model = StateSpaceModel.load(model_file)
+        return model, {"file": model_file, "family": model.family, "training_trials": model.training_trials}
+    per_user = loo_models(trials, arm=arm, family=family)
+    any_model = next(iter(per_user.values()))
+    return (lambda t: per_user[t.user]), {"leave_one_user_out": True, "family": any_model.family,
+                                          "inputs": any_model.inputs, "users": sorted(per_user)}
+
+
+def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
+              source: str, progress: bool = False):
+    """Evaluate, draw the two figures, write ``reproduce.json`` into ``out_dir``; (its document, the evaluation)."""
+    from tikf.evaluate import evaluate
+    from tikf.network import load_conditions
+    from tikf.plots import plot_conditions, plot_example
+
+    conds = load_conditions(conditions)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    example = min(trials, key=lambda t: t.name).name
+    ev = evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
+                  profile=profile, progress=progress, keep_example=example, tick_phase=args.tick_phase,
+                  robot_phase=args.robot_phase)
+    fig, fig_conditions = out_dir / "reproduce.png", out_dir / "conditions.png"
+    shown = plot_example(ev, fig)
+    plot_conditions(ev, fig_conditions)
+    doc = {"tikf": __version__, "command": "reproduce", "seed": args.seed, "seeds": args.seeds,
+           "schedule": args.schedule, "profile": profile, "conditions_set": conditions,
+           "tick_phase": args.tick_phase, "robot_phase": args.robot_phase,
+           "estimator_side": "surgeon (master local, PSM feedback delayed)",
+           "data": {"source": source, "task": trials[0].task, "arm": args.arm, "rate_hz": trials[0].rate_hz,
+                    "trials": [t.name for t in trials]},
+           "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
+           "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
+           "conditions": ev.summary()}
+    (out_dir / "reproduce.json").write_text(json.dumps(doc, indent=1) + "\n")
+    return doc, ev
+
+
+def cmd_reproduce(args) -> int:
+    from tikf.evaluate import format_table
+    from tikf_services.tools.offline import load_trials
+
+    _check(args)
+    trials = load_trials(args)
+    models, info = models_for(trials, args.arm, args.family, args.model)
+    source = args.data or f"synthetic(seed={args.data_seed})"
+    doc, ev = reproduce(trials, models, info, args.conditions, args.profile, args, Path(args.out), source,
+                        progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(doc, indent=1))
+        return 0
+    print(f"tikf reproduce: {len(trials)} trials ({source}, {trials[0].task}, PSM {args.arm}) × "
+          f"{len(ev.conditions)} conditions × {args.seeds} seeds, base seed {args.seed}, schedule {args.schedule}, "
+          f"profile {args.profile}, ticks at phase {args.tick_phase:g} (robot {args.robot_phase:g}); the estimator "
+          "sits at the surgeon side")
+    print(f"model: {info}")
+    print(format_table(ev))
+    print(f"{len(ev.runs)} runs in {ev.seconds:.1f} s; figures {doc['figure']} (condition {doc['figure_condition']}), "
+          f"{doc['figure_conditions']}; JSON {Path(args.out) / 'reproduce.json'}")
+    return 0
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def summary_table(doc: dict) -> str:
+    """One markdown table of a reproduce document: per condition tikf now (fit %, RMSE / max mm, ±2σ coverage), dr,
+    zoh and paper (fit %, RMSE mm), tikf commanded (fit %, RMSE mm), and tikf's RMSE over zoh's and dr's."""
+    head = ("| jitter ms | delay ms | loss | `tikf` now fit % | RMSE / max mm | ±2σ % | `dr` fit % / RMSE | "
+            "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+
+    def rat(x) -> str:
+        return "–" if x is None else f"{x:.2f}"
+
+    for r in doc["conditions"]:
+        t, ratio = r["tikf"], r["ratios"]
+
+        def cell(f, r=r) -> str:
+            return f"{r[f]['fit_pct']['mean']:.2f} / {r[f]['rmse_mm']:.2f}"
+
+        lines.append(f"| {r['jitter_ms']:g} | {r['delay_ms']:g} | {r['loss']:.2f} | {t['fit_pct']['mean']:.2f} | "
+                     f"{t['rmse_mm']:.2f} / {t['max_mm']:.1f} | {_pct(t.get('coverage_2sigma'))} | {cell('dr')} | "
+                     f"{cell('zoh')} | {cell('paper')} | {cell('tikf_commanded')} | "
+                     f"{rat(ratio['tikf_rmse_over_zoh'])} | {rat(ratio['tikf_rmse_over_dr'])} |")
+    return "\n".join(lines)
+
+
+def cmd_results(args) -> int:
+    """Every task × arm × profile × condition set: one reproduce each (models identified once per task and arm),
+    and ``summary.md`` with a table per run."""
+    from tikf.data.jigsaws import load_dataset
+
+    _check(args)
+    if not args.data:
+        raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
+    out = Path(args.out)
+    parts = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
+             f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
+             f"{args.robot_phase:g}); `tikf results` ({__version__})"]
+    for task in args.tasks.split(","):
+        res = load_dataset(args.data, task=task)
+        for err in res.errors:
+            print(f"tikf: skipped a bad file: {err}", file=sys.stderr)
+        if not res.trials:
+            raise TikfError(f"--data {args.data}: no usable {task} trials")
+        for arm in args.arms.split(","):
+            args.arm = arm
+            models, info = models_for(res.trials, arm, args.family)
+            for profile in args.profiles.split(","):
+                for conditions in args.conditions.split(","):
+                    where = out / f"{task}-{arm}" / f"{profile}-{conditions}"
+                    doc, ev = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
+                    parts += [f"\n## {task}, PSM {arm}, {profile} profile, {conditions} ({len(res.trials)} trials, "
+                              f"{len(ev.runs)} runs, {ev.seconds:.0f} s; `{where}/reproduce.json`)\n",
+                              summary_table(doc)]
+                    print(f"tikf results: {task} {arm} {profile} {conditions}: {len(ev.runs)} runs in "
+                          f"{ev.seconds:.0f} s", file=sys.stderr, flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.md").write_text("\n".join(parts) + "\n")
+    print(f"tikf results: {out / 'summary.md'}")
+    return 0
+
+
+def _evaluation_flags(r: argparse.ArgumentParser) -> None:
+    r.add_argument("--family", default="ss", help="model family when identifying (default ss: the exportable family "
+                   "`tikf sysid` ranks first)")
+    r.add_argument("--seeds", type=int, default=20, help="network seeds per trial and condition")
+    r.add_argument("--seed", type=int, default=0, help="base seed of every random draw (reported)")
+    r.add_argument("--schedule", default="packet", choices=("packet", "paper"),
+                   help="packet: each sample delayed/lost as a packet (live pipeline); paper: Algorithm 1's "
+                   "per-tick index draw")
+    r.add_argument("--tick-phase", type=float, default=0.0, help="the estimator ticks at this fraction of each "
+                   "period after the sample instant (default 0: scored honestly at the instant; 0.5 with --schedule "
+                   "paper is the paper's schedule)")
+    r.add_argument("--robot-phase", type=float, default=0.0, help="the robot executes commands at this fraction of "
+                   "each period (≤ --tick-phase)")
+
+
+def add_reproduce_commands(sub, add_data_flags) -> None:
+    """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
+    r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
+                       "paper, zoh and the dead reckoner under network conditions, on identical draws")
+    add_data_flags(r)
+    r.add_argument("--model", metavar="MODEL.json", help="model to use (default: identify leave-one-user-out)")
+    r.add_argument("--conditions", default="table1",
+                   help="table1 | table1-wan | bursty | FILE.json (a JSON list of conditions)")
+    r.add_argument("--profile", default="paper", choices=("paper", "two-way"),
+                   help="paper: a perfect forward link, only the feedback delayed (the paper's experiment); two-way: "
+                   "commands and feedback both impaired with the condition, independent seeds")
+    _evaluation_flags(r)
+    r.add_argument("--out", default=DEFAULT_OUT, help="folder for the figure and JSON")
+    r.add_argument("--json", action="store_true", help="print one JSON document")
+    r.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("results", help="reproduce for every task, arm, profile and condition set, with a markdown "
+                       "summary (the README's results)")
+    s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root")
+    s.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all three)")
+    s.add_argument("--arms", default="right,left", help="comma-separated (default: right,left)")
+    s.add_argument("--profiles", default="paper,two-way", help="comma-separated (default: paper,two-way)")
+    s.add_argument("--conditions", default="table1,table1-wan", help="comma-separated condition sets")
+    _evaluation_flags(s)
+    s.add_argument("--out", default=f"{DEFAULT_OUT}/results", help="folder for every run's JSON and figures and "
+                   "summary.md")
+    s.set_defaults(func=cmd_results, arm="right")
