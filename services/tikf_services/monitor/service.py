@@ -60,118 +60,153 @@ class _MonitorService(Service):
         self._on_reject(reason, where)
 
 
-def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
-    """Follow trials until ``stop`` (or the ``exit_after_trials``-th report); 0 on success, 1 if a report failed."""
-    import zenoh
+class Monitor:
+    """The monitor's wiring: its subscriptions feed the core under one lock (and the recorder), its loop writes the
+    reports that fall due and the live line."""
 
-    stop = stop or Stopper()
-    core = MonitorCore(cfg.window_s, cfg.expect_services, settle_s=max(cfg.grace_s, 0.5))
-    lock = threading.RLock()
+    def __init__(self, cfg: MonitorConfig, stop: Stopper, session=None):
+        self.cfg = cfg
+        self.core = MonitorCore(cfg.window_s, cfg.expect_services, settle_s=max(cfg.grace_s, 0.5))
+        self.lock = threading.RLock()
+        self.subs: list = []
+        self.svc = self.recorder = self.dash = None
+        self.reports = self.failures = 0
+        self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject)
+        try:
+            if cfg.http:
+                from tikf_services.monitor.dashboard import Dashboard, parse_http
 
-    def on_reject(reason, where):
-        with lock:
-            core.on_reject(reason, where)
+                self.dash = Dashboard(self.core, self.lock, *parse_http(cfg.http)).start()
+                log.info("monitor: dashboard on http://%s:%d/", *self.dash.address[:2])
+            if cfg.record:  # created once connected: a failed start leaves no file behind
+                from tikf.recording import Recorder
 
-    try:
-        Path(cfg.report_dir).mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise TikfError(f"--report-dir {cfg.report_dir}: cannot create it ({e.strerror or e})") from None
-    svc = recorder = dash = None
-    subs = []
-    try:
-        svc = _MonitorService(NAME, cfg, stop, session, on_reject=on_reject)
-        if cfg.http:
-            from tikf_services.monitor.dashboard import Dashboard, parse_http
+                self.recorder = Recorder(cfg.record)
+        except BaseException:
+            self.close()
+            raise
 
-            dash = Dashboard(core, lock, *parse_http(cfg.http)).start()
-            log.info("monitor: dashboard on http://%s:%d/", *dash.address[:2])
-        if cfg.record:  # created once connected: a failed start leaves no file behind
-            from tikf.recording import Recorder
-            from tikf_services.monitor.recorder import record_message
+    def _on_reject(self, reason, where) -> None:
+        with self.lock:
+            self.core.on_reject(reason, where)
 
-            recorder = Recorder(cfg.record)
+    def subscribe(self, stream: str, cls, handler) -> None:
+        """Decode ``stream``'s messages as ``cls`` and hand them to ``handler`` (and the recorder) under the lock."""
+        from tikf_services.monitor.recorder import record_message
 
-        def subscribe(stream: str, cls, handler):
-            counter = "received_" + stream.replace("/", "_").replace("*", "").strip("_")
+        svc, counter = self.svc, "received_" + stream.replace("/", "_").replace("*", "").strip("_")
 
-            def callback(sample):
-                recv_ns = time.time_ns()
-                msg = svc.decode(cls, sample, stream)
-                if msg is not None:
-                    svc.counters.inc(counter)
-                    with lock:
-                        handler(msg, recv_ns)
-                        if recorder is not None and record_message(recorder, str(sample.key_expr), msg, recv_ns):
-                            svc.counters.inc("recorded")
+        def callback(sample):
+            recv_ns = time.time_ns()
+            msg = svc.decode(cls, sample, stream)
+            if msg is not None:
+                svc.counters.inc(counter)
+                with self.lock:
+                    handler(msg, recv_ns)
+                    if self.recorder is not None and record_message(self.recorder, str(sample.key_expr), msg,
+                                                                    recv_ns):
+                        svc.counters.inc("recorded")
 
-            subs.append(svc.session.declare_subscriber(svc.key(stream), callback))
+        self.subs.append(svc.session.declare_subscriber(svc.key(stream), callback))
 
-        subscribe(wire.TRUTH, wire.Truth, core.on_truth)
-        subscribe(wire.PSM_NET, wire.PsmSample, core.on_net_psm)
-        subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
-        subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
-        subscribe(wire.CONTROL, wire.TrialControl, core.on_control)
-        subscribe(f"{wire.STATS}/**", wire.ServiceStats, lambda m, _t: core.on_stats(m))
-        if recorder is not None:  # recorded only: the monitor computes nothing from these
-            subscribe(wire.MTM_RAW, wire.MtmSample, lambda _m, _t: None)
-            subscribe(wire.PSM_RAW, wire.PsmSample, lambda _m, _t: None)
-            subscribe(wire.SHAPER_SET, wire.ShaperSet, lambda _m, _t: None)
+    def subscribe_all(self) -> None:
+        import zenoh
+
+        core = self.core
+        self.subscribe(wire.TRUTH, wire.Truth, core.on_truth)
+        self.subscribe(wire.PSM_NET, wire.PsmSample, core.on_net_psm)
+        self.subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
+        self.subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
+        self.subscribe(wire.CONTROL, wire.TrialControl, core.on_control)
+        self.subscribe(f"{wire.STATS}/**", wire.ServiceStats, lambda m, _t: core.on_stats(m))
+        if self.recorder is not None:  # recorded only: the monitor computes nothing from these
+            for stream, cls in ((wire.MTM_RAW, wire.MtmSample), (wire.PSM_RAW, wire.PsmSample),
+                                (wire.SHAPER_SET, wire.ShaperSet)):
+                self.subscribe(stream, cls, lambda _m, _t: None)
 
         def on_alive(sample):
             name = str(sample.key_expr).split(f"/{wire.ALIVE}/", 1)[-1]
-            with lock:
+            with self.lock:
                 core.on_alive(name, sample.kind != zenoh.SampleKind.DELETE, time.time_ns())
 
-        subs.append(svc.session.liveliness().declare_subscriber(svc.key(f"{wire.ALIVE}/**"), on_alive, history=True))
-        with lock:
+        self.subs.append(self.svc.session.liveliness().declare_subscriber(self.svc.key(f"{wire.ALIVE}/**"), on_alive,
+                                                                           history=True))
+        with self.lock:
             core.on_alive(NAME, True, time.time_ns())
+
+    def write(self, rep: dict) -> bool:
+        """Write one trial's report; True when that was the last one asked for (``exit_after_trials``)."""
+        cfg, svc = self.cfg, self.svc
+        try:
+            paths = write_report(rep, cfg.report_dir)
+            svc.counters.inc("reports_written")
+            log.info("monitor: trial %s report written to %s", (rep["trial"] or {}).get("name"), paths[0])
+        except (OSError, ValueError) as e:
+            self.failures += 1
+            svc.counters.inc("report_errors")
+            log.error("monitor: cannot write the report into %s: %s", cfg.report_dir, e)
+        self.reports += 1
+        return bool(cfg.exit_after_trials and self.reports >= cfg.exit_after_trials)
+
+    def show(self, snap: dict, tty: bool) -> None:
+        self.svc.gauges = {k: float(snap[k]) for k in ("fit_percent", "window_fit_percent", "rmse_mm", "loss",
+                                                       "delay_p50_ms", "latency_p50_ms", "stale_alarm")
+                           if snap[k] is not None}
+        if self.cfg.display:
+            line = _live_line(snap)
+            print("\r\x1b[K" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    def loop(self, stop: Stopper) -> int:
         tty = sys.stderr.isatty()
-        grace_ns = int(cfg.grace_s * 1e9)
-        reports = failures = 0
+        grace_ns = int(self.cfg.grace_s * 1e9)
         next_live = time.monotonic()
         while not stop.wait(0.1):
             now = time.time_ns()
-            with lock:
-                due = core.poll(now, grace_ns)
-                snap = core.snapshot(now) if time.monotonic() >= next_live else None
+            with self.lock:
+                due = self.core.poll(now, grace_ns)
+                snap = self.core.snapshot(now) if time.monotonic() >= next_live else None
             for rep in due:
-                try:
-                    paths = write_report(rep, cfg.report_dir)
-                    svc.counters.inc("reports_written")
-                    log.info("monitor: trial %s report written to %s", (rep["trial"] or {}).get("name"), paths[0])
-                except (OSError, ValueError) as e:
-                    failures += 1
-                    svc.counters.inc("report_errors")
-                    log.error("monitor: cannot write the report into %s: %s", cfg.report_dir, e)
-                reports += 1
-                if cfg.exit_after_trials and reports >= cfg.exit_after_trials:
-                    return 1 if failures else 0
+                if self.write(rep):
+                    return 1 if self.failures else 0
             if snap is not None:
                 next_live = time.monotonic() + 1.0
-                svc.gauges = {k: float(snap[k]) for k in ("fit_percent", "window_fit_percent", "rmse_mm", "loss",
-                                                          "delay_p50_ms", "latency_p50_ms", "stale_alarm")
-                              if snap[k] is not None}
-                if cfg.display:
-                    line = _live_line(snap)
-                    print("\r\x1b[K" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
-            svc.maybe_publish_stats()
-        return 1 if failures else 0
-    finally:
-        if dash is not None:
-            dash.close()
-        for s in subs:
+                self.show(snap, tty)
+            self.svc.maybe_publish_stats()
+        return 1 if self.failures else 0
+
+    def close(self) -> None:
+        if self.dash is not None:
+            self.dash.close()
+        for s in self.subs:
             try:
                 s.undeclare()
             except Exception:  # the session may already be gone
                 pass
         try:
-            if svc is not None:
-                svc.close()
+            if self.svc is not None:
+                self.svc.close()
         finally:
-            if recorder is not None:
-                with lock:  # after the last callback that got the lock
-                    recorder.close()
-                log.info("monitor: recording %s closed (%s)", cfg.record, dict(recorder.counters))
+            if self.recorder is not None:
+                with self.lock:  # after the last callback that got the lock
+                    self.recorder.close()
+                log.info("monitor: recording %s closed (%s)", self.cfg.record, dict(self.recorder.counters))
+
+
+def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
+    """Follow trials until ``stop`` (or the ``exit_after_trials``-th report); 0 on success, 1 if a report failed."""
+    stop = stop or Stopper()
+    try:
+        Path(cfg.report_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TikfError(f"--report-dir {cfg.report_dir}: cannot create it ({e.strerror or e})") from None
+    mon = None
+    try:
+        mon = Monitor(cfg, stop, session)
+        mon.subscribe_all()
+        return mon.loop(stop)
+    finally:
+        if mon is not None:
+            mon.close()
 
 
 def main(argv=None) -> int:
