@@ -1,6 +1,7 @@
 """The ``tikf`` command: one parser whose ``--help`` lists every subcommand. The offline commands (reproduce,
 sysid, synth, bench) are parsed here; a service or a tool gets its own arguments (``tikf <name> --help``),
-parsed by its module's ``main`` — for a service, :func:`service_main` over its configuration model.
+parsed by its module's ``main`` — :func:`service_main` (a service) or :func:`tool_main` (demo, soak, hosts,
+report) over its configuration model, which then calls the module's ``run(config)``.
 
 Errors a user can cause (bad files, bad flags) print one line ``tikf: error: …`` and exit 2, no traceback."""
 
@@ -8,32 +9,59 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from tikf import __version__
 from tikf.errors import TikfError
-from tikf_services.config import add_flags, resolve
+from tikf_services.config import Settings, add_flags, resolve
 from tikf_services.runtime import setup_logging
 
 
-def service_main(name: str, model, run, argv=None, description: str = "") -> int:
-    """Parse flags/env/config file into ``model``; ``--print-config`` prints it; otherwise ``run(cfg)``."""
-    p = argparse.ArgumentParser(prog=f"tikf {name}", description=description)
+def parse_config(prog: str, model: type[Settings], argv=None, description: str = ""):
+    """The flags, environment and ``--config`` file of ``prog`` resolved into ``model``; returns ``(config,
+    print_config)``. A wrong flag exits 2 (argparse); a wrong value is a ConfigError naming its source."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
     add_flags(p, model)
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
     args = p.parse_args(argv)
+    return resolve(model, args), args.print_config
+
+
+def _config_main(name: str, model, start, argv, description: str, interrupted: str | None) -> int:
     try:
-        cfg = resolve(model, args)
-        if args.print_config:
+        cfg, print_config = parse_config(f"tikf {name}", model, argv, description)
+        if print_config:
             print(cfg.model_dump_json(indent=1))
             return 0
-        setup_logging(cfg.log_level)
-        return int(run(cfg) or 0)
+        return int(start(cfg) or 0)
     except TikfError as e:
         print(f"tikf {name}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if interrupted:
+            print(f"tikf {name}: {interrupted}", file=sys.stderr)
         return 130
+
+
+def service_main(name: str, model, run, argv=None, description: str = "") -> int:
+    """A service's ``main``: parse flags/env/config file into ``model``; ``--print-config`` prints it; otherwise
+    log at its ``log_level`` and ``run(cfg)``."""
+    def start(cfg):
+        setup_logging(cfg.log_level)
+        return run(cfg)
+
+    return _config_main(name, model, start, argv, description, None)
+
+
+def tool_main(name: str, model, run, argv=None, description: str = "", interrupted: str = "interrupted") -> int:
+    """A tool's ``main`` (demo, soak, hosts, report): as :func:`service_main`, without logging set up; Ctrl-C
+    stops it with ``interrupted`` on stderr and exit 130, also where SIGINT was ignored (a shell's background
+    job inherits that) — so that a tool's ``finally`` stops its children."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    return _config_main(name, model, run, argv, description, interrupted)
 
 
 # name: (module with a main(argv), one line of help)

@@ -1,9 +1,13 @@
-"""Service configuration: one typed model per service, parsed in one place.
+"""Configuration: one typed model per service and per tool, read through pydantic-settings.
 
 Precedence (lowest first): the model's defaults, ``--config FILE`` (JSON or TOML), environment variables
-``TIKF_<FIELD>`` (e.g. ``TIKF_RATE_HZ=30``, ``TIKF_CONNECT=tcp/10.0.0.1:7447``), command-line flags
-(``--rate-hz 30``). Lists are comma-separated in flags and environment variables. A wrong value is a
-:class:`tikf.errors.ConfigError` naming the flag/variable/file and the fault.
+``TIKF_<FIELD>`` (e.g. ``TIKF_RATE_HZ=30``, ``TIKF_CONNECT=tcp/10.0.0.1:7447``; services only, see
+:attr:`Settings.READS_ENVIRONMENT`), command-line flags (``--rate-hz 30``). Lists are comma-separated in flags
+and environment variables. A wrong value is a :class:`tikf.errors.ConfigError` naming the flag, variable or file
+it came from and the fault.
+
+Built directly (``ServiceConfig(session="x")``) a model takes only the values given; :func:`resolve` adds the
+flags, the environment and the file, as settings sources merged by pydantic-settings.
 """
 
 from __future__ import annotations
@@ -14,10 +18,21 @@ import os
 import tomllib
 import types
 import typing
+from collections.abc import Mapping
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
+from pydantic_settings import (
+    BaseSettings,
+    EnvSettingsSource,
+    InitSettingsSource,
+    JsonConfigSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
 
 from tikf.errors import ConfigError
 
@@ -25,10 +40,146 @@ ENV_PREFIX = "TIKF_"
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 
-class ServiceConfig(BaseModel):
+def comma_list(raw: str) -> list[str]:
+    """``"a, b,,c"`` → ``["a", "b", "c"]``: how a list is written in a flag or an environment variable."""
+    return [s.strip() for s in raw.split(",") if s.strip()]
+
+
+class _Tracked:
+    """A settings source that remembers which fields it supplied, to name it when one of them is wrong."""
+
+    supplied: frozenset[str] = frozenset()
+
+    def __call__(self) -> dict[str, Any]:
+        out = super().__call__()
+        self.supplied = frozenset(out)
+        return out
+
+    def label(self, field: str) -> str:
+        raise NotImplementedError
+
+
+class _Flags(_Tracked, InitSettingsSource):
+    """The command line's values (already split into lists), highest precedence."""
+
+    def __init__(self, cls, values: dict[str, Any], labels: dict[str, str]):
+        self.labels = labels
+        super().__init__(cls, values)
+
+    def label(self, field: str) -> str:
+        return self.labels[field]
+
+
+class _Environment(_Tracked, EnvSettingsSource):
+    """``TIKF_<FIELD>`` variables of ``environ``; a list is comma-separated rather than JSON."""
+
+    def __init__(self, cls, environ: Mapping[str, str]):
+        super().__init__(cls)
+        self.env_vars = {k if self.case_sensitive else k.lower(): v for k, v in environ.items()}
+
+    def decode_complex_value(self, field_name, field, value):
+        return comma_list(value)
+
+    def label(self, field: str) -> str:
+        return f"environment {self.env_prefix.upper()}{field.upper()}"
+
+
+class _Table:
+    """A settings file's document: a table whose keys may be written with dashes (``delay-ms``)."""
+
+    path = ""
+
+    def _read_file(self, file_path):
+        doc = super()._read_file(file_path)
+        if not isinstance(doc, dict):
+            raise ConfigError(f"--config {self.path}: expected a table/object of settings")
+        return {str(k).replace("-", "_"): v for k, v in doc.items()}
+
+    def label(self, field: str) -> str:
+        return f"--config {self.path}"
+
+
+class _JsonFile(_Table, _Tracked, JsonConfigSettingsSource):
+    def __init__(self, cls, path: str):
+        self.path = path
+        super().__init__(cls, json_file=path)
+
+
+class _TomlFile(_Table, _Tracked, TomlConfigSettingsSource):
+    def __init__(self, cls, path: str):
+        self.path = path
+        super().__init__(cls, toml_file=path)
+
+
+def _file_source(cls, path: str) -> _Tracked:
+    """The source of ``--config FILE`` (TOML by its ``.toml`` suffix, else JSON); an unreadable or malformed
+    file is a ConfigError naming it."""
+    try:
+        Path(path).read_bytes()  # pydantic-settings skips a missing file silently: say so instead
+    except OSError as e:
+        raise ConfigError(f"--config {path}: cannot read ({e.strerror or e})") from None
+    toml = Path(path).suffix == ".toml"
+    try:
+        return _TomlFile(cls, path) if toml else _JsonFile(cls, path)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"--config {path}: not valid {'TOML' if toml else 'JSON'} ({e})") from None
+
+
+class _Plan:
+    """The sources of one :func:`resolve` call, highest precedence first."""
+
+    def __init__(self, flags: dict[str, Any], labels: dict[str, str], environ: Mapping[str, str] | None,
+                 path: str | None):
+        self.flags, self.labels, self.environ, self.path = flags, labels, environ, path
+        self.sources: list[_Tracked] = []
+
+    def build(self, cls) -> tuple[PydanticBaseSettingsSource, ...]:
+        self.sources = [_Flags(cls, self.flags, self.labels)]
+        if self.environ is not None:
+            self.sources.append(_Environment(cls, self.environ))
+        if self.path:
+            self.sources.append(_file_source(cls, self.path))
+        return tuple(self.sources)
+
+    def source_of(self, field: str, fallback: str) -> str:
+        return next((s.label(field) for s in self.sources if field in s.supplied), fallback)
+
+    def error(self, e: ValidationError, model) -> ConfigError:
+        err = e.errors()[0]
+        field = str(err["loc"][0]) if err["loc"] else ""
+        where = self.source_of(field, flag_names(model, field)[0] if field in model.model_fields else field)
+        if err["type"] == "extra_forbidden":
+            return ConfigError(f"{where}: unknown setting {field!r}")
+        if err["type"] == "missing":
+            return ConfigError(f"{where}: required")
+        return ConfigError(f"{where}: {err['msg']} (got {err.get('input')!r})")
+
+
+_PLAN: ContextVar[_Plan | None] = ContextVar("tikf_config_plan", default=None)
+
+
+class Settings(BaseSettings):
+    """Base of every configuration model (services and tools)."""
+
+    model_config = SettingsConfigDict(extra="forbid", validate_assignment=True, validate_default=False,
+                                      env_prefix=ENV_PREFIX)
+    # whether TIKF_<FIELD> variables apply (a tool's children read them, so the tool itself does not)
+    READS_ENVIRONMENT: ClassVar[bool] = True
+    # a field's flags where not ``--field-name`` (the first one names it in errors)
+    FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {}
+    # fields given as positional arguments, in order
+    POSITIONAL: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        plan = _PLAN.get()
+        return (init_settings,) if plan is None else plan.build(settings_cls)
+
+
+class ServiceConfig(Settings):
     """What every service shares: its session and how it reaches Zenoh."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
     session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
     mode: str = Field("client", pattern=r"^(client|peer|router)$", description="Zenoh mode")
     connect: list[str] = Field([DEFAULT_ROUTER], description="Zenoh endpoints to connect to")
@@ -51,80 +202,57 @@ def _is_list(annotation) -> bool:
     return origin is list
 
 
-def _is_bool(annotation) -> bool:
-    return annotation is bool
+def flag_names(model: type[Settings], name: str) -> tuple[str, ...]:
+    """The flags of field ``name`` (its metavar for a positional one)."""
+    if name in model.POSITIONAL:
+        return (name.upper(),)
+    return model.FLAGS.get(name) or ("--" + name.replace("_", "-"),)
 
 
-def _coerce(name: str, annotation, raw: str):
-    if _is_list(annotation):
-        return [s.strip() for s in raw.split(",") if s.strip()]
-    if _is_bool(annotation):
-        low = raw.strip().lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{name}={raw!r}: expected true or false")
-    return raw
-
-
-def _read_file(path: str) -> dict:
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"--config {path}: cannot read ({e.strerror or e})") from None
-    try:
-        doc = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"--config {path}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'} ({e})") from None
-    if not isinstance(doc, dict):
-        raise ConfigError(f"--config {path}: expected a table/object of settings")
-    return {k.replace("-", "_"): v for k, v in doc.items()}
-
-
-def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel]) -> None:
-    """One ``--field-name`` flag per field (strings; validated later with the rest)."""
+def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
+    """``--config`` and one flag per field (``--field-name``; ``--x/--no-x`` for a boolean; lists
+    comma-separated); values stay unvalidated until :func:`resolve`."""
     parser.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings")
     for name, f in model.model_fields.items():
-        flag = "--" + name.replace("_", "-")
-        help_ = (f.description or "") + f" (default: {f.default!r}; env {ENV_PREFIX}{name.upper()})"
-        if _is_bool(f.annotation):
-            parser.add_argument(flag, dest=name, default=None, action=argparse.BooleanOptionalAction, help=help_)
+        env = f"; env {ENV_PREFIX}{name.upper()}" if model.READS_ENVIRONMENT else ""
+        help_ = ((f.description or "") + f" (default: {f.default!r}{env})").replace("%", "%%")
+        kw: dict[str, Any] = {"help": help_}
+        if name in model.POSITIONAL:
+            parser.add_argument(name, metavar=flag_names(model, name)[0], **kw)
+            continue
+        if f.annotation is bool:
+            kw["action"] = argparse.BooleanOptionalAction
         else:
-            parser.add_argument(flag, dest=name, default=None, metavar=name.upper().split("_")[-1], help=help_)
+            kw["metavar"] = name.upper().split("_")[-1]
+            kw["type"] = comma_list if _is_list(f.annotation) else str
+        parser.add_argument(*flag_names(model, name), dest=name, default=None, **kw)
 
 
-def resolve(model: type[BaseModel], args: argparse.Namespace | None = None, env: typing.Mapping | None = None,
-            config_file: str | None = None, **overrides):
-    """Build the config from defaults < file < environment < flags < ``overrides``."""
-    env = os.environ if env is None else env
-    values: dict = {}
-    sources: dict[str, str] = {}
-    path = config_file or (getattr(args, "config", None) if args is not None else None)
-    if path:
-        for k, v in _read_file(path).items():
-            if k not in model.model_fields:
-                raise ConfigError(f"--config {path}: unknown setting {k!r}")
-            values[k] = v
-            sources[k] = f"--config {path}"
-    for name, f in model.model_fields.items():
-        var = ENV_PREFIX + name.upper()
-        if var in env:
-            values[name] = _coerce(var, f.annotation, env[var])
-            sources[name] = f"environment {var}"
-        if args is not None and getattr(args, name, None) is not None:
-            raw = getattr(args, name)
-            values[name] = raw if isinstance(raw, bool) else _coerce("--" + name.replace("_", "-"), f.annotation, raw)
-            sources[name] = "--" + name.replace("_", "-")
-    values.update(overrides)
+def resolve(model: type[Settings], args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None,
+            config_file: str | None = None):
+    """Build the config from defaults < file < environment (``env``, default ``os.environ``) < flags."""
+    flags = {n: getattr(args, n) for n in model.model_fields if getattr(args, n, None) is not None}
+    labels = {n: flag_names(model, n)[0] for n in flags}
+    environ = (os.environ if env is None else env) if model.READS_ENVIRONMENT else None
+    plan = _Plan(flags, labels, environ, config_file or getattr(args, "config", None))
+    token = _PLAN.set(plan)
     try:
-        return model.model_validate(values)
+        return model()
+    except ValidationError as e:
+        raise plan.error(e, model) from None
+    finally:
+        _PLAN.reset(token)
+
+
+def build(model: type[Settings], what: str, **values):
+    """``model(**values)`` — a child's configuration made by a tool — with a wrong value as a ConfigError
+    naming ``what`` and the field."""
+    try:
+        return model(**values)
     except ValidationError as e:
         err = e.errors()[0]
-        field = str(err["loc"][0]) if err["loc"] else "?"
-        src = sources.get(field, field)
-        raise ConfigError(f"{src}: {err['msg']} (got {err.get('input')!r})") from None
+        field = ".".join(map(str, err["loc"]))
+        raise ConfigError(f"{what}: {field}: {err['msg']} (got {err.get('input')!r})") from None
 
 
 def to_zenoh(cfg: ServiceConfig):
