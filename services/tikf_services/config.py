@@ -214,8 +214,9 @@ def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
     comma-separated); values stay unvalidated until :func:`resolve`."""
     parser.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings")
     for name, f in model.model_fields.items():
-        env = f"; env {ENV_PREFIX}{name.upper()}" if model.READS_ENVIRONMENT else ""
-        help_ = ((f.description or "") + f" (default: {f.default!r}{env})").replace("%", "%%")
+        notes = ([] if f.is_required() else [f"default: {f.default!r}"]) + (
+            [f"env {ENV_PREFIX}{name.upper()}"] if model.READS_ENVIRONMENT else [])
+        help_ = ((f.description or "") + (f" ({'; '.join(notes)})" if notes else "")).replace("%", "%%")
         kw: dict[str, Any] = {"help": help_}
         if name in model.POSITIONAL:
             parser.add_argument(name, metavar=flag_names(model, name)[0], **kw)

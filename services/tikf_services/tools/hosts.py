@@ -17,16 +17,20 @@ Placement (the feedback path is what the paper impairs)::
 
 from __future__ import annotations
 
-import argparse
+import functools
 import json
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
+from typing import ClassVar, Literal
+
+from pydantic import Field
 
 from tikf.errors import TikfError
 from tikf.network import Condition, netem_args
+from tikf_services.config import Settings, build
+from tikf_services.launch import Children, popen, wait_alive
 
 LEAVES = {"surgeon": 1, "patient": 2, "monitor": 3}
 PORT = 7447
@@ -114,9 +118,13 @@ class Hosts:
             raise TikfError(f"tc netem {' '.join(args)} on {ns}/{dev}: {p.stderr.strip()}")
         return args
 
+    def exec_prefix(self, host: str) -> list[str]:
+        """What runs a command inside ``host``'s namespace."""
+        return ["ip", "netns", "exec", self.ns(host)]
+
     def spawn(self, host: str, argv: list[str], log) -> subprocess.Popen:
-        return subprocess.Popen(["ip", "netns", "exec", self.ns(host), *argv], stdout=log, stderr=log,
-                                start_new_session=True)
+        """Start ``argv`` inside ``host``'s namespace (as a child of :class:`~tikf_services.launch.Children`)."""
+        return popen([*self.exec_prefix(host), *argv], log)
 
 
 def netem_available() -> tuple[bool, str]:
@@ -137,6 +145,127 @@ def netem_available() -> tuple[bool, str]:
         _ip("netns", "del", ns, check=False)
 
 
+class HostsConfig(Settings):
+    """The action, the topology's condition and output; for ``wait``, whom to wait for."""
+
+    READS_ENVIRONMENT: ClassVar[bool] = False
+    POSITIONAL: ClassVar[tuple[str, ...]] = ("action",)
+    FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"json_out": ("--json",)}
+    action: Literal["up", "down", "run", "wait"] = Field(..., description="up, down, run or wait")
+    session: str = Field("hosts", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="with wait: the session")
+    names: list[str] = Field([], description="with wait: services whose liveliness to wait for")
+    connect: str = Field("tcp/127.0.0.1:7447", description="with wait: the router")
+    zenoh_config: str | None = Field(None, description="with wait: a Zenoh file (TLS)")
+    secure: bool = Field(False, description="with run: mutual TLS and the default-deny ACL")
+    prefix: str = Field("tikf", description="names of the namespaces: <prefix>-surgeon, … (1–8 letters or digits)")
+    backend: Literal["app", "netem"] = Field("app", description="who shapes the traffic: app (the network-shaper) "
+                                             "or netem (tc netem on the patient's link)")
+    delay_ms: float = Field(7.0, ge=0, le=60_000)
+    jitter_ms: float = Field(5.0, ge=0, le=60_000)
+    loss: float = Field(0.2, ge=0, le=1)
+    duration_s: float = Field(30.0, gt=0, le=36_000, description="length of the trial")
+    out: str = "tikf-out/hosts"
+    json_out: bool = Field(False, description="print the report as JSON")
+
+
+class Topology:
+    """One trial across the four hosts: where each service runs, its configuration, the report."""
+
+    def __init__(self, hosts: Hosts, backend: str, condition: Condition, duration_s: float, out: Path, seed: int,
+                 trial_seed: int, session: str, secure: bool):
+        self.hosts, self.backend, self.condition, self.out = hosts, backend, condition, out
+        self.duration_s, self.seed, self.trial_seed = duration_s, seed, trial_seed
+        self.session, self.secure = session, secure
+        self.listen = hosts.router_endpoints()
+        self.zconf: dict[str, str] = self._secure_configs() if secure else {}
+
+    def _secure_configs(self) -> dict[str, str]:
+        """Certificates for the router's addresses, TLS listeners, and each client's Zenoh file, by name."""
+        from tikf_services.security import client_config, make_certs, router_config
+
+        hosts, certs = self.hosts, self.out / "certs"
+        routers = [hosts.addr(h, "n") for h in LEAVES]
+        make_certs(certs, sans=("IP:127.0.0.1", *(f"IP:{a}" for a in routers)))
+        self.listen = ["tls/127.0.0.1:7447", *(f"tls/{a}:{PORT}" for a in routers)]
+        docs = {"router": router_config(self.listen, certs)}
+        for name, host in (("network-shaper", "network"), ("patient-estimator", "surgeon"), ("monitor", "monitor"),
+                           ("patient-sensor", "patient"), ("surgeon-console", "surgeon")):
+            docs[name] = client_config([self.connect(host)], certs, name)
+        paths = {}
+        for name, doc in docs.items():
+            paths[name] = certs / f"{name}.json5"
+            paths[name].write_text(json.dumps(doc, indent=1))
+        return {k: str(v) for k, v in paths.items()}
+
+    def connect(self, host: str, udp: bool = False) -> str:
+        """The router's address as ``host`` dials it (TLS when secure, else TCP or UDP)."""
+        if self.secure:
+            return self.hosts.connect_for(host).replace("tcp/", "tls/")
+        return self.hosts.connect_for(host, udp)
+
+    def _start(self, kids: Children, host: str, label: str, model, **values) -> None:
+        """Start the child ``label`` on ``host``: its session, the router (listen for the router itself, else
+        connect; the robot's sensor over UDP), its Zenoh file when secure, and ``values``."""
+        service = "surgeon-console" if label == "patient-sensor" else label
+        if service == "router":
+            where = {"listen": self.listen}
+        else:
+            where = {"connect": [self.connect(host, udp=label == "patient-sensor")]}
+        zc = {"zenoh_config": self.zconf[label]} if label in self.zconf else {}
+        cfg = build(model, f"{label} configuration", session=self.session, **where, **zc, **values)
+        kids.start(label, service, cfg, spawn=functools.partial(self.hosts.spawn, host))
+
+    def start(self, kids: Children) -> None:
+        """The router and the services across the hosts, the robot's sensor, and — once every one holds its
+        liveliness token — the surgeon's console."""
+        from tikf_services.monitor import MonitorConfig
+        from tikf_services.network_shaper import ShaperConfig
+        from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.router import RouterConfig
+        from tikf_services.surgeon_console import ConsoleConfig
+
+        c = self.condition
+        shaper = {"delay_ms": c.delay_ms, "jitter_ms": c.jitter_ms, "loss": c.loss} if self.backend == "app" else \
+            {"delay_ms": 0, "jitter_ms": 0, "loss": 0}
+        if self.backend == "netem":
+            self.hosts.netem("patient", c)
+        trial = {"seed": self.trial_seed, "duration_s": self.duration_s}
+        self._start(kids, "network", "router", RouterConfig)
+        time.sleep(1.0)
+        self._start(kids, "network", "network-shaper", ShaperConfig, seed=self.seed, **shaper)
+        self._start(kids, "surgeon", "patient-estimator", EstimatorConfig)
+        self._start(kids, "monitor", "monitor", MonitorConfig, display=False, report_dir=str(self.out),
+                    exit_after_trials=1, expect_services=["surgeon-console", "network-shaper", "patient-estimator",
+                                                          "monitor"])
+        self._start(kids, "patient", "patient-sensor", ConsoleConfig, follow=True, streams=["psm"], **trial)
+        self.wait_up(kids)
+        self._start(kids, "surgeon", "surgeon-console", ConsoleConfig, streams=["mtm"], lead_s=2, **trial)
+
+    def wait_up(self, kids: Children) -> None:
+        """Wait, from inside the network host, until every service holds its liveliness token."""
+        tls = {"connect": "tls/127.0.0.1:7447", "zenoh_config": self.zconf["monitor"]} if self.secure else {}
+        cfg = build(HostsConfig, "hosts wait configuration", action="wait", session=self.session,
+                    names=["network-shaper", "patient-estimator", "monitor", "patient-sensor"], **tls)
+        wait = kids.run("hosts-wait", "hosts", cfg, "wait", timeout_s=120,
+                        prefix=self.hosts.exec_prefix("network"))
+        if wait.returncode != 0:
+            raise TikfError(f"services did not come up across the hosts: {wait.stderr.strip()}")
+
+    def report(self, kids: Children) -> dict:
+        """The monitor's report once it ends, with where the trial ran."""
+        code = kids.wait("monitor", self.duration_s + 60, check=False)
+        if code is None:
+            raise TikfError(f"no report from the monitor (see {self.out}/monitor.log)")
+        report_file = self.out / "report.json"
+        if code != 0 or not report_file.is_file():
+            raise TikfError(f"monitor ended with {code} and no report (see {self.out}/monitor.log)")
+        report = json.loads(report_file.read_text())
+        report["hosts"] = {"backend": self.backend, "secure": self.secure,
+                           "netem": netem_args(self.condition) if self.backend == "netem" else None,
+                           "router": list(self.listen), "condition": self.condition.model_dump()}
+        return report
+
+
 def run_topology(hosts: Hosts, backend: str, condition: Condition, duration_s: float, out: Path, seed: int = 0,
                  trial_seed: int = 1000, session: str = "hosts", secure: bool = False) -> dict:
     """One trial across the four hosts with the ``app`` (network-shaper) or ``netem`` backend; returns the
@@ -144,130 +273,48 @@ def run_topology(hosts: Hosts, backend: str, condition: Condition, duration_s: f
     if backend not in ("app", "netem"):
         raise TikfError(f"--backend {backend!r}: app or netem")
     out.mkdir(parents=True, exist_ok=True)
-    py = [sys.executable, "-m", "tikf_services.cli"]
-    procs: list[subprocess.Popen] = []
-    logs = []
-
-    def start(host, name, *args, log_name=None):
-        f = open(out / f"{log_name or name}.log", "wb")
-        logs.append(f)
-        procs.append(hosts.spawn(host, [*py, name, "--session", session, *args], f))
-
-    zconf: dict[str, list[str]] = {}
-    listen = ",".join(hosts.router_endpoints())
-    if secure:
-        from tikf_services.security import client_config, make_certs, router_config
-
-        certs = out / "certs"
-        routers = [hosts.addr(h, "n") for h in LEAVES]
-        make_certs(certs, sans=("IP:127.0.0.1", *(f"IP:{a}" for a in routers)))
-        eps = ["tls/127.0.0.1:7447", *(f"tls/{a}:{PORT}" for a in routers)]
-        listen = ",".join(eps)
-        docs = {"router": router_config(eps, certs)}
-        for name, host in (("network-shaper", "network"), ("patient-estimator", "surgeon"), ("monitor", "monitor"),
-                           ("patient-sensor", "patient"), ("surgeon-console", "surgeon")):
-            docs[name] = client_config([hosts.connect_for(host).replace("tcp/", "tls/")], certs, name)
-        for name, doc in docs.items():
-            path = certs / f"{name}.json5"
-            path.write_text(json.dumps(doc, indent=1))
-            zconf[name] = ["--zenoh-config", str(path)]
-    connect = (lambda host, udp=False: hosts.connect_for(host).replace("tcp/", "tls/")) if secure else \
-        hosts.connect_for
+    topology = Topology(hosts, backend, condition, duration_s, out, seed, trial_seed, session, secure)
     hosts.up()
+    kids = Children(out)
     try:
-        shaper = ["--seed", str(seed)]
-        if backend == "app":
-            shaper += ["--delay-ms", str(condition.delay_ms), "--jitter-ms", str(condition.jitter_ms),
-                       "--loss", str(condition.loss)]
-        else:
-            shaper += ["--delay-ms", "0", "--jitter-ms", "0", "--loss", "0"]
-            hosts.netem("patient", condition)
-        start("network", "router", "--listen", listen, *zconf.get("router", []))
-        time.sleep(1.0)
-        start("network", "network-shaper", "--connect", connect("network"), *shaper,
-              *zconf.get("network-shaper", []))
-        start("surgeon", "patient-estimator", "--connect", connect("surgeon"), *zconf.get("patient-estimator", []))
-        start("monitor", "monitor", "--connect", connect("monitor"), "--no-display", "--report-dir",
-              str(out), "--exit-after-trials", "1", "--expect-services",
-              "surgeon-console,network-shaper,patient-estimator,monitor", *zconf.get("monitor", []))
-        trial = ["--seed", str(trial_seed), "--duration-s", str(duration_s)]
-        start("patient", "surgeon-console", "--connect", connect("patient", udp=True), "--follow",
-              "--streams", "psm", *trial, *zconf.get("patient-sensor", []), log_name="patient-sensor")
-        # wait (from inside the network host) until every service holds its liveliness token
-        wait_args = ["--connect", "tls/127.0.0.1:7447", "--zenoh-config", zconf["monitor"][1]] if secure else []
-        wait = subprocess.run(["ip", "netns", "exec", hosts.ns("network"), *py, "hosts", "wait", "--session", session,
-                               "--names", "network-shaper,patient-estimator,monitor,patient-sensor", *wait_args],
-                              capture_output=True, text=True, timeout=120)
-        if wait.returncode != 0:
-            raise TikfError(f"services did not come up across the hosts: {wait.stderr.strip()}")
-        start("surgeon", "surgeon-console", "--connect", connect("surgeon"), "--streams", "mtm",
-              "--lead-s", "2", *trial, *zconf.get("surgeon-console", []))
-        monitor = procs[3]
-        try:
-            monitor.wait(duration_s + 60)
-        except subprocess.TimeoutExpired:
-            raise TikfError(f"no report from the monitor (see {out}/monitor.log)") from None
-        report_file = out / "report.json"
-        if monitor.returncode != 0 or not report_file.is_file():
-            raise TikfError(f"monitor ended with {monitor.returncode} and no report (see {out}/monitor.log)")
-        report = json.loads(report_file.read_text())
-        report["hosts"] = {"backend": backend, "secure": secure,
-                           "netem": netem_args(condition) if backend == "netem" else None,
-                           "router": listen.split(","), "condition": condition.model_dump()}
-        return report
+        topology.start(kids)
+        return topology.report(kids)
     finally:
-        from tikf_services.launch import stop_processes
-
-        stop_processes(dict(enumerate(procs)), 5.0)
-        for f in logs:
-            f.close()
+        kids.stop_all(5.0)
         hosts.down()
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="tikf hosts", description=__doc__.split("\n\n")[0])
-    p.add_argument("action", choices=("up", "down", "run", "wait"))
-    p.add_argument("--session", default="hosts", help="with wait: the session")
-    p.add_argument("--names", default="", help="with wait: services whose liveliness to wait for")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="with wait: the router")
-    p.add_argument("--zenoh-config", default=None, help="with wait: a Zenoh file (TLS)")
-    p.add_argument("--secure", action="store_true", help="with run: mutual TLS and the default-deny ACL")
-    p.add_argument("--prefix", default="tikf")
-    p.add_argument("--backend", default="app", choices=("app", "netem"))
-    p.add_argument("--delay-ms", type=float, default=7.0)
-    p.add_argument("--jitter-ms", type=float, default=5.0)
-    p.add_argument("--loss", type=float, default=0.2)
-    p.add_argument("--duration-s", type=float, default=30.0)
-    p.add_argument("--out", default="tikf-out/hosts")
-    p.add_argument("--json", action="store_true")
-    a = p.parse_args(argv)
-    try:
-        if a.action == "wait":
-            from tikf_services.launch import wait_alive
-
-            wait_alive(a.connect, a.session, [n for n in a.names.split(",") if n], 90.0, zenoh_config=a.zenoh_config)
-            return 0
-        if os.geteuid() != 0:
-            raise TikfError("network namespaces need root")
-        hosts = Hosts(a.prefix)
-        if a.action == "up":
-            hosts.up()
-            print(f"hosts up: {', '.join(hosts.ns(h) for h in ('network', *LEAVES))}; router endpoints "
-                  f"{', '.join(hosts.router_endpoints())}")
-        elif a.action == "down":
-            hosts.down()
-            print("hosts down")
-        else:
-            cond = Condition(delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, loss=a.loss)
-            rep = run_topology(hosts, a.backend, cond, a.duration_s, Path(a.out) / a.backend, secure=a.secure)
-            if a.json:
-                print(json.dumps(rep, indent=1))
-            else:
-                acc, fb = rep["accuracy"], rep["network"]["feedback"]
-                print(f"hosts run ({a.backend}, {cond.name}): fit {acc['fit_percent']:.3f} %, RMSE "
-                      f"{acc['rmse_mm']:.3f} mm, max {acc['max_error_mm']:.3f} mm; observed loss {fb['loss']:.3f}, "
-                      f"delay p50 {fb['delay_ms']['p50']:.2f} ms; report in {Path(a.out) / a.backend}")
+def run(cfg: HostsConfig) -> int:
+    """Do ``cfg.action``: build or remove the namespaces, run one trial across them, or (from inside one) wait
+    for the services."""
+    if cfg.action == "wait":
+        wait_alive(cfg.connect, cfg.session, cfg.names, 90.0, zenoh_config=cfg.zenoh_config)
         return 0
-    except TikfError as e:
-        print(f"tikf hosts: error: {e}", file=sys.stderr)
-        return 2
+    if os.geteuid() != 0:
+        raise TikfError("network namespaces need root")
+    hosts = Hosts(cfg.prefix)
+    if cfg.action == "up":
+        hosts.up()
+        print(f"hosts up: {', '.join(hosts.ns(h) for h in ('network', *LEAVES))}; router endpoints "
+              f"{', '.join(hosts.router_endpoints())}")
+    elif cfg.action == "down":
+        hosts.down()
+        print("hosts down")
+    else:
+        cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
+        out = Path(cfg.out) / cfg.backend
+        rep = run_topology(hosts, cfg.backend, cond, cfg.duration_s, out, secure=cfg.secure)
+        if cfg.json_out:
+            print(json.dumps(rep, indent=1))
+        else:
+            acc, fb = rep["accuracy"], rep["network"]["feedback"]
+            print(f"hosts run ({cfg.backend}, {cond.name}): fit {acc['fit_percent']:.3f} %, RMSE "
+                  f"{acc['rmse_mm']:.3f} mm, max {acc['max_error_mm']:.3f} mm; observed loss {fb['loss']:.3f}, "
+                  f"delay p50 {fb['delay_ms']['p50']:.2f} ms; report in {out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from tikf_services.cli import tool_main
+
+    return tool_main("hosts", HostsConfig, run, argv, __doc__.split("\n\n")[0])
