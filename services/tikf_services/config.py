@@ -165,7 +165,7 @@ class Settings(BaseSettings):
                                       env_prefix=ENV_PREFIX)
     # whether TIKF_<FIELD> variables apply (a tool's children read them, so the tool itself does not)
     READS_ENVIRONMENT: ClassVar[bool] = True
-    # a field's flags where not ``--field-name`` (the first one names it in errors)
+    # a field's flags where not ``--field-name`` (the first one names it in errors; a positional one's metavar)
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {}
     # fields given as positional arguments, in order
     POSITIONAL: ClassVar[tuple[str, ...]] = ()
@@ -203,10 +203,9 @@ def _is_list(annotation) -> bool:
 
 
 def flag_names(model: type[Settings], name: str) -> tuple[str, ...]:
-    """The flags of field ``name`` (its metavar for a positional one)."""
-    if name in model.POSITIONAL:
-        return (name.upper(),)
-    return model.FLAGS.get(name) or ("--" + name.replace("_", "-"),)
+    """The flags of field ``name`` (for a positional one, its metavar)."""
+    default = name.upper() if name in model.POSITIONAL else "--" + name.replace("_", "-")
+    return model.FLAGS.get(name) or (default,)
 
 
 def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:

@@ -3,11 +3,13 @@ written as report.json / report.md into ``--out``, with a summary on stdout (or 
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+from typing import ClassVar
+
+from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf_services.config import Settings
 from tikf_services.monitor.recorder import reports_from_recording
 from tikf_services.monitor.report import fmt, write_report
 
@@ -33,31 +35,35 @@ def summary(r: dict, info: dict, paths) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="tikf report", description=__doc__)
-    p.add_argument("file", metavar="FILE.mcap", help="a recording (tikf monitor --record)")
-    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"folder for the report (default {DEFAULT_OUT})")
-    p.add_argument("--json", action="store_true", help="print the whole report as JSON")
-    p.add_argument("--window-s", type=float, default=5.0, help="window of the windowed fit %% (the monitor's)")
-    p.add_argument("--grace-s", type=float, default=1.0, help="the monitor's grace after a trial's end, seconds")
-    args = p.parse_args(argv)
+class ReportConfig(Settings):
+    """Which recording, where the report goes, and the monitor's scoring settings."""
+
+    READS_ENVIRONMENT: ClassVar[bool] = False
+    POSITIONAL: ClassVar[tuple[str, ...]] = ("file",)
+    FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"file": ("FILE.mcap",), "json_out": ("--json",)}
+    file: str = Field(..., description="a recording (tikf monitor --record)")
+    out: str = Field(DEFAULT_OUT, description="folder for the report")
+    json_out: bool = Field(False, description="print the whole report as JSON")
+    window_s: float = Field(5.0, gt=0, description="window of the windowed fit % (the monitor's)")
+    grace_s: float = Field(1.0, ge=0, description="the monitor's grace after a trial's end, seconds")
+
+
+def run(cfg: ReportConfig) -> int:
+    """Recompute the report of ``cfg.file``, write it into ``cfg.out``, print a summary (or the report)."""
+    info: dict = {}
+    report = reports_from_recording(cfg.file, window_s=cfg.window_s, grace_s=cfg.grace_s, info=info)[-1]
     try:
-        if not (args.window_s > 0 and args.grace_s >= 0):
-            raise TikfError("--window-s must be > 0 and --grace-s ≥ 0")
-        info: dict = {}
-        report = reports_from_recording(args.file, window_s=args.window_s, grace_s=args.grace_s, info=info)[-1]
-        try:
-            paths = write_report(report, args.out)
-        except OSError as e:
-            raise TikfError(f"--out {args.out}: cannot write the report ({e.strerror or e})") from None
-    except TikfError as e:
-        print(f"tikf report: error: {e}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(report, indent=1))
-    else:
-        print(summary(report, info, paths))
+        paths = write_report(report, cfg.out)
+    except OSError as e:
+        raise TikfError(f"--out {cfg.out}: cannot write the report ({e.strerror or e})") from None
+    print(json.dumps(report, indent=1) if cfg.json_out else summary(report, info, paths))
     return 0
+
+
+def main(argv=None) -> int:
+    from tikf_services.cli import tool_main
+
+    return tool_main("report", ReportConfig, run, argv, __doc__)
 
 
 if __name__ == "__main__":
