@@ -14,13 +14,12 @@ import argparse
 import contextlib
 import io
 import json
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from tikf_services.launch import TIKF
+from tikf_services.launch import TIKF, run_to_end
 
 HERE = Path(__file__).resolve().parent
 RATE = 1000.0
@@ -52,8 +51,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="tikf-khz-") as tmp:
         model = Path(tmp) / "model-1000hz.json"
         t = time.monotonic()
-        sysid = subprocess.run([*TIKF, "sysid", "--rate-hz", str(RATE), "--families",
-                                "arx", "--out", str(model)], capture_output=True, text=True)
+        sysid = run_to_end([*TIKF, "sysid", "--rate-hz", str(RATE), "--families", "arx", "--out", str(model)])
         if sysid.returncode != 0:
             tail = (sysid.stderr.strip().splitlines() or ["(no output)"])[-1]
             print(f"khz: cannot identify the 1 kHz model (tikf sysid exited {sysid.returncode}): {tail}",

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -31,7 +30,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from tikf_services.launch import TIKF
+from tikf_services.launch import Children, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,26 +57,26 @@ def raw_tcp_one_way_ms(rate_hz: float, n: int, size: int = 600) -> list[float]:
             "    s.sendall(struct.pack('<q',time.time_ns())+pad)\n"
             f"    time.sleep({1.0 / rate_hz})\n"
             "s.close()\n")
-    child = subprocess.Popen([sys.executable, "-c", code])
-    conn, _ = srv.accept()
     out, buf = [], b""
-    try:
-        while len(out) < n:
-            chunk = conn.recv(65536)
-            if not chunk:
-                break
-            t = time.time_ns()
-            buf += chunk
-            while len(buf) >= size:
-                sent = struct.unpack("<q", buf[:8])[0]
-                out.append((t - sent) / 1e6)
-                buf = buf[size:]
-    finally:
-        conn.close()
-        srv.close()
-        child.wait(10)
+    with Children() as kids:
+        kids.start_command("sender", [sys.executable, "-c", code], show=True)
+        conn, _ = srv.accept()
+        try:
+            while len(out) < n:
+                chunk = conn.recv(65536)
+                if not chunk:
+                    break
+                t = time.time_ns()
+                buf += chunk
+                while len(buf) >= size:
+                    sent = struct.unpack("<q", buf[:8])[0]
+                    out.append((t - sent) / 1e6)
+                    buf = buf[size:]
+        finally:
+            conn.close()
+            srv.close()
+            kids.wait("sender", 10, check=False)
     return out
-
 
 
 def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: str | None = None) -> list[float]:
@@ -85,13 +84,10 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
     to a client subscriber in this process at ``rate_hz`` — one of the three such hops on the measured path
     (console → shaper, shaper → estimator, estimator → monitor), with no service work around it."""
     from tikf_services.config import ServiceConfig
-    from tikf_services.launch import free_port, stop_processes
+    from tikf_services.router import RouterConfig
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    zc = ["--zenoh-config", zenoh_config] if zenoh_config else []
-    router = subprocess.Popen([*TIKF, "router", "--session", "floor", "--listen", ep, *zc],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     code = ("import time,zenoh,json\n"
             f"c=zenoh.Config.from_file({zenoh_config!r}) if {zenoh_config!r} else zenoh.Config()\n"
             "c.insert_json5('mode','\"client\"');c.insert_json5('scouting/multicast/enabled','false')\n"
@@ -105,30 +101,27 @@ def zenoh_hop_one_way_ms(rate_hz: float, n: int, size: int = 600, zenoh_config: 
             f"    time.sleep({1.0 / rate_hz})\n"
             "time.sleep(0.5)\ns.close()\n")
     out: list[float] = []
-    s = sub = child = None
+    zc = {"zenoh_config": zenoh_config} if zenoh_config else {}
+    kids = Children()
+    s = sub = None
     try:
+        kids.start("router", "router", RouterConfig(session="floor", listen=[ep], **zc))
         s = open_session(ServiceConfig(session="floor", connect=[ep], connect_timeout_s=20, zenoh_config=zenoh_config))
         sub = s.declare_subscriber("tikf/floor/hop", lambda smp: out.append(
             (time.time_ns() - int.from_bytes(smp.payload.to_bytes()[:8], "little")) / 1e6))
-        child = subprocess.Popen([sys.executable, "-c", code])
-        child.wait(n / rate_hz + 30)
+        kids.start_command("publisher", [sys.executable, "-c", code], show=True)
+        kids.wait("publisher", n / rate_hz + 30, check=False)
     finally:
-        if child is not None and child.poll() is None:
-            child.kill()
         if sub is not None:
             sub.undeclare()
         if s is not None:
             s.close()
-        stop_processes({"router": router}, 5.0)
+        kids.stop_all(5.0)
     return out[:n]
 
 
-def main(argv=None) -> int:
-    from tikf_services import wire
-    from tikf_services.config import ServiceConfig
-    from tikf_services.launch import free_port, stop_processes
-    from tikf_services.runtime import open_session
-
+def parse(argv=None) -> argparse.Namespace:
+    """The flags, checked (a wrong one exits 2 with one line naming it, before any process starts)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration-s", type=float, default=60.0)
     p.add_argument("--rate-hz", type=float, default=30.0)
@@ -146,16 +139,16 @@ def main(argv=None) -> int:
                    "measuring sessions (e.g. deploy/zenoh-lowlatency.json5)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    zcfg = None
+    a.zcfg = None
     if a.zenoh_config is not None:
         from tikf.errors import ConfigError
-        from tikf_services.config import to_zenoh
+        from tikf_services.config import ServiceConfig, to_zenoh
 
         if not Path(a.zenoh_config).is_file():
             p.error(f"--zenoh-config {a.zenoh_config}: no such file")
-        zcfg = str(Path(a.zenoh_config).resolve())
+        a.zcfg = str(Path(a.zenoh_config).resolve())
         try:
-            to_zenoh(ServiceConfig(zenoh_config=zcfg))  # every process would refuse it: say so once, first
+            to_zenoh(ServiceConfig(zenoh_config=a.zcfg))  # every process would refuse it: say so once, first
         except ConfigError as e:
             p.error(str(e))
     if a.model is not None and not Path(a.model).is_file():
@@ -164,135 +157,199 @@ def main(argv=None) -> int:
         p.error(f"--rt-priority {a.rt_priority}: must be 0 (off) to 96 (the router runs 3 above it)")
     if a.duration_s <= 0 or a.rate_hz <= 0:
         p.error("--duration-s and --rate-hz must be positive")
-    rt = a.rt_priority if a.rt_priority is not None else (20 if os.geteuid() == 0 else 0)
-    rt_args = (lambda extra: ["--rt-priority", str(rt + extra)] if rt else [])  # noqa: E731
+    a.rt = a.rt_priority if a.rt_priority is not None else (20 if os.geteuid() == 0 else 0)
     cpus = sorted(os.sched_getaffinity(0))
     pin = a.pin if a.pin is not None else len(cpus) >= 2
     if pin and len(cpus) < 2:
         p.error(f"--pin needs 2 CPUs or more; this process may use {len(cpus)}")
-    own, rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
-    cpu_args = (lambda c: ["--cpus", ",".join(map(str, c))] if c else [])  # noqa: E731
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    session = "bench"
-    zc = ["--zenoh-config", zcfg] if zcfg else []
-    common = ["--session", session, "--connect", ep, *zc]
-    peer = (lambda: ["--mode", "peer", "--listen", f"tcp/127.0.0.1:{free_port()}"]) if a.mode == "peer" else list
-    run = lambda name, *args: subprocess.Popen([*TIKF, name, *args],  # noqa: E731
-                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                               start_new_session=True)
-    procs = [run("router", "--session", session, "--listen", ep, *zc, *rt_args(3), *cpu_args(rest))]
-    est_args = ["--model", a.model] if a.model else []
-    procs += [run("network-shaper", *common, *peer(), *rt_args(1), *cpu_args(rest)),
-              run("patient-estimator", *common, *peer(), *est_args, *rt_args(0), *cpu_args(own))]
-    s = open_session(ServiceConfig(session=session, connect=[ep], connect_timeout_s=20, zenoh_config=zcfg,
-                                   **({"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_port()}"]}
-                                      if a.mode == "peer" else {})))
-    lock = threading.Lock()
-    raw_pub, net = {}, {}
-    est = []
-    stats = {}
+    a.own, a.rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
+    return a
 
-    got = {"raw": [], "net": [], "est": []}  # (receive time, payload): decoded after the run, so that the
-    # callbacks stay light (at 1 kHz this process would otherwise compete with the pipeline for the CPU)
 
-    def keep(where):
-        box = got[where]
+class Pipeline:
+    """The router, network-shaper, patient-estimator and (started last) surgeon-console of the benchmark, each
+    with its real-time priority (relative to ``--rt-priority``), CPUs and, in peer mode, a listener of its own."""
+
+    SESSION = "bench"
+
+    def __init__(self, a: argparse.Namespace):
+        self.a = a
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.kids = Children()
+
+    def config(self, cls, rt_offset: int, cpus: list[int], **values):
+        """A child's configuration: the session, Zenoh file, real-time priority and CPUs, and ``values``."""
+        a = self.a
+        extra = {"zenoh_config": a.zcfg} if a.zcfg else {}
+        extra.update({"rt_priority": a.rt + rt_offset} if a.rt else {})
+        extra.update({"cpus": cpus} if cpus else {})
+        return cls(session=self.SESSION, **extra, **values)
+
+    def client(self) -> dict:
+        """How a service reaches the others: through the router, or as a peer listening on a port of its own."""
+        peer = {"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_port()}"]} if self.a.mode == "peer" else {}
+        return {"connect": [self.endpoint], **peer}
+
+    def start(self) -> None:
+        from tikf_services.network_shaper import ShaperConfig
+        from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.router import RouterConfig
+
+        a, k = self.a, self.kids
+        k.start("router", "router", self.config(RouterConfig, 3, a.rest, listen=[self.endpoint]))
+        k.start("network-shaper", "network-shaper", self.config(ShaperConfig, 1, a.rest, **self.client()))
+        model = {"model": a.model} if a.model else {}
+        k.start("patient-estimator", "patient-estimator", self.config(EstimatorConfig, 0, a.own, **self.client(),
+                                                                      **model))
+
+    def start_console(self) -> None:
+        from tikf_services.surgeon_console import ConsoleConfig
+
+        a = self.a
+        lead = 3 if a.mode == "peer" else 1  # peers: time to meet each other
+        self.kids.start("surgeon-console", "surgeon-console", self.config(
+            ConsoleConfig, 2, a.rest, **self.client(), duration_s=a.duration_s, rate_hz=a.rate_hz, lead_s=lead))
+
+
+class Probe:
+    """The measuring session: raw PSM samples, impaired ones and estimates (kept with their receive times and
+    decoded after the run, so that the callbacks stay light — at 1 kHz this process would otherwise compete with
+    the pipeline for the CPU), the services' last per-trial counters and the trial's end."""
+
+    def __init__(self, pipeline: Pipeline):
+        from tikf_services import wire
+        from tikf_services.config import ServiceConfig
+        from tikf_services.runtime import open_session
+
+        a, session = pipeline.a, pipeline.SESSION
+        self.got: dict[str, list] = {"raw": [], "net": [], "est": []}
+        self.stats: dict[str, dict] = {}
+        self.ended: list[int] = []
+        self._lock = threading.Lock()
+        self.session = open_session(ServiceConfig(session=session, connect=[pipeline.endpoint], connect_timeout_s=20,
+                                                  zenoh_config=a.zcfg, **({"mode": "peer", "listen": [
+                                                      f"tcp/127.0.0.1:{free_port()}"]} if a.mode == "peer" else {})))
+        key = lambda stream: wire.key(session, stream)  # noqa: E731
+        self.subs = [self.session.declare_subscriber(key(f"{wire.STATS}/*"), self.on_stats),
+                     self.session.declare_subscriber(key(wire.CONTROL), self.on_control),
+                     *(self.session.declare_subscriber(key(stream), self.keep(where))
+                       for where, stream in (("raw", wire.PSM_RAW), ("net", wire.PSM_NET), ("est", wire.ESTIMATE)))]
+
+    def keep(self, where: str):
+        box = self.got[where]
         return lambda smp: box.append((time.time_ns(), smp.payload.to_bytes()))
 
-    on_raw, on_net, on_est = keep("raw"), keep("net"), keep("est")
+    def on_stats(self, smp) -> None:
+        from tikf_services import wire
 
-    def on_stats(smp):
         try:
             m = wire.decode(wire.ServiceStats, smp.payload.to_bytes())
         except wire.WireError:
             return
-        with lock:
-            stats[m.service] = m.trial_counters
+        with self._lock:
+            self.stats[m.service] = m.trial_counters
 
-    ended = []
+    def on_control(self, smp) -> None:
+        from tikf_services import wire
 
-    def on_control(smp):
         try:
             m = wire.decode(wire.TrialControl, smp.payload.to_bytes())
         except wire.WireError:
             return
         if m.event == "end":
-            ended.append(m.n_samples)
+            self.ended.append(m.n_samples)
 
-    subs = [s.declare_subscriber(wire.key(session, f"{wire.STATS}/*"), on_stats),
-            s.declare_subscriber(wire.key(session, wire.CONTROL), on_control),
-            s.declare_subscriber(wire.key(session, wire.PSM_RAW), on_raw),
-            s.declare_subscriber(wire.key(session, wire.PSM_NET), on_net),
-            s.declare_subscriber(wire.key(session, wire.ESTIMATE), on_est)]
+    def close(self) -> None:
+        for x in self.subs:
+            x.undeclare()
+        self.session.close()
+
+
+def measure(a: argparse.Namespace) -> Probe:
+    """Run the pipeline for one trial with the probe listening; every process is stopped afterwards."""
+    pipeline = Pipeline(a)
+    probe = None
     try:
+        pipeline.start()
+        probe = Probe(pipeline)
         time.sleep(3.0)
-        lead = "3" if a.mode == "peer" else "1"  # peers: time to meet each other
-        procs.append(run("surgeon-console", *common, *peer(), "--duration-s", str(a.duration_s), "--rate-hz",
-                         str(a.rate_hz), "--lead-s", lead, *rt_args(2), *cpu_args(rest)))
+        pipeline.start_console()
         # until the trial's end is announced (or far too late), then the shaper's last delayed packets and
         # every service's final stats
         deadline = time.monotonic() + a.duration_s + 60.0
-        while time.monotonic() < deadline and not ended:
+        while time.monotonic() < deadline and not probe.ended:
             time.sleep(0.2)
         time.sleep(2.5)
     finally:
-        for x in subs:
-            x.undeclare()
-        s.close()
-        stop_processes(dict(enumerate(procs)), 5.0)
-    for t, b in got["raw"]:
+        if probe is not None:
+            probe.close()
+        pipeline.kids.stop_all(5.0)
+    return probe
+
+
+def _rate(ts):
+    return (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e9) if len(ts) > 1 and ts[-1] > ts[0] else None
+
+
+def latencies(probe: Probe) -> dict:
+    """The per-message figures (ms) and the publish times, from what the probe kept."""
+    raw_pub, net, est = {}, {}, []
+    for t, b in probe.got["raw"]:
         m = msgpack.unpackb(b)
         raw_pub[m["seq"]] = (m["publish_time_ns"], t)
-    for t, b in got["net"]:
+    for t, b in probe.got["net"]:
         m = msgpack.unpackb(b)
         net[m["seq"]] = t - m["publish_time_ns"] - m["injected_delay_ns"]
-    for t, b in got["est"]:
+    for t, b in probe.got["est"]:
         m = msgpack.unpackb(b)
         est.append((m["step"], t - m["publish_time_ns"], m["compute_ns"], m["late_ns"], m["publish_time_ns"]))
-    n_floor = int(min(a.duration_s, 20) * a.rate_hz)
-    floor_ms = raw_tcp_one_way_ms(a.rate_hz, n_floor)
-    hop_ms = zenoh_hop_one_way_ms(a.rate_hz, n_floor, zenoh_config=zcfg)
-    raw_ms = [(t - pub) / 1e6 for pub, t in raw_pub.values()]
-    net_ms = [v / 1e6 for v in net.values()]
-    est_ms = [e[1] / 1e6 for e in est]
-    comp_ms = [e[2] / 1e6 for e in est]
-    late_ms = [e[3] / 1e6 for e in est]
     by_step = {e[0]: e for e in est}
-    added = [net[k] / 1e6 + by_step[k][2] / 1e6 + by_step[k][1] / 1e6 for k in net if k in by_step]
-    pubs = sorted(pub for pub, _ in raw_pub.values())
-    est_pub = sorted(e[4] for e in est)
+    return {"raw_pub": raw_pub, "net": net, "est": est,
+            "console_to_subscriber_ms": [(t - pub) / 1e6 for pub, t in raw_pub.values()],
+            "feedback_path_overhead_ms": [v / 1e6 for v in net.values()],
+            "estimate_transport_ms": [e[1] / 1e6 for e in est], "estimator_compute_ms": [e[2] / 1e6 for e in est],
+            "added_latency_ms": [net[k] / 1e6 + by_step[k][2] / 1e6 + by_step[k][1] / 1e6 for k in net
+                                 if k in by_step],
+            "tick_lateness_ms": [e[3] / 1e6 for e in est]}
 
-    def rate(ts):
-        return (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e9) if len(ts) > 1 and ts[-1] > ts[0] else None
 
-    con, shp, esn = (stats.get(k, {}) for k in ("surgeon-console", "network-shaper", "patient-estimator"))
-    n_sched = ended[0] if ended else None  # the trial's samples: a publish and a tick each
+def result(a: argparse.Namespace, probe: Probe, floor_ms: list[float], hop_ms: list[float]) -> dict:
+    """The benchmark's document."""
+    lat = latencies(probe)
+    raw_pub, est = lat["raw_pub"], lat["est"]
+    con, shp, esn = (probe.stats.get(k, {}) for k in ("surgeon-console", "network-shaper", "patient-estimator"))
+    n_sched = probe.ended[0] if probe.ended else None  # the trial's samples: a publish and a tick each
     lost = {x: con.get(f"published_{x}", 0) - shp.get(f"dropped_{x}", 0) - esn.get(f"received_{x}", 0)
             for x in ("psm", "mtm")}
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rate_hz": a.rate_hz,
-           "duration_s": a.duration_s, "samples": len(raw_pub), "estimates": len(est), "delivered": len(net),
-           "condition": "delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults)", "rt_priority": rt,
-           "cpus": {"patient-estimator": own or "any", "others": rest or "any"},
+           "duration_s": a.duration_s, "samples": len(raw_pub), "estimates": len(est), "delivered": len(lat["net"]),
+           "condition": "delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults)", "rt_priority": a.rt,
+           "cpus": {"patient-estimator": a.own or "any", "others": a.rest or "any"},
            "model": a.model or "built-in", "zenoh_config": a.zenoh_config or "default",
-           "console_rate_hz": rate(pubs), "estimate_rate_hz": rate(est_pub),
+           "console_rate_hz": _rate(sorted(pub for pub, _ in raw_pub.values())),
+           "estimate_rate_hz": _rate(sorted(e[4] for e in est)),
            "console_skipped": con.get("skipped", 0), "estimator_skipped": esn.get("skipped", 0),
-           "trial_samples": n_sched, "trial_ended": bool(ended),
+           "trial_samples": n_sched, "trial_ended": bool(probe.ended),
            "ticks_within_1ms": sum(1 for e in est if e[3] <= 1_000_000) / n_sched if n_sched else None,
            "lost_beyond_injected": lost, "counters": {"surgeon-console": con, "network-shaper": shp,
                                                       "patient-estimator": esn}}
     for k in ("console_rate_hz", "estimate_rate_hz"):
         res[k.replace("_hz", "_error_percent")] = (100 * (res[k] - a.rate_hz) / a.rate_hz
                                                    if res[k] is not None else None)
-    for name, xs in (("console_to_subscriber_ms", raw_ms), ("feedback_path_overhead_ms", net_ms),
-                     ("estimate_transport_ms", est_ms), ("estimator_compute_ms", comp_ms),
-                     ("added_latency_ms", added), ("tick_lateness_ms", late_ms), ("raw_tcp_one_way_ms", floor_ms),
-                     ("zenoh_hop_one_way_ms", hop_ms)):
-        res[name] = {"p50": pct(xs, 50), "p99": pct(xs, 99), "max": pct(xs, 100)}
-    if a.json:
-        print(json.dumps(res, indent=1))
-        return 0
-    print(f"live pipeline at {a.rate_hz:g} Hz for {a.duration_s:g} s — {res['date']}: {res['samples']} samples, "
-          f"{res['delivered']} delivered, {res['estimates']} estimates ({res['condition']})")
+    lat["raw_tcp_one_way_ms"], lat["zenoh_hop_one_way_ms"] = floor_ms, hop_ms
+    for name in FIGURES:
+        res[name] = {"p50": pct(lat[name], 50), "p99": pct(lat[name], 99), "max": pct(lat[name], 100)}
+    return res
+
+
+FIGURES = ("console_to_subscriber_ms", "feedback_path_overhead_ms", "estimate_transport_ms", "estimator_compute_ms",
+           "added_latency_ms", "tick_lateness_ms", "raw_tcp_one_way_ms", "zenoh_hop_one_way_ms")
+
+
+def print_report(res: dict) -> int:
+    """The document as a table; 1 when the pipeline delivered too little to give rates."""
+    print(f"live pipeline at {res['rate_hz']:g} Hz for {res['duration_s']:g} s — {res['date']}: {res['samples']} "
+          f"samples, {res['delivered']} delivered, {res['estimates']} estimates ({res['condition']})")
     print(f"{'':<30} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9}")
     for k in ("console_to_subscriber_ms", "feedback_path_overhead_ms", "estimator_compute_ms",
               "estimate_transport_ms", "added_latency_ms", "tick_lateness_ms", "raw_tcp_one_way_ms",
@@ -302,12 +359,26 @@ def main(argv=None) -> int:
     if res["console_rate_hz"] is None or res["estimate_rate_hz"] is None:
         print(f"no rates: the pipeline delivered too little (see the services' logs); counters {res['counters']}")
         return 1
+    cpus = res["cpus"]
     print(f"rates: console {res['console_rate_hz']:.3f} Hz ({res['console_rate_error_percent']:+.3f} %), estimates "
           f"{res['estimate_rate_hz']:.3f} Hz ({res['estimate_rate_error_percent']:+.3f} %); ticks within 1 ms "
           f"{100 * res['ticks_within_1ms']:.2f} %; skipped: console {res['console_skipped']}, estimator "
-          f"{res['estimator_skipped']}; lost beyond injected: {lost}; SCHED_FIFO {rt or 'off'}; CPUs: estimator "
-          f"{own or 'any'}, others {rest or 'any'}")
+          f"{res['estimator_skipped']}; lost beyond injected: {res['lost_beyond_injected']}; SCHED_FIFO "
+          f"{res['rt_priority'] or 'off'}; CPUs: estimator {cpus['patient-estimator']}, others {cpus['others']}")
     return 0
+
+
+def main(argv=None) -> int:
+    a = parse(argv)
+    probe = measure(a)
+    n_floor = int(min(a.duration_s, 20) * a.rate_hz)
+    floor_ms = raw_tcp_one_way_ms(a.rate_hz, n_floor)
+    hop_ms = zenoh_hop_one_way_ms(a.rate_hz, n_floor, zenoh_config=a.zcfg)
+    res = result(a, probe, floor_ms, hop_ms)
+    if a.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    return print_report(res)
 
 
 if __name__ == "__main__":

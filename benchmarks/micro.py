@@ -9,11 +9,8 @@
 from __future__ import annotations
 
 import gc
-import subprocess
 import sys
 import time
-
-from tikf_services.launch import TIKF
 
 PAYLOAD = b"x" * 200
 
@@ -22,15 +19,16 @@ def put_costs(n: int = 3000) -> dict:
     import zenoh
 
     from tikf_services.config import ServiceConfig
-    from tikf_services.launch import free_port
+    from tikf_services.launch import Children, free_port
+    from tikf_services.router import RouterConfig
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([*TIKF, "router", "--listen", ep],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kids = Children()
     out = {}
     s = s2 = None
     try:
+        kids.start("router", "router", RouterConfig(listen=[ep]))
         s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
         s2 = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
         sub = s2.declare_subscriber("m/**", zenoh.handlers.FifoChannel(1 << 20))
@@ -55,8 +53,7 @@ def put_costs(n: int = 3000) -> dict:
         for x in (s, s2):
             if x is not None:
                 x.close()
-        router.terminate()
-        router.wait(10)
+        kids.stop_all(10.0)
     return out
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -25,8 +24,6 @@ import time
 import msgpack
 import numpy as np
 import zenoh
-
-from tikf_services.launch import TIKF
 
 RATE = 30.0
 GROUP_NS = 1_000_000
@@ -46,99 +43,144 @@ def cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class Estimates:
+    """Every session's estimates within the measured window: tick lateness and a count per session."""
+
+    def __init__(self, n_steps: int):
+        self.n_steps = n_steps
+        self.late: list[int] = []
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, smp) -> None:
+        m = msgpack.unpackb(smp.payload.to_bytes())
+        if m["step"] >= self.n_steps:
+            return  # the trial runs on after the generator stops: count the measured window only
+        with self._lock:
+            self.late.append(m["late_ns"])
+            self.counts[m["session"]] = self.counts.get(m["session"], 0) + 1
+
+
+class Load:
+    """The load generator: a trial announced per session, each session's master and PSM samples published onto
+    its impaired keys at 30 Hz on its own phase (the starts spread over one period), in 1 ms groups."""
+
+    def __init__(self, s, names: list[str], seconds: float):
+        from tikf.data.source import select_trial
+        from tikf_services import wire
+
+        self.names, self.n = names, len(names)
+        self.trial = select_trial(duration_s=seconds + 5)
+        self.kin = kin = self.trial.kin
+        self.period = 1e9 / RATE
+        self.n_steps = int(seconds * RATE)
+        self.t_start, self.starts = 0, {}
+        self.pubs = {nm: {k: s.declare_publisher(wire.key(nm, k), congestion_control=zenoh.CongestionControl.BLOCK)
+                          for k in (wire.CONTROL, wire.MTM_NET, wire.PSM_NET)} for nm in names}
+        self.heads = {nm: b"\x87" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("session")
+                      + msgpack.packb(nm) for nm in names}  # fixmap of 7 entries, then the two that differ by session
+        self.mtm_b = [msgpack.packb("mtm") + msgpack.packb(kin[k, :38].tolist()) for k in range(self.n_steps)]
+        self.psm_b = [msgpack.packb("psm") + msgpack.packb(kin[k, 38:].tolist()) for k in range(self.n_steps)]
+        self.keep = np.random.default_rng(0).random((self.n_steps, self.n)) >= 0.2  # 20 % of PSM samples lost
+
+    def begin(self) -> None:
+        """Sample 0 two seconds from now (session i on its phase i/n of a period); announce the trials."""
+        self.t_start = time.time_ns() + 2_000_000_000
+        self.starts = {nm: self.t_start + int(i * self.period / self.n) for i, nm in enumerate(self.names)}
+        self.announce()
+
+    def announce(self) -> None:
+        """As the console does, once a second: a start that got lost is not fatal."""
+        from tikf_services import wire
+
+        kin = self.kin
+        for nm in self.names:
+            self.pubs[nm][wire.CONTROL].put(wire.encode(wire.TrialControl(
+                session=nm, event="start", trial=self.trial.name, rate_hz=RATE, n_samples=len(kin),
+                start_time_ns=self.starts[nm], publish_time_ns=time.time_ns(), initial_mtm=kin[0, :38].tolist(),
+                initial_psm=kin[0, 38:].tolist())))
+
+    def publish(self, k: int, mono0: int, offs: list[int]) -> None:
+        """Sample ``k`` of every session, each at its own phase, the ones due within a millisecond as a group."""
+        from tikf_services import wire
+
+        i, n = 0, self.n
+        while i < n:
+            due = mono0 + int(k * self.period) + offs[i]
+            d = due - time.monotonic_ns()
+            if d > 0:
+                time.sleep(d / 1e9)
+            limit = time.monotonic_ns() + GROUP_NS - mono0 - int(k * self.period)
+            tail = {"seq": k, "sample_time_ns": int(k * self.period), "publish_time_ns": time.time_ns(),
+                    "injected_delay_ns": 0}
+            common = b"".join(msgpack.packb(x) for kv in tail.items() for x in kv)
+            mtm, psm = common + self.mtm_b[k], common + self.psm_b[k]
+            while i < n and offs[i] <= limit:
+                nm = self.names[i]
+                self.pubs[nm][wire.MTM_NET].put(self.heads[nm] + mtm)
+                if self.keep[k, i]:
+                    self.pubs[nm][wire.PSM_NET].put(self.heads[nm] + psm)
+                i += 1
+
+    def run(self) -> None:
+        mono0 = time.monotonic_ns() + (self.t_start - time.time_ns())
+        offs = [self.starts[nm] - self.t_start for nm in self.names]  # each session's own phase
+        for k in range(self.n_steps):
+            self.publish(k, mono0, offs)
+            if k % int(RATE) == int(RATE) - 1:
+                self.announce()
+
+
+def wait_lanes(s, n: int, timeout_s: float = 60) -> None:
+    """Until every lane of the estimator holds its liveliness token (or ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        alive = [r for r in s.liveliness().get("tikf/*/alive/patient-estimator", timeout=1.0) if r.ok]
+        if len(alive) >= n:
+            return
+        time.sleep(0.2)
+
+
 def one(n: int, seconds: float) -> dict:
-    from tikf.data.source import select_trial
-    from tikf_services import wire
+    """Measure one count: a router, one estimator serving ``n`` sessions, the load for ``seconds``."""
     from tikf_services.config import ServiceConfig
-    from tikf_services.launch import free_port, stop_processes
+    from tikf_services.launch import Children, free_port
+    from tikf_services.patient_estimator import EstimatorConfig
+    from tikf_services.router import RouterConfig
     from tikf_services.runtime import open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     names = [f"s{i}" for i in range(n)]
-    kw = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    router = subprocess.Popen([*TIKF, "router", "--listen", ep], **kw)
-    time.sleep(1.0)
-    est = subprocess.Popen([*TIKF, "patient-estimator", "--connect", ep, "--rt-priority",
-                            str(RT_PRIORITY), "--sessions",
-                            ",".join(names)], **kw)
-    s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
-    trial = select_trial(duration_s=seconds + 5)
-    kin = trial.kin
-    period = 1e9 / RATE
-    n_steps = int(seconds * RATE)
-    late, counts = [], {}
-    lock = threading.Lock()
-
-    def on_est(smp):
-        m = msgpack.unpackb(smp.payload.to_bytes())
-        if m["step"] >= n_steps:
-            return  # the trial runs on after the generator stops: count the measured window only
-        with lock:
-            late.append(m["late_ns"])
-            counts[m["session"]] = counts.get(m["session"], 0) + 1
-
-    sub = s.declare_subscriber("tikf/*/estimate", on_est)
+    kids = Children()
+    s = sub = None
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # every lane holds its liveliness token
-            alive = [r for r in s.liveliness().get("tikf/*/alive/patient-estimator", timeout=1.0) if r.ok]
-            if len(alive) >= n:
-                break
-            time.sleep(0.2)
-        t_start = time.time_ns() + 2_000_000_000
-        starts = {nm: t_start + int(i * period / n) for i, nm in enumerate(names)}
-        pubs = {nm: {k: s.declare_publisher(wire.key(nm, k), congestion_control=zenoh.CongestionControl.BLOCK)
-                     for k in (wire.CONTROL, wire.MTM_NET, wire.PSM_NET)} for nm in names}
-
-        def announce():  # as the console does, once a second: a start that got lost is not fatal
-            for nm in names:
-                pubs[nm][wire.CONTROL].put(wire.encode(wire.TrialControl(
-                    session=nm, event="start", trial=trial.name, rate_hz=RATE, n_samples=len(kin),
-                    start_time_ns=starts[nm], publish_time_ns=time.time_ns(), initial_mtm=kin[0, :38].tolist(),
-                    initial_psm=kin[0, 38:].tolist())))
-        announce()
-        rng = np.random.default_rng(0)
-        heads = {nm: b"\x87" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("session") + msgpack.packb(nm)
-                 for nm in names}  # fixmap of 7 entries, then the two that differ by session
-        mono0 = time.monotonic_ns() + (t_start - time.time_ns())
+        router = kids.start("router", "router", RouterConfig(listen=[ep]))
+        time.sleep(1.0)
+        est = kids.start("estimator", "patient-estimator", EstimatorConfig(connect=[ep], rt_priority=RT_PRIORITY,
+                                                                            sessions=names))
+        s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
+        load = Load(s, names, seconds)
+        got = Estimates(load.n_steps)
+        sub = s.declare_subscriber("tikf/*/estimate", got)
+        wait_lanes(s, n)
+        load.begin()
         rss0 = rss_mb(est.pid)
         cpu0 = {"estimator": cpu_s(est.pid), "router": cpu_s(router.pid), "load": cpu_s(os.getpid())}
         wall0 = time.monotonic()
-        offs = [starts[nm] - t_start for nm in names]  # each session's own phase, as independent consoles
-        mtm_b = [msgpack.packb("mtm") + msgpack.packb(kin[k, :38].tolist()) for k in range(n_steps)]
-        psm_b = [msgpack.packb("psm") + msgpack.packb(kin[k, 38:].tolist()) for k in range(n_steps)]
-        keep = rng.random((n_steps, n)) >= 0.2
-        for k in range(n_steps):
-            i = 0
-            while i < n:  # the sessions whose sample k falls due in the next millisecond, as one group
-                due = mono0 + int(k * period) + offs[i]
-                d = due - time.monotonic_ns()
-                if d > 0:
-                    time.sleep(d / 1e9)
-                limit = time.monotonic_ns() + GROUP_NS - mono0 - int(k * period)
-                now = time.time_ns()
-                tail = {"seq": k, "sample_time_ns": int(k * period), "publish_time_ns": now, "injected_delay_ns": 0}
-                common = b"".join(msgpack.packb(x) for kv in tail.items() for x in kv)
-                mtm, psm = common + mtm_b[k], common + psm_b[k]
-                while i < n and offs[i] <= limit:
-                    nm = names[i]
-                    pubs[nm][wire.MTM_NET].put(heads[nm] + mtm)
-                    if keep[k, i]:
-                        pubs[nm][wire.PSM_NET].put(heads[nm] + psm)
-                    i += 1
-            if k % int(RATE) == int(RATE) - 1:
-                announce()
+        load.run()
         rss1 = rss_mb(est.pid)
         wall = time.monotonic() - wall0
         cpu1 = {"estimator": cpu_s(est.pid), "router": cpu_s(router.pid), "load": cpu_s(os.getpid())}
         cpu = {k: round(100 * (cpu1[k] - cpu0[k]) / wall, 1) for k in cpu0}
         time.sleep(0.5)
     finally:
-        sub.undeclare()
-        s.close()
-        stop_processes({"estimator": est, "router": router}, 5.0)
-    lat = np.asarray(late, dtype=float) / 1e6
-    per = np.array([counts.get(nm, 0) for nm in names]) / seconds
+        if sub is not None:
+            sub.undeclare()
+        if s is not None:
+            s.close()
+        kids.stop_all(5.0)
+    lat = np.asarray(got.late, dtype=float) / 1e6
+    per = np.array([got.counts.get(nm, 0) for nm in names]) / seconds
     return {"sessions": n, "estimates": int(lat.size),
             "late_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "late_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
