@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 
 import pytest
@@ -85,3 +86,115 @@ def test_bad_file_in_data_dir_is_reported_not_fatal(tmp_path):
     code, out, err = tikf("reproduce", "--data", data, "--task", "Synthetic", "--seeds", "1", "--out", tmp_path / "o")
     assert code == 0, err
     assert "Synthetic_C009.txt" in err and "Traceback" not in err
+
+
+def test_help_lists_every_subcommand_and_each_prints_its_own():
+    """`tikf --help` names every subcommand, and `tikf <name> --help` prints usage and exits 0 for each (a
+    description with a bare % once made `tikf monitor --help` fail)."""
+    from tikf_services.cli import DELEGATED
+
+    code, out, err = tikf("--help", timeout=120)
+    names = ["reproduce", "sysid", "synth", "bench", *DELEGATED]
+    assert code == 0 and all(f"    {n}" in out for n in names), out
+    for name in names:
+        code, out, err = tikf(name, "--help", timeout=120)
+        assert code == 0 and out.startswith("usage:") and "Traceback" not in err, (name, err)
+
+
+def test_precedence_through_a_real_service_process(tmp_path):
+    """A service process resolves defaults < --config file < TIKF_ variables < flags, lists comma-separated in
+    the environment (`--print-config` shows the result)."""
+    f = tmp_path / "shaper.toml"
+    f.write_text('delay-ms = 1\njitter_ms = 2\nloss = 0.3\nsession = "file"\n')
+    env = {**os.environ, "TIKF_JITTER_MS": "4", "TIKF_SESSION": "env", "TIKF_CPUS": "0,0"}
+    p = subprocess.run([*TIKF, "network-shaper", "--config", str(f), "--session", "flag", "--print-config"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    cfg = json.loads(p.stdout)
+    assert (cfg["delay_ms"], cfg["jitter_ms"], cfg["loss"], cfg["session"], cfg["cpus"]) == (1, 4, 0.3, "flag", [0, 0])
+
+
+@pytest.mark.parametrize("args, env, needle", [
+    (["network-shaper", "--print-config"], {"TIKF_LOSS": "lots"}, "environment TIKF_LOSS: "),
+    (["monitor", "--print-config"], {"TIKF_DISPLAY": "perhaps"}, "environment TIKF_DISPLAY: "),
+    (["network-shaper", "--config", "/nonexistent/c.json"], {}, "--config /nonexistent/c.json: cannot read"),
+    (["demo", "--loss", "3"], {}, "--loss: "),
+    (["demo", "--duration", "0"], {}, "--duration-s: "),
+    (["soak", "--duration", "5"], {}, "--duration: "),
+    (["soak", "--sessions", "many"], {}, "--sessions: "),
+    (["hosts", "sideways"], {}, "ACTION: "),
+    (["report", "x.mcap", "--window-s", "0"], {}, "--window-s: "),
+])
+def test_bad_setting_of_a_service_or_tool_names_its_source(args, env, needle):
+    """A bad environment variable, config file or tool flag exits 2 with one line naming it, no traceback."""
+    p = subprocess.run([*TIKF, *args], capture_output=True, text=True, env={**os.environ, **env}, timeout=120)
+    assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_bad_config_file_of_a_service_is_named(tmp_path):
+    """A malformed config file, or one with an unknown setting, stops the service with one line naming the file."""
+    bad = tmp_path / "c.json"
+    for text, needle in (("{nope", "not valid JSON"), ('{"delay": 3}', "unknown setting 'delay'")):
+        bad.write_text(text)
+        code, _, err = tikf("network-shaper", "--config", bad, "--print-config", timeout=120)
+        assert code == 2 and f"--config {bad}: {needle}" in err and "Traceback" not in err, err
+
+
+def test_a_launched_child_reads_its_typed_config_and_keeps_other_variables(tmp_path, monkeypatch):
+    """A child started by the launcher runs `tikf <service> --config FILE` with the tool's typed configuration: a
+    TIKF_ variable for a field the tool set does not override it, one for another field still applies."""
+    from tikf_services.launch import Children
+    from tikf_services.network_shaper import ShaperConfig
+
+    monkeypatch.setenv("TIKF_SESSION", "elsewhere")
+    monkeypatch.setenv("TIKF_JITTER_MS", "4")
+    with Children(tmp_path) as kids:
+        kids.start("shaper", "network-shaper", ShaperConfig(session="mine", delay_ms=3), "--print-config")
+        assert kids.wait("shaper", 60) == 0
+    cfg = json.loads((tmp_path / "shaper.log").read_text())
+    assert (cfg["session"], cfg["delay_ms"], cfg["jitter_ms"]) == ("mine", 3.0, 4.0)
+    assert json.loads((tmp_path / "children.json").read_text()).keys() == {"shaper"}
+
+
+def test_children_fail_fast_and_are_all_stopped(tmp_path):
+    """Waiting on one child fails fast when another fails, naming it with the end of its log; stopping ends every
+    child — with whatever it started, its process group — and reports the exit codes."""
+    import sys
+    import time
+
+    from tikf.errors import TikfError
+    from tikf_services.launch import Children
+
+    kids = Children(tmp_path)
+    try:
+        kids.start_command("sleeper", [sys.executable, "-c", "import subprocess, sys, time; subprocess.Popen("
+                                       "[sys.executable, '-c', 'import time; time.sleep(60)']); time.sleep(60)"])
+        kids.start_command("failing", [sys.executable, "-c", "print('bad input'); raise SystemExit(3)"])
+        assert kids.wait("failing", 30, check=False) == 3
+        assert kids.wait("sleeper", 0.5, check=False) is None
+        t = time.monotonic()
+        with pytest.raises(TikfError, match=r"failing exited with 3: bad input"):
+            kids.wait("sleeper", 30)
+        assert time.monotonic() - t < 5
+    finally:
+        codes = kids.stop_all(5.0)
+    assert codes == {"sleeper": -15, "failing": 3} and kids.left() == []
+    deadline = time.monotonic() + 5  # the grandchild got SIGTERM too; it may take a moment to go
+    while _live_group_members(kids.procs["sleeper"].pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _live_group_members(kids.procs["sleeper"].pid), "the sleeper's own child outlived it"
+
+
+def _live_group_members(pgid: int) -> list[int]:
+    """The processes of group ``pgid`` that are not zombies."""
+    out = subprocess.run(["pgrep", "-g", str(pgid)], capture_output=True, text=True).stdout.split()
+    live = []
+    for pid in out:
+        try:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            live.append(int(pid))
+    return live

@@ -1,5 +1,5 @@
-"""Service plumbing without a network: configuration precedence and errors, the fixed-rate loop on a
-fake clock."""
+"""Service plumbing without a network: configuration precedence and errors, the launcher's config files, the
+fixed-rate loop on a fake clock."""
 
 from __future__ import annotations
 
@@ -48,7 +48,8 @@ def test_bad_values_name_their_source(argv, env, needle):
 
 
 def test_bad_config_file(tmp_path):
-    """An unreadable, malformed or unknown-key config file is named in the error."""
+    """An unreadable, malformed, non-table or unknown-key config file, or a bad value in one, is named in the
+    error."""
     bad = tmp_path / "bad.json"
     bad.write_text("{nope")
     with pytest.raises(ConfigError, match="bad.json"):
@@ -56,6 +57,88 @@ def test_bad_config_file(tmp_path):
     bad.write_text(json.dumps({"delay": 3}))
     with pytest.raises(ConfigError, match="unknown setting 'delay'"):
         resolve(ShaperConfig, config_file=str(bad), env={})
+    bad.write_text(json.dumps([1, 2]))
+    with pytest.raises(ConfigError, match="bad.json: expected a table"):
+        resolve(ShaperConfig, config_file=str(bad), env={})
+    bad.write_text(json.dumps({"loss": 3}))
+    with pytest.raises(ConfigError, match=r"^--config .*bad.json: Input should be less than or equal to 1"):
+        resolve(ShaperConfig, config_file=str(bad), env={})
+    with pytest.raises(ConfigError, match="missing.toml: cannot read"):
+        resolve(ShaperConfig, config_file=str(tmp_path / "missing.toml"), env={})
+    (tmp_path / "bad.toml").write_text("loss = \n")
+    with pytest.raises(ConfigError, match="bad.toml: not valid TOML"):
+        resolve(ShaperConfig, config_file=str(tmp_path / "bad.toml"), env={})
+
+
+def test_booleans_lists_and_positional_fields(tmp_path):
+    """Booleans come as --x/--no-x flags or true/false-like variables, lists comma-separated, a positional field
+    (a tool's action) from the command line; a tool's alias flag (--duration) sets its field."""
+    from tikf_services.monitor import MonitorConfig
+    from tikf_services.tools.demo import DemoConfig
+    from tikf_services.tools.hosts import HostsConfig
+
+    cfg = resolve(MonitorConfig, _args(MonitorConfig, ["--no-display", "--expect-services", "a, b,"]), env={})
+    assert cfg.display is False and cfg.expect_services == ["a", "b"]
+    assert resolve(MonitorConfig, _args(MonitorConfig, []), env={"TIKF_DISPLAY": "off"}).display is False
+    with pytest.raises(ConfigError, match="environment TIKF_DISPLAY: .*valid boolean"):
+        resolve(MonitorConfig, _args(MonitorConfig, []), env={"TIKF_DISPLAY": "maybe"})
+    assert resolve(DemoConfig, _args(DemoConfig, ["--duration", "5", "--json"])).model_dump(
+        include={"duration_s", "json_out"}) == {"duration_s": 5.0, "json_out": True}
+    hosts = resolve(HostsConfig, _args(HostsConfig, ["wait", "--names", "x,y"]))
+    assert (hosts.action, hosts.names) == ("wait", ["x", "y"])
+    with pytest.raises(ConfigError, match=r"^ACTION: Input should be 'up', 'down', 'run' or 'wait'"):
+        resolve(HostsConfig, _args(HostsConfig, ["sideways"]))
+
+
+def test_tools_ignore_the_environment_and_direct_models_take_only_their_values(tmp_path, monkeypatch):
+    """A tool's configuration (demo) reads flags and its file, not TIKF_ variables (they are its children's); a
+    model built directly takes only the values given, whatever the environment holds."""
+    from tikf_services.config import ServiceConfig
+    from tikf_services.tools.demo import DemoConfig
+
+    f = tmp_path / "demo.toml"
+    f.write_text('loss = 0.1\nsession = "fromfile"\n')
+    env = {"TIKF_LOSS": "0.9", "TIKF_SESSION": "fromenv"}
+    cfg = resolve(DemoConfig, _args(DemoConfig, ["--config", str(f)]), env=env)
+    assert (cfg.loss, cfg.session) == (0.1, "fromfile")
+    monkeypatch.setenv("TIKF_SESSION", "fromenv")
+    direct = ServiceConfig(connect=["tcp/127.0.0.1:1"])
+    assert direct.session == "demo" and direct.model_fields_set == {"connect"}
+    assert resolve(ServiceConfig).session == "fromenv"
+
+
+def test_a_written_config_reads_back_with_the_same_fields_set(tmp_path):
+    """The file the launcher gives a child holds the fields the tool set; read back by the child it gives the
+    same configuration and the same explicitly-set fields (which decide whether a Zenoh file's endpoints stand)."""
+    from tikf_services.launch import write_config
+
+    cfg = ShaperConfig(session="s1", connect=["tcp/127.0.0.1:7000"], delay_ms=3, cpus=[0])
+    path = write_config(cfg, tmp_path / "shaper.config.json")
+    assert json.loads(path.read_text()) == {"session": "s1", "connect": ["tcp/127.0.0.1:7000"], "delay_ms": 3.0,
+                                            "cpus": [0]}
+    back = resolve(ShaperConfig, config_file=str(path), env={})
+    assert back == cfg and back.model_fields_set == cfg.model_fields_set
+
+
+def test_the_launcher_unsets_only_the_variables_of_the_fields_it_sets(monkeypatch):
+    """A child's TIKF_ variable for a field the tool set is removed (the tool's choice wins, as its flags did);
+    the variables of other fields still reach the child."""
+    from tikf_services.launch import unset_environment
+
+    monkeypatch.setenv("TIKF_SESSION", "elsewhere")
+    monkeypatch.setenv("tikf_connect", "tcp/10.0.0.1:7447")
+    monkeypatch.setenv("TIKF_LOG_LEVEL", "debug")
+    assert unset_environment(ShaperConfig(session="a", connect=["tcp/127.0.0.1:1"])) == [
+        "env", "-u", "TIKF_SESSION", "-u", "tikf_connect"]
+    assert unset_environment(ShaperConfig(delay_ms=1)) == []
+
+
+def test_a_child_configuration_with_a_bad_value_names_the_child_and_field():
+    """A tool that makes a child's configuration out of range gets one ConfigError naming the child and field."""
+    from tikf_services.config import build
+
+    with pytest.raises(ConfigError, match=r"^patient-estimator configuration: watchdog_ms: .*60000"):
+        build(EstimatorConfig, "patient-estimator configuration", watchdog_ms=70_000)
 
 
 class FakeClock:
