@@ -46,7 +46,8 @@ def comma_list(raw: str) -> list[str]:
 
 
 class _Tracked:
-    """A settings source that remembers which fields it supplied, to name it when one of them is wrong."""
+    """A settings source that remembers which fields it supplied, to name it (``label(field)``, defined by each
+    source) when one of them is wrong."""
 
     supplied: frozenset[str] = frozenset()
 
@@ -54,9 +55,6 @@ class _Tracked:
         out = super().__call__()
         self.supplied = frozenset(out)
         return out
-
-    def label(self, field: str) -> str:
-        raise NotImplementedError
 
 
 class _Flags(_Tracked, InitSettingsSource):

@@ -193,9 +193,9 @@ def print_summary(doc: dict, out: Path) -> None:
 
 def run(cfg: DemoConfig) -> int:
     """Run the demo; 0 when live and offline agree and no child is left running."""
-    t_start = time.monotonic()
     demo = Demo(cfg)
     kids = Children(demo.out)
+    t_start = time.monotonic()
     try:
         demo.run_pipeline(kids)
     finally:
