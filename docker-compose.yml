@@ -1,4 +1,6 @@
-# The live demo: a Zenoh router and the four services from one image, configured by environment.
+# The live demo of the two-way loop: a Zenoh router and the five services from one image, configured by environment.
+# Surgeon side: surgeon-console (the commands) and patient-estimator (the master is local); patient side:
+# patient-robot; network-shaper between them (--profile two-way impairs the commands too).
 #   docker compose up --build      (the monitor's report appears in ./tikf-out/compose/report.md)
 x-tikf: &tikf
   image: tikf:latest
@@ -25,6 +27,11 @@ services:
     command: ["network-shaper", "--profile", "paper", "--delay-ms", "7", "--jitter-ms", "5", "--loss", "0.2", "--seed", "0"]
     depends_on: [router]
 
+  patient-robot:
+    <<: *tikf
+    command: ["patient-robot"]
+    depends_on: [router]
+
   patient-estimator:
     <<: *tikf
     command: ["patient-estimator", "--filter", "tikf", "--watchdog-ms", "100"]
@@ -44,4 +51,4 @@ services:
     # waits 5 s after announcing the trial so that every service has subscribed; plays the trial once
     command: ["surgeon-console", "--lead-s", "5"]
     restart: "no"
-    depends_on: [router, network-shaper, patient-estimator, monitor]
+    depends_on: [router, network-shaper, patient-robot, patient-estimator, monitor]

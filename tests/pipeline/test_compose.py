@@ -13,7 +13,7 @@ from support import ROOT  # noqa: E402
 from tikf_services.launch import TIKF
 
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-SERVICES = ("router", "surgeon-console", "network-shaper", "patient-estimator", "monitor")
+SERVICES = ("router", "surgeon-console", "network-shaper", "patient-robot", "patient-estimator", "monitor")
 
 
 def _resolved(name: str) -> dict:
@@ -26,8 +26,8 @@ def _resolved(name: str) -> dict:
     return json.loads(p.stdout)
 
 
-def test_compose_has_the_five_services_from_one_image():
-    """The router and the four services are all there, built from deploy/Dockerfile as one image."""
+def test_compose_has_the_six_services_from_one_image():
+    """The router and the five services of the loop are all there, built from deploy/Dockerfile as one image."""
     assert set(COMPOSE["services"]) == set(SERVICES)
     build = COMPOSE["services"]["router"]["build"]
     assert (ROOT / build["context"] / build["dockerfile"]).is_file()

@@ -112,7 +112,7 @@ def test_kill9_and_restart_every_part_mid_trial(tmp_path):
     err = {k: 1000 * float(np.linalg.norm(np.subtract(est_pos[k], truth[k]))) for k in steps}
     delivered = sorted(net_steps)
     gaps = [(a, b) for a, b in zip(delivered, delivered[1:], strict=False) if b - a > 15]  # outages > 0.5 s
-    assert len(gaps) >= 4, gaps
+    assert len(gaps) >= 3, gaps  # shaper, router, robot (while the console is down the robot holds and reports)
     for _, resume in gaps:
         after = [err[k] for k in steps if resume + 30 <= k < resume + 90]
         assert after and max(after) < 1.0, (resume, max(after) if after else None)

@@ -20,36 +20,66 @@ def _ps_args() -> list[str]:
     return subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
 
 
-def test_demo_end_to_end(tmp_path):
-    """`tikf demo --json` runs router + four services as processes, its live fit agrees with the offline
-    evaluation within 0.5 points, every PSM sample is accounted for (published = delivered + injected
-    losses + rejected), every tick gives an estimate or is counted as skipped, the estimator beats zoh, and no
-    child process is left behind."""
-    out = tmp_path / "demo"
-    # as root, the real-time loops run under SCHED_FIFO (as a deployment would): on a shared 2-core machine the
-    # rest of the load then cannot make measurements miss their ticks, which the offline run cannot model
-    rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
-    p = subprocess.run([*TIKF, "demo", "--duration-s", "12", "--json", "--out", str(out),
-                        *rt], capture_output=True, text=True, timeout=240)
-    assert p.returncode == 0, p.stderr[-3000:]
-    doc = json.loads(p.stdout)
+def _check_demo(doc: dict, out) -> None:
+    """What every demo run must show: live agrees with offline within 0.5 points, every PSM sample and every command
+    is accounted for (published = delivered + injected losses + rejected), every tick gives an estimate or is
+    counted as skipped, and no child process is left behind."""
     assert doc["agreement"]["ok"] and abs(doc["agreement"]["difference_pp"]) <= 0.5
     live = doc["live"]
-    assert live["accuracy"]["fit_percent"] > 99.0
-    assert doc["offline"]["fit_percent"]["tikf"] > doc["offline"]["fit_percent"]["zoh"]
+    counters = {s: v["counters"] for s, v in live["services"].items()}
     acct = live["accounting"]
-    # every sample published, or skipped by the console after a stall of over a period (counted; see below)
-    console_skipped = live["services"]["surgeon-console"]["counters"].get("skipped", 0)
-    assert acct["published"] + console_skipped == doc["samples"] and console_skipped <= 0.02 * doc["samples"]
+    # every robot tick published, or skipped after a stall of over a period (counted; see below)
+    robot_skipped = counters["patient-robot"].get("skipped", 0)
+    assert acct["published"] + robot_skipped == doc["samples"] and robot_skipped <= 0.02 * doc["samples"]
     assert acct["published"] == acct["delivered"] + acct["dropped_by_shaper"] + acct["rejected"]
     assert acct["dropped_by_shaper"] > 0 and acct["unaccounted"] == 0
-    # one estimate per sample, except ticks the estimator skipped after a stall of over a period (counted;
-    # a shared 2-core machine can stall every process for tens of ms)
-    skipped = live["services"]["patient-estimator"]["counters"].get("skipped", 0)
+    fw = acct["forward"]
+    console_skipped = counters["surgeon-console"].get("skipped", 0)
+    assert fw["published"] + console_skipped == doc["samples"] and fw["unaccounted"] == 0
+    # one estimate per tick, except ticks the estimator skipped after a stall of over a period (counted; a shared
+    # 2-core machine can stall every process for tens of ms)
+    skipped = counters["patient-estimator"].get("skipped", 0)
     assert live["samples"]["estimates"] + skipped == doc["samples"] and skipped <= 0.02 * doc["samples"]
     assert doc["children_left"] == [] and set(doc["children_exit_codes"].values()) <= {0}
     assert (out / "report.md").is_file()
     assert not [a for a in _ps_args() if str(out) in a]
+
+
+def _demo(out, *args) -> dict:
+    # as root, the real-time loops run under SCHED_FIFO (as a deployment would): on a shared 2-core machine the
+    # rest of the load then cannot make measurements miss their ticks, which the offline run cannot model
+    rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+    p = subprocess.run([*TIKF, "demo", "--json", "--out", str(out), *rt, *args], capture_output=True, text=True,
+                       timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout)
+
+
+def test_demo_end_to_end(tmp_path):
+    """`tikf demo --json` (the paper profile: a perfect forward link) runs router + five services as processes and
+    passes every check of :func:`_check_demo`; tikf beats zoh and the dead reckoner is beside it."""
+    doc = _demo(tmp_path / "demo", "--duration-s", "12")
+    _check_demo(doc, tmp_path / "demo")
+    live = doc["live"]
+    assert live["accuracy"]["fit_percent"] > 99.0
+    assert doc["offline"]["fit_percent"]["tikf"] > doc["offline"]["fit_percent"]["zoh"]
+    assert live["loop"]["ticks_behind"]["p50"] == 0  # the robot executes each command at its own tick
+    assert live["accounting"]["forward"]["dropped_by_shaper"] == 0
+
+
+def test_demo_two_way(tmp_path):
+    """`tikf demo --profile two-way` impairs both links (a WAN condition, independent seeds): the robot runs
+    behind the commands, live ``now`` agrees with offline within 0.5 points, every check of :func:`_check_demo`
+    holds, and live, as offline, tikf's now is at most half zoh's RMSE and 0.8 × the dead reckoner's."""
+    out = tmp_path / "demo"
+    doc = _demo(out, "--profile", "two-way", "--duration-s", "20", "--delay-ms", "100", "--jitter-ms", "30",
+                "--loss", "0.15")
+    _check_demo(doc, out)
+    acc = doc["live"]["accuracy"]
+    assert doc["live"]["loop"]["ticks_behind"]["mean"] > 2
+    assert doc["live"]["accounting"]["forward"]["dropped_by_shaper"] > 0
+    assert acc["rmse_mm"] <= 0.5 * acc["zoh"]["rmse_mm"] and acc["rmse_mm"] <= 0.8 * acc["dr"]["rmse_mm"], acc
+    assert 0.90 <= acc["coverage_2sigma"] <= 0.99
 
 
 def _start(name, *args):
@@ -236,7 +266,7 @@ def test_demo_secure(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     doc = json.loads(p.stdout)
     assert doc["secure"] and doc["endpoint"].startswith("tls/") and doc["agreement"]["ok"]
-    assert doc["live"]["accounting"]["unaccounted"] == 0
+    assert doc["live"]["accounting"]["unaccounted"] == 0 and doc["live"]["accounting"]["forward"]["unaccounted"] == 0
 
 
 def test_one_estimator_serves_several_sessions(tmp_path):
@@ -249,26 +279,28 @@ def test_one_estimator_serves_several_sessions(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     procs = [_start("router", "--listen", ep)]
     procs.append(_start("patient-estimator", "--connect", ep, "--sessions", "m1,m2"))
-    for name in ("m1", "m2"):
+    for name, seed in (("m1", "11"), ("m2", "12")):
         procs.append(_start("network-shaper", "--session", name, "--connect", ep))
+        procs.append(_start("patient-robot", "--session", name, "--connect", ep, "--seed", seed, "--duration-s", "6"))
     truth: dict = {"m1": {}, "m2": {}}
     est: dict = {"m1": {}, "m2": {}}
     s = _client(ep)
 
     def on_truth(smp):
-        m = wire.decode(wire.PsmSample, smp.payload.to_bytes())
+        m = wire.decode(wire.Truth, smp.payload.to_bytes())
         truth[m.session][m.seq] = m.psm[19:22]
 
     def on_est(smp):
         e = wire.decode(wire.Estimate, smp.payload.to_bytes())
         est[e.session].setdefault(e.step, e.pos)
 
-    subs = [s.declare_subscriber("tikf/*/psm/raw", on_truth), s.declare_subscriber("tikf/*/estimate", on_est)]
+    subs = [s.declare_subscriber("tikf/*/truth", on_truth), s.declare_subscriber("tikf/*/estimate", on_est)]
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             alive = {str(r.ok.key_expr) for r in s.liveliness().get("tikf/*/alive/*", timeout=1.0) if r.ok}
-            want = {f"tikf/{n}/alive/{svc}" for n in ("m1", "m2") for svc in ("patient-estimator", "network-shaper")}
+            want = {f"tikf/{n}/alive/{svc}" for n in ("m1", "m2")
+                    for svc in ("patient-estimator", "network-shaper", "patient-robot")}
             if want <= alive:
                 break
             time.sleep(0.2)

@@ -84,34 +84,38 @@ def test_paper_profile_is_the_old_pipeline():
 
 
 class _PyLaw:
-    """The forward law learnt from echoes, written again in plain Python (the reference for the kernel)."""
+    """The forward law learnt from echoes, written again in plain Python (the reference for the kernel): each command
+    counted once when an echo resolves it, and the Kaplan–Meier estimate over them."""
 
     def __init__(self, M: int, memory: int):
-        self.yes, self.no, self.M, self.memory, self.n = np.zeros(M + 1), np.zeros(M + 1), M, memory, 0
-        self.yes[0] = 1.0
+        self.arrived, self.at_risk, self.M, self.memory, self.n = np.zeros(M + 1), np.zeros(M + 1), M, memory, 0
+        self.arrived[0] = 1.0
         self.j = self.c = 0
         self.G = self._law()
 
     def learn(self, j: int, c: int, k: int) -> None:
-        if not 0 <= c <= j <= k:
+        if not 0 <= c <= j <= k or j <= self.j:
             return
-        self.j, self.c = max(self.j, j), max(self.c, c)
-        L = j - c
-        if L <= self.M:
-            self.yes[L] += 1
-        for i in range(c + 1, j + 1):
-            self.no[min(j - i, self.M)] += 1
+        jp, cp, self.j = self.j, self.c, j
+        if c <= cp:
+            return
+        self.c = c
+        self.arrived[min(j - c, self.M)] += 1
+        for i in range(max(cp + 1, c - 1 - self.M), min(c - 1, jp) + 1):  # every command is sent in these tests
+            self.at_risk[min(jp - i, self.M)] += 1
         self.n += 1
         if self.n >= self.memory:
-            self.yes, self.no, self.n = self.yes / 2, self.no / 2, self.memory // 2
+            self.arrived, self.at_risk, self.n = self.arrived / 2, self.at_risk / 2, self.memory // 2
 
     def _law(self) -> np.ndarray:
-        G, best = np.zeros(self.M + 1), 0.0
+        G, survive = np.zeros(self.M + 1), 1.0
         for l in range(self.M + 1):
-            yes, no = self.yes[:l + 1].sum(), self.no[l:].sum()
-            best = max(best, yes / (yes + no) if yes + no > 0 else best)
-            G[l] = best
+            n = self.arrived[l:].sum() + self.at_risk[l:].sum()
+            if n > 0:
+                survive *= 1 - self.arrived[l] / n
+            G[l] = 1 - survive
         return G
+
 
     def g(self, l: int) -> float:
         return 0.0 if l < 0 else self.G[min(l, self.M)]
@@ -279,16 +283,41 @@ def test_static_gain_is_the_settled_step_response():
 
 def test_impossible_echoes_are_ignored_in_bounded_work():
     """Echoes that cannot be (a command after its sample, a sample from the future, sequence numbers of 2**62) leave
-    the law and the newest sample untouched, with work bounded by the law's length, not by the numbers."""
-    law, ls = np.zeros((3, 11)), np.zeros(TW.LS_LEN, np.int64)
+    the law and the newest sample untouched, with work bounded by the law's length, not by the numbers; a command the
+    surgeon side never sent (the console was down) is not counted at risk."""
+    law, ls, fl = np.zeros((3, 11)), np.zeros(TW.LS_LEN, np.int64), np.zeros(256, np.int64)
+    fl[:] = TW.IN_KNOWN
     TW.law_reset(law, ls)
     before = law.copy()
     for j, c in ((5, 6), (2**62, 0), (50, -1), (2**62, 2**62)):
-        assert not TW.law_learn(law, ls, j, c, 100, 64)
+        assert not TW.law_learn(law, ls, fl, j, c, 100, 64)
     np.testing.assert_array_equal(law, before)
     assert ls[TW.LS_J] == 0 and ls[TW.LS_C] == 0
-    assert TW.law_learn(law, ls, 100, 0, 100, 64)  # a real but extreme lag: counted in the last bin
-    assert law[TW.NO, 10] == 100 - 10 and law[TW.NO, :10].sum() == 10
+    assert TW.law_learn(law, ls, fl, 40, 0, 100, 64)  # the robot held command 0 up to tick 40: nothing resolved
+    assert law[TW.AT_RISK].sum() == 0 and ls[TW.LS_J] == 40
+    fl[10:30] = 0  # commands 10–29 were never sent
+    assert TW.law_learn(law, ls, fl, 41, 41, 100, 64)  # 41 arrives at once: 1–40 superseded, not by tick 40
+    assert law[TW.ARRIVED, 0] == 1 + 1
+    # at risk: the sent ones among the last 10 (the law's length) before 41, i.e. 30–40, each once
+    assert law[TW.AT_RISK].sum() == 11 and law[TW.AT_RISK, 0] == 1 and law[TW.AT_RISK, 10] == 1
+    assert not TW.law_learn(law, ls, fl, 41, 41, 100, 64)  # the same sample again: nothing new
+
+
+def test_a_long_hold_does_not_bias_the_law():
+    """A robot that holds for 60 ticks because no command was sent (the console was down), then follows again:
+    the law learnt still says commands arrive at once (G(0) above 0.95), so ``now`` follows the robot."""
+    law, ls, fl = np.zeros((3, 31)), np.zeros(TW.LS_LEN, np.int64), np.zeros(512, np.int64)
+    TW.law_reset(law, ls)
+    fl[:] = TW.IN_KNOWN
+    for j in range(1, 200):
+        TW.law_learn(law, ls, fl, j, j, j, 4096)
+    fl[200:260] = 0  # not sent
+    for j in range(200, 260):
+        TW.law_learn(law, ls, fl, j, 199, j, 4096)
+    for j in range(260, 280):
+        TW.law_learn(law, ls, fl, j, j, j, 4096)
+    TW.law_update(law)
+    assert law[TW.G, 0] > 0.95, law[TW.G, :5]
 
 
 def test_live_surgeon_filter_and_baselines_equal_the_offline_run():

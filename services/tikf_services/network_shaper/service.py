@@ -180,6 +180,8 @@ class Shaper:
         self.trial = key
         self.start_trial(msg)
         self.svc.begin_trial(msg.trial, msg.run)
+        for name in NAMES.values():  # zero, not unknown, for the accounting of a perfect link
+            self.svc.counters.inc(f"dropped_{name}", 0)
         log.info("trial %s run %d: backward %s, forward %s", msg.trial, msg.run, self.cond[BACKWARD].name,
                  self.cond[FORWARD].name)
 

@@ -27,8 +27,8 @@ class EstimatorConfig(ServiceConfig):
     watchdog_ms: float = Field(100.0, gt=0, le=60_000, description="STALE when the newest measurement is older")
     history_s: float = Field(3.0, gt=0, le=60, description="how far back a late sample is still applied (both "
                              "links' delays: a sample comes back after the forward and the backward one)")
-    tick_phase: float = Field(0.25, ge=0, lt=1, description="tick k runs at (k + phase) sample periods and estimates "
-                              "tick k (after the robot's tick, at --robot-phase 0.1, and the hops back)")
+    tick_phase: float = Field(0.5, ge=0, lt=1, description="tick k runs at (k + phase) sample periods and estimates "
+                              "tick k: after the robot's tick (its --robot-phase, 0.25) and the hops back")
     max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a sample whose sequence number lies more "
                                 "than this ahead of this estimator's tick is counted (rejected_future) and skipped")
     sessions: list[str] = Field([], description="serve several sessions from this one process (default: --session)")
@@ -81,6 +81,7 @@ class EstimatorCore:
         # what arrived since the last tick, as whole wire rows (the filter reads its columns)
         self.arrivals = Arrivals(self._mtm_cols, self._psm_cols, width=38)
         self.done = True
+        self.counted_after_end = False
         self.k = 0  # the current tick (the window's centre for sequence numbers)
         self.ahead = self.window = 1
         self.seen = (Seen(1), Seen(1))
@@ -127,7 +128,8 @@ class EstimatorCore:
             self.counters.inc(_DUPLICATE[kind])
             return
         self.counters.inc(_RECEIVED[kind])
-        if self.done:
+        if self.done:  # counted for the trial that ended: its accounting is to be published again
+            self.counted_after_end = True
             return
         if kind == MASTER:
             self.arrivals.add(MASTER, seq, msg.mtm)

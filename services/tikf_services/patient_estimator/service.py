@@ -117,7 +117,9 @@ class Estimator:
                 next_sweep = now + 100_000_000
                 for i, lane in enumerate(self.lanes):
                     if i not in self.scheduled:
-                        lane.svc.maybe_publish_stats()
+                        late = lane.core.counted_after_end  # samples of the trial that ended, still arriving
+                        lane.core.counted_after_end = False
+                        lane.svc.maybe_publish_stats(force=late)
             if not self.heap or self.heap[0][0] + self.batch_ns > now:
                 wait_ns = self.heap[0][0] + self.batch_ns - now if self.heap else 10**9
                 self.stop.wait(min(wait_ns / 1e9, POLL_S))

@@ -34,9 +34,9 @@ class RobotConfig(ServiceConfig):
     seed: int = Field(DEFAULT_SYNTH_SEED, description="seed of the synthetic trial")
     rate_hz: float | None = Field(None, gt=0, le=20_000, description="control rate (default: the trial's)")
     duration_s: float | None = Field(None, gt=0, description="only the first S seconds of the trial")
-    robot_phase: float = Field(0.1, ge=0, lt=1, description="the robot ticks this fraction of a period after each "
+    robot_phase: float = Field(0.25, ge=0, lt=1, description="the robot ticks this fraction of a period after each "
                                "sample instant and executes the newest command received by then (the commands cross "
-                               "two local hops first)")
+                               "two hops and the shaper first: 8.3 ms at 30 Hz covers that on a loaded machine)")
     max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a command whose sequence number lies more "
                                 "than this ahead of the robot's own tick is counted (rejected_future), never executed")
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks that "
@@ -46,9 +46,9 @@ class RobotConfig(ServiceConfig):
 class Robot:
     """One robot: the trial it executes, the command in force, its publishers and subscriptions."""
 
-    def __init__(self, cfg: RobotConfig, svc: Service):
+    def __init__(self, cfg: RobotConfig, svc: Service, trial):
         self.cfg, self.svc = cfg, svc
-        self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
+        self.trial = trial
         self.kin = np.ascontiguousarray(self.trial.kin)
         self.psm_rows = [row.tolist() for row in self.kin[:, 38:]]  # made once: a tick only looks them up
         opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
@@ -146,8 +146,12 @@ class Robot:
         svc = self.svc
         while not svc.stop.is_set():
             svc.maybe_publish_stats()
-            while self.commands.try_recv() is not None:  # between trials nothing is executed (the last trial's
-                svc.counters.inc("arrived_after_end_mtm")  # commands still in flight end here)
+            late = 0
+            while (smp := self.commands.try_recv()) is not None:  # between trials nothing is executed (the last
+                late += svc.decode(wire.MtmSample, smp, wire.MTM_NET) is not None  # trial's in flight end here)
+            if late:
+                svc.counters.inc("arrived_after_end_mtm", late)
+                svc.maybe_publish_stats(force=True)  # the accounting of the trial that ended is complete now
             if not self.pending:
                 self.wake.wait(0.2)
                 self.wake.clear()
@@ -159,10 +163,12 @@ class Robot:
 
 
 def run(cfg: RobotConfig, stop: Stopper | None = None, session=None) -> int:
+    # the trial first: the liveliness token (made with the Service) then means the robot is about to subscribe
+    trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
     svc = Service("patient-robot", cfg, stop, session=session)
     robot = None
     try:
-        robot = Robot(cfg, svc)
+        robot = Robot(cfg, svc, trial)
         log.info("patient-robot: %s, trial %s (%d ticks)", set_realtime(cfg.rt_priority), robot.trial.name, robot.n)
         gc.freeze()
         robot.run()

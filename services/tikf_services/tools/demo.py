@@ -1,7 +1,8 @@
-"""tikf demo: the whole pipeline on this machine — a Zenoh router and the four services as separate OS
-processes on loopback (a free port) — replaying one trial under one network condition. Prints the
-monitor's final report beside the offline evaluation of the same trial, condition and seed; the two must
-agree within ``agree_pp`` percentage points. Ctrl-C stops every child."""
+"""tikf demo: the whole two-way loop on this machine — a Zenoh router and the five services (surgeon-console,
+network-shaper, patient-robot, patient-estimator at the surgeon side, monitor) as separate OS processes on loopback
+(a free port) — replaying one trial under one network condition (``--profile two-way``: on both links). Prints the
+monitor's final report beside the offline evaluation of the same trial, condition, seeds and tick phases; the two
+must agree within ``agree_pp`` percentage points. Ctrl-C stops every child."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from tikf.errors import TikfError
 from tikf_services.config import Settings, build
 from tikf_services.launch import Children, free_port, wait_alive
 
-SERVICE_ORDER = ("network-shaper", "patient-estimator", "monitor")
+SERVICE_ORDER = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
 
 
 class DemoConfig(Settings):
@@ -35,7 +36,12 @@ class DemoConfig(Settings):
     delay_ms: float = Field(7.0, ge=0, le=60_000)
     jitter_ms: float = Field(5.0, ge=0, le=60_000)
     loss: float = Field(0.2, ge=0, le=1)
-    profile: str = Field("paper", pattern=r"^(paper|teleop)$")
+    profile: str = Field("paper", pattern=r"^(paper|two-way)$", description="paper: a perfect forward link; "
+                         "two-way: the condition on both links (commands and feedback), independent seeds")
+    forward_delay_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's delay "
+                                           "(default: the condition's)")
+    forward_jitter_ms: float | None = Field(None, ge=0, le=60_000)
+    forward_loss: float | None = Field(None, ge=0, le=1)
     filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$")
     model: str | None = None
     net_seed: int = Field(0, description="base seed of the network draws")
@@ -52,15 +58,20 @@ class DemoConfig(Settings):
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
 
 
-def offline(cfg: DemoConfig, trial, model) -> dict:
-    """The offline evaluation of the same trial, condition and seed."""
+def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float) -> dict:
+    """The offline evaluation of the same trial, condition, seeds and tick phases as the live children's."""
     from tikf.evaluate import evaluate
     from tikf.network import Condition
 
+    if any(v is not None for v in (cfg.forward_delay_ms, cfg.forward_jitter_ms, cfg.forward_loss)):
+        return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
+                "max_error_mm": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-    ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile)
+    ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
+                  tick_phase=tick_phase, robot_phase=robot_phase)
     r = ev.runs[0]
-    return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "condition": cond.name}
+    return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
+            "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase}
 
 
 def _given(**values) -> dict:
@@ -111,21 +122,27 @@ class Demo:
         from tikf_services.monitor import MonitorConfig
         from tikf_services.network_shaper import ShaperConfig
         from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.patient_robot import RobotConfig
         from tikf_services.router import RouterConfig
         from tikf_services.surgeon_console import ConsoleConfig
 
         cfg, c = self.cfg, self.child_config
+        trial = _given(data=cfg.data, task=cfg.task if cfg.data else None, trial=cfg.trial, duration_s=cfg.duration_s,
+                       rate_hz=cfg.rate_hz)
         return {
             "router": c("router", RouterConfig),
             "network-shaper": c("network-shaper", ShaperConfig, profile=cfg.profile, delay_ms=cfg.delay_ms,
-                                jitter_ms=cfg.jitter_ms, loss=cfg.loss, seed=cfg.net_seed),
+                                jitter_ms=cfg.jitter_ms, loss=cfg.loss, seed=cfg.net_seed, **_given(
+                                    forward_delay_ms=cfg.forward_delay_ms, forward_jitter_ms=cfg.forward_jitter_ms,
+                                    forward_loss=cfg.forward_loss)),
+            "patient-robot": c("patient-robot", RobotConfig, seed=cfg.seed, **trial),
             "patient-estimator": c("patient-estimator", EstimatorConfig, filter=cfg.filter,
                                    watchdog_ms=cfg.watchdog_ms, **_given(model=cfg.model)),
+            # the report waits for the trial's last packets: twice the longest delay either link may give them
             "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out), exit_after_trials=1,
-                         display=not cfg.json_out, **_given(http=cfg.http)),
-            "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, **_given(
-                data=cfg.data, task=cfg.task if cfg.data else None, trial=cfg.trial, duration_s=cfg.duration_s,
-                rate_hz=cfg.rate_hz)),
+                         display=not cfg.json_out, grace_s=1.0 + 2 * (cfg.delay_ms + 4 * cfg.jitter_ms) / 1000,
+                         **_given(http=cfg.http)),
+            "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, **trial),
         }
 
     def run_pipeline(self, kids: Children) -> None:
@@ -136,6 +153,7 @@ class Demo:
                  f"{cfg.jitter_ms:g} ms, loss {cfg.loss:g}, profile {cfg.profile}, seed {cfg.net_seed}; filter "
                  f"{cfg.filter}; logs in {self.out}/")
         configs = self.configs()
+        self.phases = (configs["patient-estimator"].tick_phase, configs["patient-robot"].robot_phase)
         console = configs.pop("surgeon-console")
         for label, config in configs.items():
             kids.start(label, label, config, show=label == "monitor" and not cfg.json_out)
@@ -153,16 +171,16 @@ class Demo:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
-        off = offline(cfg, trial, self.model)
+        off = offline(cfg, trial, self.model, *self.phases)
         live_fit = report["accuracy"]["fit_percent"]
-        off_fit = off["fit_percent"][cfg.filter]
-        agree = live_fit is not None and abs(live_fit - off_fit) <= cfg.agree_pp
+        off_fit = off["fit_percent"].get(cfg.filter)
+        agree = live_fit is not None and (off_fit is None or abs(live_fit - off_fit) <= cfg.agree_pp)
         return {"tikf_demo": 1, "endpoint": self.endpoint, "secure": cfg.secure, "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "net_seed": cfg.net_seed, "trial_seed": cfg.seed,
                 "live": report, "offline": off,
                 "agreement": {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
-                              "difference_pp": None if live_fit is None else live_fit - off_fit,
+                              "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit,
                               "limit_pp": cfg.agree_pp, "ok": bool(agree)},
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
@@ -174,20 +192,29 @@ def print_summary(doc: dict, out: Path) -> None:
     acc, acct = report["accuracy"], report["accounting"]
     fb, lat = report["network"]["feedback"], report["latency"]["e2e_ms"]
     ag = doc["agreement"]
-    print(f"\ntikf demo — {doc['trial']}, {doc['samples']} samples, {off['condition']}, profile {doc['profile']}, "
-          f"seed {doc['net_seed']}, filter {filt}")
-    print(f"  live:    fit {ag['live_fit_percent']:.3f} %   RMSE {acc['rmse_mm']:.3f} mm   max "
-          f"{acc['max_error_mm']:.3f} mm")
-    print(f"  offline: fit {ag['offline_fit_percent']:.3f} %   RMSE {off['rmse_mm'][filt]:.3f} mm   max "
-          f"{off['max_error_mm'][filt]:.3f} mm   (paper {off['fit_percent']['paper']:.3f} %, zoh "
-          f"{off['fit_percent']['zoh']:.3f} %)")
-    print(f"  agreement: {ag['difference_pp']:+.3f} pp (limit ±{ag['limit_pp']}) -> {'OK' if ag['ok'] else 'FAIL'}")
     f = lambda x, d=2: "–" if x is None else f"{x:.{d}f}"  # noqa: E731
-    print(f"  network: observed loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, "
-          f"jitter {f(fb.get('jitter_ms'))} ms; sample publish → estimate received p50 {f(lat.get('p50'))} ms, "
-          f"p99 {f(lat.get('p99'))} ms (includes the tick phase)")
-    print(f"  accounting (PSM stream): published {acct['published']} = delivered {acct['delivered']} + dropped "
-          f"{acct['dropped_by_shaper']} + rejected {acct['rejected']} + unaccounted {acct['unaccounted']}")
+    print(f"\ntikf demo — {doc['trial']}, {doc['samples']} samples, {off['condition']}, profile {doc['profile']}, "
+          f"seed {doc['net_seed']}, filter {filt}; the estimator at the surgeon side")
+    cov = acc.get("coverage_2sigma")
+    print(f"  live now:       fit {f(acc['fit_percent'], 3)} %   RMSE {f(acc['rmse_mm'], 3)} mm   max "
+          f"{f(acc['max_error_mm'], 3)} mm   ±2σ holds {f(None if cov is None else 100 * cov, 1)} %")
+    for b, label in (("commanded", "live commanded:"), ("dr", "live dr:       "), ("zoh", "live zoh:      ")):
+        a = acc[b]
+        print(f"  {label} fit {f(a['fit_percent'], 3)} %   RMSE {f(a['rmse_mm'], 3)} mm   max "
+              f"{f(a['max_error_mm'], 3)} mm")
+    if off["fit_percent"]:
+        print(f"  offline now:    fit {f(ag['offline_fit_percent'], 3)} %   RMSE {f(off['rmse_mm'][filt], 3)} mm   "
+              f"(zoh {f(off['fit_percent']['zoh'], 3)} %, dr {f(off['fit_percent']['dr'], 3)} %, paper "
+              f"{f(off['fit_percent']['paper'], 3)} %)")
+        print(f"  agreement: {ag['difference_pp']:+.3f} pp (limit ±{ag['limit_pp']}) -> {'OK' if ag['ok'] else 'FAIL'}")
+    print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
+          f"{f(fb.get('jitter_ms'))} ms; commands: robot {f(report['loop']['ticks_behind']['mean'])} ticks behind on "
+          f"average; sample publish → estimate received p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms")
+    fw = acct["forward"]
+    print(f"  accounting: PSM published {acct['published']} = delivered {acct['delivered']} + dropped "
+          f"{acct['dropped_by_shaper']} + rejected {acct['rejected']} + unaccounted {acct['unaccounted']}; commands "
+          f"published {fw['published']} = delivered {fw['delivered']} + dropped {fw['dropped_by_shaper']} + rejected "
+          f"{fw['rejected']} + unaccounted {fw['unaccounted']}")
     print(f"  report: {doc['report_files'][0]}, {doc['report_files'][1]}; {out / 'demo.json'}")
 
 

@@ -5,10 +5,9 @@ exported from the same :class:`tikf.network.Condition`. Needs root.
 
 Placement (the feedback path is what the paper impairs)::
 
-    surgeon 198.18.1.2 ── 198.18.1.1 ┐                 surgeon: surgeon-console (--streams mtm), patient-estimator
+    surgeon 198.18.1.2 ── 198.18.1.1 ┐                 surgeon: surgeon-console, patient-estimator (the master is local)
     patient 198.18.2.2 ── 198.18.2.1 ├ network         network: router, network-shaper
-    monitor 198.18.3.2 ── 198.18.3.1 ┘ (forwarding)    patient: the robot's sensor (surgeon-console --follow
-                                                                --streams psm, over a UDP Zenoh link)
+    monitor 198.18.3.2 ── 198.18.3.1 ┘ (forwarding)    patient: patient-robot (over a UDP Zenoh link)
                                                        monitor: monitor
 
     tikf hosts up|down [--prefix tikf]       build / remove the namespaces
@@ -189,7 +188,7 @@ class Topology:
         self.listen = ["tls/127.0.0.1:7447", *(f"tls/{a}:{PORT}" for a in routers)]
         docs = {"router": router_config(self.listen, certs)}
         for name, host in (("network-shaper", "network"), ("patient-estimator", "surgeon"), ("monitor", "monitor"),
-                           ("patient-sensor", "patient"), ("surgeon-console", "surgeon")):
+                           ("patient-robot", "patient"), ("surgeon-console", "surgeon")):
             docs[name] = client_config([self.connect(host)], certs, name)
         paths = {}
         for name, doc in docs.items():
@@ -205,22 +204,23 @@ class Topology:
 
     def _start(self, kids: Children, host: str, label: str, model, **values) -> None:
         """Start the child ``label`` on ``host``: its session, the router (listen for the router itself, else
-        connect; the robot's sensor over UDP), its Zenoh file when secure, and ``values``."""
-        service = "surgeon-console" if label == "patient-sensor" else label
+        connect; the robot over UDP), its Zenoh file when secure, and ``values``."""
+        service = label
         if service == "router":
             where = {"listen": self.listen}
         else:
-            where = {"connect": [self.connect(host, udp=label == "patient-sensor")]}
+            where = {"connect": [self.connect(host, udp=label == "patient-robot")]}
         zc = {"zenoh_config": self.zconf[label]} if label in self.zconf else {}
         cfg = build(model, f"{label} configuration", session=self.session, **where, **zc, **values)
         kids.start(label, service, cfg, spawn=functools.partial(self.hosts.spawn, host))
 
     def start(self, kids: Children) -> None:
-        """The router and the services across the hosts, the robot's sensor, and — once every one holds its
-        liveliness token — the surgeon's console."""
+        """The router and the services across the hosts, the patient-robot, and — once every one holds its liveliness
+        token — the surgeon's console."""
         from tikf_services.monitor import MonitorConfig
         from tikf_services.network_shaper import ShaperConfig
         from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.patient_robot import RobotConfig
         from tikf_services.router import RouterConfig
         from tikf_services.surgeon_console import ConsoleConfig
 
@@ -235,17 +235,17 @@ class Topology:
         self._start(kids, "network", "network-shaper", ShaperConfig, seed=self.seed, **shaper)
         self._start(kids, "surgeon", "patient-estimator", EstimatorConfig)
         self._start(kids, "monitor", "monitor", MonitorConfig, display=False, report_dir=str(self.out),
-                    exit_after_trials=1, expect_services=["surgeon-console", "network-shaper", "patient-estimator",
-                                                          "monitor"])
-        self._start(kids, "patient", "patient-sensor", ConsoleConfig, follow=True, streams=["psm"], **trial)
+                    exit_after_trials=1, expect_services=["surgeon-console", "network-shaper", "patient-robot",
+                                                          "patient-estimator", "monitor"])
+        self._start(kids, "patient", "patient-robot", RobotConfig, **trial)
         self.wait_up(kids)
-        self._start(kids, "surgeon", "surgeon-console", ConsoleConfig, streams=["mtm"], lead_s=2, **trial)
+        self._start(kids, "surgeon", "surgeon-console", ConsoleConfig, lead_s=2, **trial)
 
     def wait_up(self, kids: Children) -> None:
         """Wait, from inside the network host, until every service holds its liveliness token."""
         tls = {"connect": "tls/127.0.0.1:7447", "zenoh_config": self.zconf["monitor"]} if self.secure else {}
         cfg = build(HostsConfig, "hosts wait configuration", action="wait", session=self.session,
-                    names=["network-shaper", "patient-estimator", "monitor", "patient-sensor"], **tls)
+                    names=["network-shaper", "patient-estimator", "monitor", "patient-robot"], **tls)
         wait = kids.run("hosts-wait", "hosts", cfg, "wait", timeout_s=120,
                         prefix=self.hosts.exec_prefix("network"))
         if wait.returncode != 0:

@@ -1,7 +1,8 @@
 """tikf soak: loops trials through the real pipeline for a bounded time and reports resident memory over
 time, latency percentiles, message accounting (zero unexplained loss) and accuracy per trial.
 
-One router; per session a network-shaper, a patient-estimator, a monitor and a looping surgeon-console, all
+One router; per session a network-shaper, a patient-robot, a patient-estimator, a monitor and a looping
+surgeon-console, all
 separate processes on loopback."""
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pydantic import Field
 from tikf_services.config import Settings, build
 from tikf_services.launch import Children, free_port, wait_alive
 
-SERVICES = ("network-shaper", "patient-estimator", "monitor")
+SERVICES = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
 
 
 class SoakConfig(Settings):
@@ -91,6 +92,7 @@ class Soak:
         from tikf_services.monitor import MonitorConfig
         from tikf_services.network_shaper import ShaperConfig
         from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.patient_robot import RobotConfig
         from tikf_services.router import RouterConfig
         from tikf_services.surgeon_console import ConsoleConfig
 
@@ -101,6 +103,8 @@ class Soak:
             kids.start(f"{s}-network-shaper", "network-shaper", build(
                 ShaperConfig, "network-shaper configuration", **common, delay_ms=cfg.delay_ms,
                 jitter_ms=cfg.jitter_ms, loss=cfg.loss))
+            kids.start(f"{s}-patient-robot", "patient-robot", build(
+                RobotConfig, "patient-robot configuration", **common, duration_s=cfg.trial_s))
             kids.start(f"{s}-patient-estimator", "patient-estimator", build(
                 EstimatorConfig, "patient-estimator configuration", **common))
             kids.start(f"{s}-monitor", "monitor", build(

@@ -23,11 +23,13 @@ misses tracks ``CAL_MISS`` (5 %, the normal 2σ share): log λ += CAL_GAIN · (m
 heavy-tailed (mostly far inside σ, now and then far outside), so the band is calibrated on its coverage rather than
 on a Gaussian variance; the estimate itself is not changed.
 
-G is learnt as censored counts (``law`` rows: yes-at, no-at, G): sample j says command c_j arrived within
-j − c_j ticks (a "yes" for every l ≥ j − c_j) and that commands c_j+1 … j had not arrived within j − i (a "no" for
-every l ≤ j − i); G(l) = yes(l) / (yes(l) + no(l)), made non-decreasing in l. Before any echo one pseudo-echo of a
-perfect link stands (G ≡ 1). Counts are halved whenever ``memory`` echoes have come since the last halving, so
-the law follows a link that changes. Every loop here is bounded by the history H or the law's length M + 1,
+G is learnt with each command counted once, when an echo resolves it (``law`` rows: arrivals by lag, commands at
+risk by lag, G): a newer sample j whose echo c_j is newer than the last one c* says command c_j arrived within
+j − c_j ticks, and that the commands between c* and c_j — superseded — had not arrived by tick j*; commands the
+surgeon side never sent (the console was down) are not counted. G is their Kaplan–Meier estimate. (Counting every
+echo's view of every pending command instead weighs a long hold of the robot quadratically and biases G for
+minutes.) Before any echo one pseudo-arrival at lag 0 stands (G ≡ 1). Counts are halved whenever ``memory``
+echoes have come since the last halving, so the law follows a link that changes. Every loop here is bounded by the history H or the law's length M + 1,
 never by a number from a message.
 """
 
@@ -36,15 +38,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tikf.filters.kernels import ST_K, _out, _tikf_tick, _views, gather_rows, tikf_init
+from tikf.filters.kernels import IN_KNOWN, ST_K, _out, _tikf_tick, _views, gather_rows, tikf_init
 
-YES, NO, G = 0, 1, 2  # rows of ``law``
+ARRIVED, AT_RISK, G = 0, 1, 2  # rows of ``law``: arrivals by lag, commands censored (not arrived) by lag, G
 # ints of the law's state ``ls``
 LS_J = 0  # j*: the newest sample's own tick
 LS_C = 1  # c*: the newest echo (the command in force at j*)
 LS_N = 2  # echoes since the counts were last halved
 LS_LEN = 3
-PRIOR_YES = 1.0  # the pseudo-echo of a perfect link that stands before any data
+PRIOR_ARRIVED = 1.0  # the pseudo-arrival at lag 0 (a perfect link) that stands before any data
 W_MIN = 1e-12  # a command-in-force hypothesis less likely than this is left out of the mixture
 CAL_MISS = 0.05  # the share of samples outside the reported ±2σ band that the calibration aims at
 CAL_GAIN = 0.05  # its step per sample (log λ)
@@ -53,59 +55,68 @@ CAL_LOG_MIN, CAL_LOG_MAX = -4.6, 9.2  # λ within [0.01, 10⁴]
 
 @njit(cache=True)
 def law_reset(law, ls):
-    """The law before any echo: one pseudo-echo of a perfect link; j* = c* = 0 (the trial's start is known)."""
+    """The law before any echo: one pseudo-arrival at lag 0 (a perfect link, G ≡ 1); j* = c* = 0 (the trial's start
+    is known)."""
     law[:, :] = 0.0
-    law[YES, 0] = PRIOR_YES
+    law[ARRIVED, 0] = PRIOR_ARRIVED
     ls[:] = 0
     law_update(law)
 
 
 @njit(cache=True)
-def law_learn(law, ls, j, c, k, memory):
-    """One echo: PSM sample j (robot tick j) had command c in force. Echoes that cannot be (c > j, j beyond the
-    current tick k, negative) are ignored; returns whether it was used."""
-    if c < 0 or c > j or j > k:
+def _sent(fl, i, k_old):
+    """Whether the surgeon side sent command i (its master row is known), as far as the ring still tells."""
+    H = fl.shape[0]
+    return i <= k_old - H or (fl[i % H] & IN_KNOWN) != 0
+
+
+@njit(cache=True)
+def law_learn(law, ls, fl, j, c, k, memory):
+    """One echo: PSM sample j (robot tick j) had command c in force. Only a sample newer than every one before (j > j*)
+    says something new; each command is counted once, when it is resolved: command c, newly in force, arrived within
+    j − c ticks (an arrival at that lag); the commands between the previous echo c* and c were superseded, having not
+    arrived by tick j* (each counted at risk up to lag j* − i, if the surgeon side really sent it). The commands after
+    c are still pending: they are counted when a later echo resolves them. Impossible echoes (c > j, j beyond the
+    current tick k, negative) are ignored. Returns whether the law learnt from it."""
+    if c < 0 or c > j or j > k or j <= ls[LS_J]:
         return False
     M = law.shape[1] - 1
-    if j > ls[LS_J]:
-        ls[LS_J] = j
-    if c > ls[LS_C]:
-        ls[LS_C] = c
+    jp, cp = ls[LS_J], ls[LS_C]
+    ls[LS_J] = j
+    if c <= cp:  # the same command (or an older one) still in force: the pending ones stay pending
+        return True
+    ls[LS_C] = c
     L = j - c
-    if L <= M:
-        law[YES, L] += 1.0
-    top = L if L < M else M
-    for l in range(top):  # commands c+1 … j had not arrived within j − i = l ticks
-        law[NO, l] += 1.0
-    if L > M:
-        law[NO, M] += L - M
+    law[ARRIVED, L if L < M else M] += 1.0
+    top = c - 1 if c - 1 < jp else jp  # superseded commands had not arrived by tick j*
+    lo = cp + 1 if cp + 1 > c - 1 - M else c - 1 - M  # bounded by the law's length, not by the numbers
+    for i in range(lo, top + 1):
+        if _sent(fl, i, k):
+            a = jp - i
+            law[AT_RISK, a if a < M else M] += 1.0
     ls[LS_N] += 1
     if ls[LS_N] >= memory:
         for l in range(M + 1):
-            law[YES, l] *= 0.5
-            law[NO, l] *= 0.5
+            law[ARRIVED, l] *= 0.5
+            law[AT_RISK, l] *= 0.5
         ls[LS_N] = memory // 2
     return True
 
 
 @njit(cache=True)
 def law_update(law):
-    """G(l) = yes(l) / (yes(l) + no(l)) with yes(l) = Σ_{l' ≤ l} yes-at, no(l) = Σ_{l' ≥ l} no-at; non-decreasing."""
+    """G(l) = 1 − Π_{l' ≤ l} (1 − d(l') / n(l')) (Kaplan–Meier): d the arrivals at lag l', n the commands still at risk
+    at l' (arrived at l' or later, or known not to have arrived by l' or later)."""
     M = law.shape[1] - 1
-    no = 0.0
-    for l in range(M, -1, -1):  # G's row holds the no-suffix sums for a moment
-        no += law[NO, l]
-        law[G, l] = no
-    yes = 0.0
-    g_prev = 0.0
+    n = 0.0
+    for l in range(M, -1, -1):  # G's row holds the at-risk suffix sums for a moment
+        n += law[ARRIVED, l] + law[AT_RISK, l]
+        law[G, l] = n
+    survive = 1.0
     for l in range(M + 1):
-        yes += law[YES, l]
-        tot = yes + law[G, l]
-        g = yes / tot if tot > 0.0 else g_prev
-        if g < g_prev:
-            g = g_prev
-        law[G, l] = g
-        g_prev = g
+        if law[G, l] > 0.0:
+            survive *= 1.0 - law[ARRIVED, l] / law[G, l]
+        law[G, l] = 1.0 - survive
 
 
 @njit(cache=True)
@@ -202,7 +213,7 @@ def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal
         calibrate(cal, pub, Rd, z_seq[e], z_vals[e], k_new)
     for e in range(z_seq.shape[0]):
         if learn:
-            law_learn(law, ls, z_seq[e], z_echo[e], k_new, memory)
+            law_learn(law, ls, fl, z_seq[e], z_echo[e], k_new, memory)
         elif z_echo[e] <= z_seq[e] <= k_new and z_echo[e] >= 0:
             if z_seq[e] > ls[LS_J]:
                 ls[LS_J] = z_seq[e]
