@@ -29,8 +29,8 @@ j − c_j ticks, and that the commands between c* and c_j — superseded — had
 surgeon side never sent (the console was down) are not counted. G is their Kaplan–Meier estimate. (Counting every
 echo's view of every pending command instead weighs a long hold of the robot quadratically and biases G for
 minutes.) Before any echo one pseudo-arrival at lag 0 stands (G ≡ 1). Counts are halved whenever ``memory``
-echoes have come since the last halving, so the law follows a link that changes. Every loop here is bounded by the history H or the law's length M + 1,
-never by a number from a message.
+echoes have come since the last halving, so the law follows a link that changes. Every loop here is bounded by the
+history H or the law's length M + 1, never by a number from a message.
 """
 
 from __future__ import annotations
