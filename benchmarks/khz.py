@@ -2,7 +2,8 @@
 
 Identifies a 1 kHz model first (``tikf sysid --rate-hz 1000 --families arx`` on the synthetic dataset, into a
 temporary folder; its time is not counted), then runs ``benchmarks/live.py --rate-hz 1000`` with it: router,
-network-shaper, patient-estimator and surgeon-console as processes, their real-time loops under SCHED_FIFO
+network-shaper, patient-robot, patient-estimator and surgeon-console as processes (``--profile two-way``: both
+links impaired), their real-time loops under SCHED_FIFO
 where permitted, the estimator on a CPU of its own (live.py's ``--pin``). Targets: mean rate within 0.1 %,
 ≥ 99 % of ticks within 1 ms of schedule, estimator compute per tick p99 under 100 µs, zero lost messages
 beyond the injected ones.
@@ -34,13 +35,15 @@ def targets(res: dict) -> dict:
         "ticks_within_1ms_at_least_99_percent": (res["ticks_within_1ms"] or 0) >= 0.99,
         "compute_p99_under_100us": res["estimator_compute_ms"]["p99"] is not None
         and res["estimator_compute_ms"]["p99"] < 0.1,
-        "no_loss_beyond_injected": res["trial_ended"] and lost == {"psm": 0, "mtm": 0},
+        "no_loss_beyond_injected": res["trial_ended"] and not any(lost.values()),
     }
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration-s", type=float, default=60.0)
+    p.add_argument("--profile", choices=("paper", "two-way"), default="two-way", help="two-way (default): the shaper "
+                   "impairs the commands too; paper: the feedback only")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.duration_s <= 0:
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             code = live.main(["--duration-s", str(a.duration_s), "--rate-hz", str(RATE), "--model", str(model),
-                              "--json"])
+                              "--profile", a.profile, "--json"])
     res = json.loads(buf.getvalue()) if code == 0 else None
     if res is None or res["console_rate_hz"] is None or res["estimate_rate_hz"] is None:
         print("khz: the 1 kHz pipeline delivered too little to measure (run benchmarks/live.py --rate-hz 1000 "

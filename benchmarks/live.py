@@ -137,6 +137,8 @@ def parse(argv=None) -> argparse.Namespace:
                    "CPUs)")
     p.add_argument("--zenoh-config", default=None, help="a Zenoh JSON5 file for the router, every service and the "
                    "measuring sessions (e.g. deploy/zenoh-lowlatency.json5)")
+    p.add_argument("--profile", choices=("paper", "two-way"), default="paper", help="paper: a perfect forward link; "
+                   "two-way: the shaper's condition on the commands too")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     a.zcfg = None
@@ -167,7 +169,7 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 class Pipeline:
-    """The router, network-shaper, patient-estimator and (started last) surgeon-console of the benchmark, each
+    """The router, network-shaper, patient-robot, patient-estimator and (started last) surgeon-console, each
     with its real-time priority (relative to ``--rt-priority``), CPUs and, in peer mode, a listener of its own."""
 
     SESSION = "bench"
@@ -193,11 +195,15 @@ class Pipeline:
     def start(self) -> None:
         from tikf_services.network_shaper import ShaperConfig
         from tikf_services.patient_estimator import EstimatorConfig
+        from tikf_services.patient_robot import RobotConfig
         from tikf_services.router import RouterConfig
 
         a, k = self.a, self.kids
         k.start("router", "router", self.config(RouterConfig, 3, a.rest, listen=[self.endpoint]))
-        k.start("network-shaper", "network-shaper", self.config(ShaperConfig, 1, a.rest, **self.client()))
+        k.start("network-shaper", "network-shaper", self.config(ShaperConfig, 1, a.rest, **self.client(),
+                                                                profile=a.profile))
+        k.start("patient-robot", "patient-robot", self.config(RobotConfig, 2, a.rest, **self.client(),
+                                                              duration_s=a.duration_s, rate_hz=a.rate_hz))
         model = {"model": a.model} if a.model else {}
         k.start("patient-estimator", "patient-estimator", self.config(EstimatorConfig, 0, a.own, **self.client(),
                                                                       **model))
@@ -317,13 +323,19 @@ def result(a: argparse.Namespace, probe: Probe, floor_ms: list[float], hop_ms: l
     """The benchmark's document."""
     lat = latencies(probe)
     raw_pub, est = lat["raw_pub"], lat["est"]
-    con, shp, esn = (probe.stats.get(k, {}) for k in ("surgeon-console", "network-shaper", "patient-estimator"))
+    con, shp, rob, esn = (probe.stats.get(k, {}) for k in ("surgeon-console", "network-shaper", "patient-robot",
+                                                           "patient-estimator"))
     n_sched = probe.ended[0] if probe.ended else None  # the trial's samples: a publish and a tick each
-    lost = {x: con.get(f"published_{x}", 0) - shp.get(f"dropped_{x}", 0) - esn.get(f"received_{x}", 0)
-            for x in ("psm", "mtm")}
+    # what the shaper did not drop must have reached its receiver: the PSM samples the estimator, the commands the
+    # robot (or arrived after its last tick) and, locally, the estimator
+    lost = {"psm": rob.get("published_psm", 0) - shp.get("dropped_psm", 0) - esn.get("received_psm", 0),
+            "mtm": con.get("published_mtm", 0) - shp.get("dropped_mtm", 0) - rob.get("received_mtm", 0)
+            - rob.get("arrived_after_end_mtm", 0),
+            "mtm_local": con.get("published_mtm", 0) - esn.get("received_mtm", 0)}
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rate_hz": a.rate_hz,
            "duration_s": a.duration_s, "samples": len(raw_pub), "estimates": len(est), "delivered": len(lat["net"]),
-           "condition": "delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults)", "rt_priority": a.rt,
+           "condition": f"delay 7 ms, jitter 5 ms, loss 0.2 (network-shaper defaults), profile {a.profile}",
+           "profile": a.profile, "rt_priority": a.rt,
            "cpus": {"patient-estimator": a.own or "any", "others": a.rest or "any"},
            "model": a.model or "built-in", "zenoh_config": a.zenoh_config or "default",
            "console_rate_hz": _rate(sorted(pub for pub, _ in raw_pub.values())),
@@ -332,7 +344,7 @@ def result(a: argparse.Namespace, probe: Probe, floor_ms: list[float], hop_ms: l
            "trial_samples": n_sched, "trial_ended": bool(probe.ended),
            "ticks_within_1ms": sum(1 for e in est if e[3] <= 1_000_000) / n_sched if n_sched else None,
            "lost_beyond_injected": lost, "counters": {"surgeon-console": con, "network-shaper": shp,
-                                                      "patient-estimator": esn}}
+                                                      "patient-robot": rob, "patient-estimator": esn}}
     for k in ("console_rate_hz", "estimate_rate_hz"):
         res[k.replace("_hz", "_error_percent")] = (100 * (res[k] - a.rate_hz) / a.rate_hz
                                                    if res[k] is not None else None)

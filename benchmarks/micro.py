@@ -102,10 +102,10 @@ def tick_us(n: int = 3000) -> float:
                                       start_time_ns=now, publish_time_ns=now, initial_mtm=kin[0, :38].tolist(),
                                       initial_psm=kin[0, 38:].tolist()))
     lane.begin()
-    msgs = [(msgpack.packb({"v": 1, "session": "s", "seq": k, "sample_time_ns": 0, "publish_time_ns": now,
+    msgs = [(msgpack.packb({"v": wire.VERSION, "session": "s", "seq": k, "sample_time_ns": 0, "publish_time_ns": now,
                             "mtm": kin[k, :38].tolist()}),
-             msgpack.packb({"v": 1, "session": "s", "seq": k, "sample_time_ns": 0, "publish_time_ns": now,
-                            "psm": kin[k, 38:].tolist()})) for k in range(1, n + 1)]
+             msgpack.packb({"v": wire.VERSION, "session": "s", "seq": k, "command_seq": k, "sample_time_ns": 0,
+                            "publish_time_ns": now, "psm": kin[k, 38:].tolist()})) for k in range(1, n + 1)]
     t = time.perf_counter()
     for a, b in msgs:
         core.on_sample(0, wire.decode(wire.MtmSample, a, "s"))

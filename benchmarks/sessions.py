@@ -62,8 +62,9 @@ class Estimates:
 
 
 class Load:
-    """The load generator: a trial announced per session, each session's master and PSM samples published onto
-    its impaired keys at 30 Hz on its own phase (the starts spread over one period), in 1 ms groups."""
+    """The load generator: a trial announced per session, each session's master samples (on mtm/raw, local to the
+    estimator) and PSM samples (on psm/net, as after the backward link) at 30 Hz on its own phase (the starts spread
+    over one period), in 1 ms groups."""
 
     def __init__(self, s, names: list[str], seconds: float):
         from tikf.data.source import select_trial
@@ -76,9 +77,10 @@ class Load:
         self.n_steps = int(seconds * RATE)
         self.t_start, self.starts = 0, {}
         self.pubs = {nm: {k: s.declare_publisher(wire.key(nm, k), congestion_control=zenoh.CongestionControl.BLOCK)
-                          for k in (wire.CONTROL, wire.MTM_NET, wire.PSM_NET)} for nm in names}
-        self.heads = {nm: b"\x87" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("session")
-                      + msgpack.packb(nm) for nm in names}  # fixmap of 7 entries, then the two that differ by session
+                          for k in (wire.CONTROL, wire.MTM_RAW, wire.PSM_NET)} for nm in names}
+        # a fixmap of 7 entries (master) or 8 (PSM: with the echo), then the two that differ by session
+        self.heads = {nm: {n: bytes([0x80 + n]) + msgpack.packb("v") + msgpack.packb(wire.VERSION)
+                           + msgpack.packb("session") + msgpack.packb(nm) for n in (7, 8)} for nm in names}
         self.mtm_b = [msgpack.packb("mtm") + msgpack.packb(kin[k, :38].tolist()) for k in range(self.n_steps)]
         self.psm_b = [msgpack.packb("psm") + msgpack.packb(kin[k, 38:].tolist()) for k in range(self.n_steps)]
         self.keep = np.random.default_rng(0).random((self.n_steps, self.n)) >= 0.2  # 20 % of PSM samples lost
@@ -114,12 +116,13 @@ class Load:
             tail = {"seq": k, "sample_time_ns": int(k * self.period), "publish_time_ns": time.time_ns(),
                     "injected_delay_ns": 0}
             common = b"".join(msgpack.packb(x) for kv in tail.items() for x in kv)
-            mtm, psm = common + self.mtm_b[k], common + self.psm_b[k]
+            # the master local (the estimator reads mtm/raw), the PSM samples as on a perfect forward link (echo k)
+            mtm, psm = common + self.mtm_b[k], common + msgpack.packb("command_seq") + msgpack.packb(k) + self.psm_b[k]
             while i < n and offs[i] <= limit:
                 nm = self.names[i]
-                self.pubs[nm][wire.MTM_NET].put(self.heads[nm] + mtm)
+                self.pubs[nm][wire.MTM_RAW].put(self.heads[nm][7] + mtm)
                 if self.keep[k, i]:
-                    self.pubs[nm][wire.PSM_NET].put(self.heads[nm] + psm)
+                    self.pubs[nm][wire.PSM_NET].put(self.heads[nm][8] + psm)
                 i += 1
 
     def run(self) -> None:

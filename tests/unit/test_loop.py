@@ -211,12 +211,12 @@ def test_known_law_collapses_the_mixture_on_a_fixed_delay():
     assert law[TW.G].tolist() == [0.0, 0.0] + [1.0] * 19
     w = np.zeros(21)
     for j_star, c_star in ((27, 25), (25, 22), (20, 15)):  # the newest sample and its echo, k = 30
-        n = TW.in_force_weights(law, j_star, c_star, 30, c_star, w)
+        n = TW.in_force_weights(law, 20, j_star, c_star, 30, c_star, w)
         want = np.zeros(n)
         want[28 - c_star] = 1.0
         np.testing.assert_array_equal(w[:n], want)
     law[TW.G] = 1.0
-    n = TW.in_force_weights(law, 27, 25, 30, 25, w)
+    n = TW.in_force_weights(law, 20, 27, 25, 30, 25, w)
     assert w[:n].tolist() == [0, 0, 0, 0, 0, 1]
 
 
@@ -316,7 +316,7 @@ def test_a_long_hold_does_not_bias_the_law():
         TW.law_learn(law, ls, fl, j, 199, j, 4096)
     for j in range(260, 280):
         TW.law_learn(law, ls, fl, j, j, j, 4096)
-    TW.law_update(law)
+    TW.law_update(law, ls)
     assert law[TW.G, 0] > 0.95, law[TW.G, :5]
 
 

@@ -194,7 +194,10 @@ def run_loop(ar: Arrays, raw: np.ndarray, Z: np.ndarray, run, history: int = 64,
             TW.law_reset(law0, np.zeros(TW.LS_LEN, np.int64))
         Yn, Vn, Yc, Vc, age, st, law1, cal = TW.run_twoway(ar.A, ar.B, ar.C, ar.Q, ar.Rd, ar.is_delta, ar.P0,
                                                            int(history), law0, learn, int(memory), raw, Z, zs, ze, zt)
-        out["tikf"] = {"y": Yn, "var": Vn, "y_commanded": Yc, "var_commanded": Vc, "age": age, "law": law1[TW.G],
+        top = int(np.max(np.nonzero(law1[TW.ARRIVED] + law1[TW.AT_RISK])[0], initial=0)) if learn else law1.shape[1] - 1
+        G = law1[TW.G].copy()
+        G[top + 1:] = G[top]
+        out["tikf"] = {"y": Yn, "var": Vn, "y_commanded": Yc, "var_commanded": Vc, "age": age, "law": G,
                        "variance_scale": float(np.exp(cal[0])),
                        "counters": dict(zip(("k", "newest", "too_old", "future", "duplicate", "replayed", "base"),
                                             map(int, st), strict=True))}

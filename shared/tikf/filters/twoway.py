@@ -45,7 +45,8 @@ ARRIVED, AT_RISK, G = 0, 1, 2  # rows of ``law``: arrivals by lag, commands cens
 LS_J = 0  # j*: the newest sample's own tick
 LS_C = 1  # c*: the newest echo (the command in force at j*)
 LS_N = 2  # echoes since the counts were last halved
-LS_LEN = 3
+LS_TOP = 3  # the largest lag with a count: G is computed up to it (and is flat beyond)
+LS_LEN = 4
 PRIOR_ARRIVED = 1.0  # the pseudo-arrival at lag 0 (a perfect link) that stands before any data
 W_MIN = 1e-12  # a command-in-force hypothesis less likely than this is left out of the mixture
 CAL_MISS = 0.05  # the share of samples outside the reported ±2σ band that the calibration aims at
@@ -60,7 +61,7 @@ def law_reset(law, ls):
     law[:, :] = 0.0
     law[ARRIVED, 0] = PRIOR_ARRIVED
     ls[:] = 0
-    law_update(law)
+    law_update(law, ls)
 
 
 @njit(cache=True)
@@ -86,14 +87,18 @@ def law_learn(law, ls, fl, j, c, k, memory):
     if c <= cp:  # the same command (or an older one) still in force: the pending ones stay pending
         return True
     ls[LS_C] = c
-    L = j - c
-    law[ARRIVED, L if L < M else M] += 1.0
+    L = j - c if j - c < M else M
+    law[ARRIVED, L] += 1.0
+    if L > ls[LS_TOP]:
+        ls[LS_TOP] = L
     top = c - 1 if c - 1 < jp else jp  # superseded commands had not arrived by tick j*
     lo = cp + 1 if cp + 1 > c - 1 - M else c - 1 - M  # bounded by the law's length, not by the numbers
     for i in range(lo, top + 1):
         if _sent(fl, i, k):
-            a = jp - i
-            law[AT_RISK, a if a < M else M] += 1.0
+            a = jp - i if jp - i < M else M
+            law[AT_RISK, a] += 1.0
+            if a > ls[LS_TOP]:
+                ls[LS_TOP] = a
     ls[LS_N] += 1
     if ls[LS_N] >= memory:
         for l in range(M + 1):
@@ -104,41 +109,41 @@ def law_learn(law, ls, fl, j, c, k, memory):
 
 
 @njit(cache=True)
-def law_update(law):
+def law_update(law, ls):
     """G(l) = 1 − Π_{l' ≤ l} (1 − d(l') / n(l')) (Kaplan–Meier): d the arrivals at lag l', n the commands still at risk
-    at l' (arrived at l' or later, or known not to have arrived by l' or later)."""
-    M = law.shape[1] - 1
+    at l' (arrived at l' or later, or known not to have arrived by l' or later) — up to the largest lag with a count
+    (beyond it G is flat: see :func:`_g`)."""
+    top = ls[LS_TOP]
     n = 0.0
-    for l in range(M, -1, -1):  # G's row holds the at-risk suffix sums for a moment
+    for l in range(top, -1, -1):  # G's row holds the at-risk suffix sums for a moment
         n += law[ARRIVED, l] + law[AT_RISK, l]
         law[G, l] = n
     survive = 1.0
-    for l in range(M + 1):
+    for l in range(top + 1):
         if law[G, l] > 0.0:
             survive *= 1.0 - law[ARRIVED, l] / law[G, l]
         law[G, l] = 1.0 - survive
 
 
 @njit(cache=True)
-def _g(law, l):
-    """G(l): 0 for l < 0, G(M) beyond the law's length."""
+def _g(law, l, top):
+    """G(l): 0 for l < 0, G(top) beyond the largest lag with a count."""
     if l < 0:
         return 0.0
-    M = law.shape[1] - 1
-    return law[G, l if l < M else M]
+    return law[G, l if l < top else top]
 
 
 @njit(cache=True)
-def in_force_weights(law, j_star, c_star, k, lo, w):
+def in_force_weights(law, top, j_star, c_star, k, lo, w):
     """w[m − lo] = P(command m is in force at tick k) for m in [lo, k], lo ≥ c* (the mass below lo is folded into
     lo). Returns the number of weights."""
     F = 1.0
     for m in range(k, lo, -1):
         if m <= j_star:
-            a = _g(law, j_star - m)
-            q = (_g(law, k - m) - a) / (1.0 - a) if 1.0 - a > 1e-12 else 0.0
+            a = _g(law, j_star - m, top)
+            q = (_g(law, k - m, top) - a) / (1.0 - a) if 1.0 - a > 1e-12 else 0.0
         else:
-            q = _g(law, k - m)
+            q = _g(law, k - m, top)
         if q < 0.0:
             q = 0.0
         elif q > 1.0:
@@ -159,7 +164,7 @@ def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm):
         lo = k - H + 1
     if lo > k:
         lo = k
-    n = in_force_weights(law, ls[LS_J], ls[LS_C], k, lo, w)
+    n = in_force_weights(law, ls[LS_TOP], ls[LS_J], ls[LS_C], k, lo, w)
     for a in range(p):
         y[a] = 0.0
         v[a] = 0.0
@@ -220,7 +225,7 @@ def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal
             if z_echo[e] > ls[LS_C]:
                 ls[LS_C] = z_echo[e]
     if learn and z_seq.shape[0]:
-        law_update(law)
+        law_update(law, ls)
     _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_echo, z_vals, u, AP,
                Pc)
     k = st[ST_K]
@@ -256,6 +261,8 @@ def run_twoway(A, B, C, Q, Rd, is_delta, P0, H, law0, learn, memory, raw, Z, z_s
     st = np.zeros(7, np.int64)
     law = law0.copy()
     ls = np.zeros(LS_LEN, np.int64)
+    if not learn:
+        ls[LS_TOP] = law.shape[1] - 1  # a law given whole
     cal = np.zeros(2)
     pub = np.zeros((H, 2 * p))
     tikf_init(xs, Ps, rs, rl, zs, fl, st, np.linalg.pinv(C) @ Z[0], P0, raw[0], 0)
