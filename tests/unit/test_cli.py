@@ -34,6 +34,28 @@ def test_reproduce_on_embedded_default(tmp_path):
     assert "Traceback" not in err
 
 
+def test_results_runs_every_combination_and_reuses_them(tmp_path):
+    """`tikf results` runs reproduce for every task, arm, profile and condition set asked for (leave-one-user-out),
+    writes each run's JSON and a summary with an overview row per run; `--reuse` reads them back instead of running
+    them again and writes the same summary."""
+    data = tmp_path / "data"
+    assert tikf("synth", "--out", data, "--users", "BCD", "--trials-per-user", "1", "--duration-s", "20")[0] == 0
+    args = ["results", "--data", data, "--tasks", "Synthetic", "--arms", "right", "--profiles", "paper,two-way",
+            "--conditions", "table1", "--seeds", "1", "--family", "arx", "--out", tmp_path / "r"]
+    code, out, err = tikf(*args)
+    assert code == 0, err
+    summary = (tmp_path / "r" / "summary.md").read_text()
+    for profile in ("paper", "two-way"):
+        doc = json.loads((tmp_path / "r" / "Synthetic-right" / f"{profile}-table1" / "reproduce.json").read_text())
+        assert doc["profile"] == profile and len(doc["conditions"]) == 7
+        assert f"| Synthetic | right | {profile} | table1 |" in summary
+    mtime = (tmp_path / "r" / "Synthetic-right" / "paper-table1" / "reproduce.json").stat().st_mtime_ns
+    code, out, err = tikf(*args, "--reuse")
+    assert code == 0, err
+    assert (tmp_path / "r" / "Synthetic-right" / "paper-table1" / "reproduce.json").stat().st_mtime_ns == mtime
+    assert (tmp_path / "r" / "summary.md").read_text() == summary
+
+
 def test_synth_sysid_reproduce_round_trip(tmp_path):
     """A dataset written by `tikf synth` is read back by `tikf sysid`, whose exported model drives
     `tikf reproduce --model` (the table is printed)."""

@@ -118,18 +118,42 @@ def summary_table(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _span(values) -> str:
+    v = [x for x in values if x is not None]
+    if not v:
+        return "–"
+    lo, hi = f"{min(v):.2f}", f"{max(v):.2f}"
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def overview(docs: list[dict]) -> str:
+    """One markdown table over every run: per task, arm, profile and condition set, over its lossy conditions, the
+    range of tikf's now fit % and RMSE, of its RMSE over zoh's and dr's, and of its ±2σ coverage (%)."""
+    lines = ["| task | PSM | profile | conditions | `tikf` now fit % | RMSE mm | tikf/zoh RMSE | tikf/dr RMSE | "
+             "±2σ coverage % | `tikf` commanded fit % |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for d in docs:
+        rows = [r for r in d["conditions"] if r["loss"] > 0]
+        cov = [None if r["tikf"].get("coverage_2sigma") is None else 100 * r["tikf"]["coverage_2sigma"] for r in rows]
+        lines.append(f"| {d['data']['task']} | {d['data']['arm']} | {d['profile']} | {d['conditions_set']} | "
+                     f"{_span(r['tikf']['fit_pct']['mean'] for r in rows)} | "
+                     f"{_span(r['tikf']['rmse_mm'] for r in rows)} | "
+                     f"{_span(r['ratios']['tikf_rmse_over_zoh'] for r in rows)} | "
+                     f"{_span(r['ratios']['tikf_rmse_over_dr'] for r in rows)} | {_span(cov)} | "
+                     f"{_span(r['tikf_commanded']['fit_pct']['mean'] for r in rows)} |")
+    return "\n".join(lines)
+
+
 def cmd_results(args) -> int:
     """Every task × arm × profile × condition set: one reproduce each (models identified once per task and arm),
-    and ``summary.md`` with a table per run."""
+    and ``summary.md`` with an overview table and a table per run (``--reuse``: runs already in ``--out`` with the
+    same seeds and phases are read, not run again)."""
     from tikf.data.jigsaws import load_dataset
 
     _check(args)
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
     out = Path(args.out)
-    parts = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
-             f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
-             f"{args.robot_phase:g}); `tikf results` ({__version__})"]
+    parts, docs = [], []
     for task in args.tasks.split(","):
         res = load_dataset(args.data, task=task)
         for err in res.errors:
@@ -138,20 +162,39 @@ def cmd_results(args) -> int:
             raise TikfError(f"--data {args.data}: no usable {task} trials")
         for arm in args.arms.split(","):
             args.arm = arm
-            models, info = models_for(res.trials, arm, args.family)
+            models = info = None
             for profile in args.profiles.split(","):
                 for conditions in args.conditions.split(","):
                     where = out / f"{task}-{arm}" / f"{profile}-{conditions}"
-                    doc, ev = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
+                    doc = _reused(where, args) if args.reuse else None
+                    if doc is None:
+                        if models is None:
+                            models, info = models_for(res.trials, arm, args.family)
+                        doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
+                    docs.append(doc)
                     parts += [f"\n## {task}, PSM {arm}, {profile} profile, {conditions} ({len(res.trials)} trials, "
-                              f"{len(ev.runs)} runs, {ev.seconds:.0f} s; `{where}/reproduce.json`)\n",
-                              summary_table(doc)]
-                    print(f"tikf results: {task} {arm} {profile} {conditions}: {len(ev.runs)} runs in "
-                          f"{ev.seconds:.0f} s", file=sys.stderr, flush=True)
+                              f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
+                              f"`{where}/reproduce.json`)\n", summary_table(doc)]
+                    print(f"tikf results: {task} {arm} {profile} {conditions}: {doc['seconds']:.0f} s",
+                          file=sys.stderr, flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.md").write_text("\n".join(parts) + "\n")
+    head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
+            f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
+            f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
+            overview(docs)]
+    (out / "summary.md").write_text("\n".join(head + parts) + "\n")
     print(f"tikf results: {out / 'summary.md'}")
     return 0
+
+
+def _reused(where: Path, args) -> dict | None:
+    """A run already in ``where`` with the same seeds, base seed, schedule and phases, or None."""
+    try:
+        doc = json.loads((where / "reproduce.json").read_text())
+    except (OSError, ValueError):
+        return None
+    same = all(doc.get(k) == getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase"))
+    return doc if same and doc.get("model", {}).get("family") == args.family else None
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
@@ -195,4 +238,6 @@ def add_reproduce_commands(sub, add_data_flags) -> None:
     _evaluation_flags(s)
     s.add_argument("--out", default=f"{DEFAULT_OUT}/results", help="folder for every run's JSON and figures and "
                    "summary.md")
+    s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
+                   "instead of running them again")
     s.set_defaults(func=cmd_results, arm="right")
