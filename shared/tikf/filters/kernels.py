@@ -164,6 +164,50 @@ def tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new,
 
 
 @njit(cache=True)
+def _insert(steps, vals, ring, fl, flag, st, k_new, oldest, base, start):
+    """Put the rows ``vals`` of steps ``steps`` into ``ring`` (flagging them ``flag``): one for a future step, older
+    than the history, or for a step that has one is counted and dropped. Returns the earliest step to recompute."""
+    H = fl.shape[0]
+    for e in range(steps.shape[0]):
+        i = steps[e]
+        if i > k_new:
+            st[ST_FUTURE] += 1
+            continue
+        if i < oldest:
+            st[ST_TOO_OLD] += 1
+            continue
+        s = i % H
+        if i <= base or fl[s] & flag:
+            st[ST_DUP] += 1
+            continue
+        ring[s] = vals[e]
+        fl[s] |= flag
+        if flag == HAS_Z and i > st[ST_NEWEST]:
+            st[ST_NEWEST] = i
+        if i < start:
+            start = i
+    return start
+
+
+@njit(cache=True)
+def after(ticks, a, k):
+    """The end of the run of events at tick ``k`` that starts at ``a`` (events sorted by tick)."""
+    b = a
+    while b < ticks.shape[0] and ticks[b] == k:
+        b += 1
+    return b
+
+
+@njit(cache=True)
+def first_after_zero(ticks):
+    """The first event after tick 0 (the initial state already holds sample 0)."""
+    a = 0
+    while a < ticks.shape[0] and ticks[a] <= 0:
+        a += 1
+    return a
+
+
+@njit(cache=True)
 def _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_steps, z_vals,
                u, AP, Pc):
     """:func:`tikf_tick` with caller-owned scratch (u: m, AP: n×n, Pc: n), for loops that tick many times."""
@@ -178,40 +222,8 @@ def _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_s
     start = k_old + 1  # first step to (re)compute
     oldest = k_new - H + 2  # the earliest step whose predecessor is still held
     base = st[ST_BASE]
-    for e in range(in_steps.shape[0]):
-        i = in_steps[e]
-        if i > k_new:
-            st[ST_FUTURE] += 1
-            continue
-        if i < oldest:
-            st[ST_TOO_OLD] += 1
-            continue
-        s = i % H
-        if i <= base or fl[s] & IN_KNOWN:
-            st[ST_DUP] += 1
-            continue
-        rs[s] = in_vals[e]
-        fl[s] |= IN_KNOWN
-        if i < start:
-            start = i
-    for e in range(z_steps.shape[0]):
-        j = z_steps[e]
-        if j > k_new:
-            st[ST_FUTURE] += 1
-            continue
-        if j < oldest:
-            st[ST_TOO_OLD] += 1
-            continue
-        s = j % H
-        if j <= base or fl[s] & HAS_Z:
-            st[ST_DUP] += 1
-            continue
-        zs[s] = z_vals[e]
-        fl[s] |= HAS_Z
-        if j > st[ST_NEWEST]:
-            st[ST_NEWEST] = j
-        if j < start:
-            start = j
+    start = _insert(in_steps, in_vals, rs, fl, IN_KNOWN, st, k_new, oldest, base, start)
+    start = _insert(z_steps, z_vals, zs, fl, HAS_Z, st, k_new, oldest, base, start)
     for i in range(start, k_new + 1):
         s = i % H
         sp = (i - 1) % H
@@ -297,6 +309,22 @@ def _out(C, x, P, y, pv):
         pv[i] = v
 
 
+@njit(cache=True)
+def start_ring(C, P0, H, m, r0, z0):
+    """The history ring of a whole-trial run (H steps: states, covariances, raw inputs, last known inputs,
+    measurements, flags; the counters), started at step 0 from the master row r0 and the measurement z0."""
+    n = C.shape[1]
+    xs = np.zeros((H, n))
+    Ps = np.zeros((H, n, n))
+    rs = np.zeros((H, m))
+    rl = np.zeros((H, m))
+    zs = np.zeros((H, C.shape[0]))
+    fl = np.zeros(H, np.int64)
+    st = np.zeros(ST_LEN, np.int64)
+    tikf_init(xs, Ps, rs, rl, zs, fl, st, np.linalg.pinv(C) @ z0, P0, r0, 0)
+    return xs, Ps, rs, rl, zs, fl, st
+
+
 @njit(cache=True, nogil=True)
 def run_tikf(A, B, C, Q, Rd, is_delta, P0, H, raw, Z, in_sample, in_tick, z_sample, z_tick):
     """Whole trial offline. Deliveries are events sorted by tick (then arrival): master row ``in_sample[e]``
@@ -307,23 +335,12 @@ def run_tikf(A, B, C, Q, Rd, is_delta, P0, H, raw, Z, in_sample, in_tick, z_samp
     n = A.shape[0]
     m = B.shape[1]
     p = C.shape[0]
-    xs = np.zeros((H, n))
-    Ps = np.zeros((H, n, n))
-    rs = np.zeros((H, m))
-    rl = np.zeros((H, m))
-    zs = np.zeros((H, p))
-    fl = np.zeros(H, np.int64)
-    st = np.zeros(ST_LEN, np.int64)
-    Cp = np.linalg.pinv(C)
-    x0 = Cp @ Z[0]
-    tikf_init(xs, Ps, rs, rl, zs, fl, st, x0, P0, raw[0], 0)
+    xs, Ps, rs, rl, zs, fl, st = start_ring(C, P0, H, m, raw[0], Z[0])
     Y = np.empty((N, p))
     V = np.empty((N, p))
     age = np.empty(N, np.int64)
     _out(C, xs[0], Ps[0], Y[0], V[0])
     age[0] = 0
-    ia = 0
-    za = 0
     n_in = in_sample.shape[0]
     n_z = z_sample.shape[0]
     # every event's values gathered once (each tick hands over a slice), and the scratch reused by all ticks
@@ -336,18 +353,9 @@ def run_tikf(A, B, C, Q, Rd, is_delta, P0, H, raw, Z, in_sample, in_tick, z_samp
     u = np.empty(m)
     AP = np.empty((n, n))
     Pc = np.empty(n)
-    # skip events for tick 0 (the initial state already holds sample 0)
-    while ia < n_in and in_tick[ia] <= 0:
-        ia += 1
-    while za < n_z and z_tick[za] <= 0:
-        za += 1
+    ia, za = first_after_zero(in_tick), first_after_zero(z_tick)
     for k in range(1, N):
-        ib = ia
-        while ib < n_in and in_tick[ib] == k:
-            ib += 1
-        zb = za
-        while zb < n_z and z_tick[zb] == k:
-            zb += 1
+        ib, zb = after(in_tick, ia, k), after(z_tick, za, k)
         _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k, in_sample[ia:ib], in_vals[ia:ib],
                    z_sample[za:zb], z_vals[za:zb], u, AP, Pc)
         s = k % H
@@ -387,14 +395,12 @@ def run_paper(A, B, C, Q, Rd, P0, U, Z, z_sample, z_tick):
     V = np.empty((N, p))
     z = Z[0].copy()
     _out(C, x, P, Y[0], V[0])
-    za = 0
-    n_z = z_sample.shape[0]
-    while za < n_z and z_tick[za] <= 0:
-        za += 1
+    za = first_after_zero(z_tick)
     for k in range(1, N):
-        while za < n_z and z_tick[za] == k:
-            z[:] = Z[z_sample[za]]  # the last to arrive this tick wins; none: hold the previous sample
-            za += 1
+        zb = after(z_tick, za, k)
+        if zb > za:
+            z[:] = Z[z_sample[zb - 1]]  # the last to arrive this tick wins; none: hold the previous sample
+        za = zb
         paper_tick(A, B, C, Q, Rd, x, P, U[k], z, xn, Pn, AP, Pc)
         _out(C, x, P, Y[k], V[k])
     return Y, V
@@ -406,17 +412,14 @@ def run_zoh(Z, z_sample, z_tick):
     N, p = Z.shape
     Y = np.empty((N, p))
     best = 0
-    za = 0
-    n_z = z_sample.shape[0]
     Y[0] = Z[0]
-    while za < n_z and z_tick[za] <= 0:
-        za += 1
+    za = first_after_zero(z_tick)
     for k in range(1, N):
-        while za < n_z and z_tick[za] == k:
-            j = z_sample[za]
-            if j > best:
-                best = j
-            za += 1
+        zb = after(z_tick, za, k)
+        for e in range(za, zb):
+            if z_sample[e] > best:
+                best = z_sample[e]
+        za = zb
         Y[k] = Z[best]
     return Y
 

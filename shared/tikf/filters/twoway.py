@@ -38,7 +38,17 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tikf.filters.kernels import IN_KNOWN, ST_K, _out, _tikf_tick, _views, gather_rows, tikf_init
+from tikf.filters.kernels import (
+    IN_KNOWN,
+    ST_K,
+    _out,
+    _tikf_tick,
+    _views,
+    after,
+    first_after_zero,
+    gather_rows,
+    start_ring,
+)
 
 ARRIVED, AT_RISK, G = 0, 1, 2  # rows of ``law``: arrivals by lag, commands censored (not arrived) by lag, G
 # ints of the law's state ``ls``
@@ -252,20 +262,13 @@ def run_twoway(A, B, C, Q, Rd, is_delta, P0, H, law0, learn, memory, raw, Z, z_s
     n = A.shape[0]
     m = B.shape[1]
     p = C.shape[0]
-    xs = np.zeros((H, n))
-    Ps = np.zeros((H, n, n))
-    rs = np.zeros((H, m))
-    rl = np.zeros((H, m))
-    zs = np.zeros((H, p))
-    fl = np.zeros(H, np.int64)
-    st = np.zeros(7, np.int64)
+    xs, Ps, rs, rl, zs, fl, st = start_ring(C, P0, H, m, raw[0], Z[0])
     law = law0.copy()
     ls = np.zeros(LS_LEN, np.int64)
     if not learn:
         ls[LS_TOP] = law.shape[1] - 1  # a law given whole
     cal = np.zeros(2)
     pub = np.zeros((H, 2 * p))
-    tikf_init(xs, Ps, rs, rl, zs, fl, st, np.linalg.pinv(C) @ Z[0], P0, raw[0], 0)
     Yn, Vn, Yc, Vc = np.empty((N, p)), np.empty((N, p)), np.empty((N, p)), np.empty((N, p))
     age = np.zeros(N, np.int64)
     _out(C, xs[0], Ps[0], Yc[0], Vc[0])
@@ -277,13 +280,9 @@ def run_twoway(A, B, C, Q, Rd, is_delta, P0, H, law0, learn, memory, raw, Z, z_s
     u, AP, Pc = np.empty(m), np.empty((n, n)), np.empty(n)
     w, ym, vm = np.empty(H), np.empty((H, p)), np.empty((H, p))
     one = np.zeros(1, np.int64)
-    za = 0
-    while za < n_z and z_tick[za] <= 0:
-        za += 1
+    za = first_after_zero(z_tick)
     for k in range(1, N):
-        zb = za
-        while zb < n_z and z_tick[zb] == k:
-            zb += 1
+        zb = after(z_tick, za, k)
         one[0] = k
         age[k] = loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k, one,
                            raw[k:k + 1], z_seq[za:zb], z_echo[za:zb], z_vals[za:zb], memory, learn, u, AP, Pc, Yn[k],
@@ -303,15 +302,13 @@ def run_dead_reckoner(Z, raw, gain, is_delta, z_seq, z_echo, z_tick, ref_echo):
     Y = np.empty((N, p))
     Y[0] = Z[0]
     best_j, best_c = 0, 0
-    za = 0
-    n_z = z_seq.shape[0]
-    while za < n_z and z_tick[za] <= 0:
-        za += 1
+    za = first_after_zero(z_tick)
     for k in range(1, N):
-        while za < n_z and z_tick[za] == k:
-            if z_seq[za] > best_j:
-                best_j, best_c = z_seq[za], z_echo[za]
-            za += 1
+        zb = after(z_tick, za, k)
+        for e in range(za, zb):
+            if z_seq[e] > best_j:
+                best_j, best_c = z_seq[e], z_echo[e]
+        za = zb
         ref = best_c if ref_echo else best_j
         for a in range(p):
             s = Z[best_c, a]
