@@ -1,5 +1,6 @@
-"""What every service needs around its own logic: a session, a clean stop, counters, statistics, a
-liveliness token, rate-limited logging, and a fixed-rate loop that a test drives with a fake clock."""
+"""What every service needs around its own logic: a session, a clean stop, counters, statistics with a heartbeat
+of the service's loop, a liveliness token, rate-limited logging, a plausibility check of every message's publish
+time against this host's clock, and a fixed-rate loop that a test drives with a fake clock."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+
+import numpy as np
 
 from tikf.errors import TikfError
 from tikf_services import wire
@@ -72,6 +75,22 @@ class Counters:
     def __getitem__(self, name: str) -> int:
         with self._lock:
             return self._c[name]
+
+
+class Seen:
+    """Which sequence numbers of one stream arrived, over the newest ``window`` of them: O(1) per message and a
+    memory fixed by the window, whatever numbers come (a ring holding the number last seen in each slot)."""
+
+    def __init__(self, window: int):
+        self.ring = np.full(window, -1, np.int64)
+
+    def add(self, seq: int) -> bool:
+        """Mark ``seq``; False when it had already come."""
+        i = seq % self.ring.size
+        if self.ring[i] == seq:
+            return False
+        self.ring[i] = seq
+        return True
 
 
 class RateLimitedLog:
@@ -144,12 +163,23 @@ def set_realtime(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
+MAX_CLOCK_OFFSET_MS = 60_000.0  # default: generous for clocks across hosts, absurd for a publish time
+CLOCK_OFFSET_HELP = ("a message whose publish time is further than this from this host's wall clock is counted "
+                     "(rejected_clock) and skipped; 0: no check")
+IDLE_SLICE_NS = 100_000_000  # a loop waiting longer than this wakes every so often to beat and publish its stats
+
+
 class Service:
-    """A service's shared runtime: session, liveliness token, counters, periodic stats."""
+    """A service's shared runtime: session, liveliness token, counters, periodic stats, heartbeat.
+
+    ``max_clock_offset_ms`` (None or 0: off): a decoded message whose ``publish_time_ns`` is further than this from
+    this host's wall clock is counted (``rejected_clock``) and skipped by :meth:`decode`."""
 
     def __init__(self, name: str, cfg: ServiceConfig, stop: Stopper | None = None, session=None,
-                 stats_offset_s: float = 0.0):
+                 stats_offset_s: float = 0.0, max_clock_offset_ms: float | None = None):
         self.name = name
+        self.heartbeat = 0  # advanced by the real-time loop (beat), published with the stats
+        self.max_clock_offset_ns = int(max_clock_offset_ms * 1e6) if max_clock_offset_ms else 0
         self.cfg = cfg
         self.stop = stop or Stopper()
         self.counters = Counters()
@@ -173,6 +203,24 @@ class Service:
     def key(self, stream: str) -> str:
         return wire.key(self.cfg.session, stream)
 
+    def beat(self) -> None:
+        """One more iteration of the real-time loop (the monitor tells a stuck loop by a heartbeat that stands)."""
+        self.heartbeat += 1
+
+    def idle(self) -> None:
+        """What a loop does while it waits: beat and publish the stats when due."""
+        self.heartbeat += 1
+        self.maybe_publish_stats()
+
+    def wait(self, seconds: float) -> bool:
+        """Wait ``seconds`` (True when stopped meanwhile), beating and publishing the stats on the way."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            if self.stop.wait(min(left, IDLE_SLICE_NS / 1e9)):
+                return True
+            self.idle()
+        return self.stop.is_set()
+
     def reject(self, reason: str, where: str, detail: str = "") -> None:
         """Count a bad message by reason and log it at a limited rate."""
         self.counters.inc(f"rejected_{reason}")
@@ -186,10 +234,16 @@ class Service:
             self.reject("not_msgpack", where)
             return None
         try:
-            return wire.decode(cls, payload, self.cfg.session)
+            msg = wire.decode(cls, payload, self.cfg.session)
         except wire.WireError as e:
             self.reject(e.reason, where, str(e))
             return None
+        if self.max_clock_offset_ns:
+            off = msg.publish_time_ns - time.time_ns()
+            if abs(off) > self.max_clock_offset_ns:
+                self.reject("clock", where, f"published {off / 1e9:+.3f} s from this host's clock")
+                return None
+        return msg
 
     def stats_due(self) -> bool:
         """True when the next :meth:`maybe_publish_stats` will publish (refresh costly gauges only then)."""
@@ -207,7 +261,8 @@ class Service:
             msg = wire.ServiceStats(session=self.cfg.session, service=self.name, pid=os.getpid(),
                                     publish_time_ns=time.time_ns(), counters=self.counters.snapshot(),
                                     gauges={k: float(v) for k, v in dict(self.gauges).items()}, trial=self.trial,
-                                    run=self.run, trial_counters=self.counters.trial_snapshot())
+                                    run=self.run, trial_counters=self.counters.trial_snapshot(),
+                                    heartbeat=self.heartbeat)
             self._stats_pub.put(wire.encode(msg))
 
     def close(self) -> None:
@@ -247,18 +302,26 @@ def ticks_to_skip(late_ns: int, period_ns: int, catch_up_ns: int = 0) -> int:
 def run_fixed_rate(period_ns: int, on_tick: Callable[[int, int, int], None], should_stop: Callable[[], bool],
                    clock: Callable[[], int] = time.monotonic_ns,
                    sleep_until: Callable[[int], None] | None = None, t0_ns: int | None = None,
-                   max_ticks: int | None = None, catch_up_ns: int = 0) -> dict:
+                   max_ticks: int | None = None, catch_up_ns: int = 0,
+                   idle: Callable[[], None] | None = None) -> dict:
     """Call ``on_tick(k, due_ns, late_ns)`` at ``t0 + k·period`` on a monotonic clock, without drift.
 
     A tick that starts more than one period late, and more than ``catch_up_ns`` late, skips ahead to the
     current period (the skipped ticks are counted), so a long stall never makes the loop run in a burst; up to
     ``catch_up_ns`` late, the ticks run at once, each told its lateness (a short stall loses nothing).
-    Returns counters."""
+    A wait longer than IDLE_SLICE_NS (a trial announced ahead) is cut into slices: ``idle()`` runs between them
+    and ``should_stop()`` ends the wait. Returns counters."""
     if sleep_until is None:
         def sleep_until(due):
-            d = due - clock()
-            if d > 0:
-                time.sleep(d / 1e9)
+            while (d := due - clock()) > 0:
+                if d <= IDLE_SLICE_NS:
+                    time.sleep(d / 1e9)
+                    return
+                time.sleep(IDLE_SLICE_NS / 1e9)
+                if idle is not None:
+                    idle()
+                if should_stop():
+                    return
     t0 = clock() if t0_ns is None else t0_ns
     k = 0
     stats = {"ticks": 0, "skipped": 0, "late_1ms": 0}
@@ -268,6 +331,8 @@ def run_fixed_rate(period_ns: int, on_tick: Callable[[int, int, int], None], sho
         if now < due:
             sleep_until(due)
             now = clock()
+            if now < due and should_stop():  # the wait was cut short
+                break
         late = now - due
         jump = ticks_to_skip(late, period_ns, catch_up_ns)
         if jump:

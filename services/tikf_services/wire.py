@@ -178,6 +178,7 @@ class ServiceStats(_Msg):
     trial: str = Field("", max_length=256)  # the trial the service is following, if any
     run: int = Field(-1, ge=-1)
     trial_counters: dict[str, int] = {}  # the same counters since that trial started
+    heartbeat: int = Field(0, ge=0, lt=2**63)  # iterations of the service's real-time loop (0: not reported)
 
 
 class ShaperSet(_Msg):

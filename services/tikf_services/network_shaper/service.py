@@ -25,7 +25,15 @@ from tikf.errors import ConfigError
 from tikf.network import Condition, GilbertElliott, LinkDraws, run_seed
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.runtime import Service, Stopper, WakeLateness, log, set_realtime
+from tikf_services.runtime import (
+    CLOCK_OFFSET_HELP,
+    MAX_CLOCK_OFFSET_MS,
+    Service,
+    Stopper,
+    WakeLateness,
+    log,
+    set_realtime,
+)
 
 BACKWARD, FORWARD = wire.BACKWARD, wire.FORWARD
 NAMES = {BACKWARD: "psm", FORWARD: "mtm"}  # counters: received_psm, dropped_mtm, …
@@ -58,6 +66,7 @@ class ShaperConfig(ServiceConfig):
                                 "read on this host's clock) is counted (rejected_future) and not forwarded")
     max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="a packet more than this behind the "
                                  "trial's clock is counted (rejected_stale) and not forwarded")
+    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     wake_early_us: float = Field(500.0, ge=0, le=5_000, description="at most this much early, the loop wakes before a "
                                  "release by as much as its wake-ups have been late (learnt) and waits out the "
                                  "rest on the clock; 0: sleep until the release")
@@ -229,6 +238,7 @@ def _loop(svc: Service, shaper: Shaper, inbox: Inbox, handlers: list, wake: Wake
     """Decode what came (for at most 1 ms a round), release what is due, sleep until the next release or the bell."""
     next_gauges = 0
     while not svc.stop.is_set():
+        svc.beat()
         end = time.perf_counter() + 0.001  # a flood delays the releases by at most this per round
         while inbox.items and time.perf_counter() < end:
             i, smp, recv = inbox.items.popleft()
@@ -260,7 +270,7 @@ def _loop(svc: Service, shaper: Shaper, inbox: Inbox, handlers: list, wake: Wake
 def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
     """One thread does the work (:func:`_loop`); the subscriptions' callbacks only queue (:class:`Inbox`)."""
     cfg.forward_condition()  # a bad combination of flags is refused before anything starts
-    svc = Service("network-shaper", cfg, stop, session=session)
+    svc = Service("network-shaper", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms)
     subs = []
     try:
         shaper = Shaper(cfg, svc)

@@ -15,7 +15,7 @@ from tikf.filters import LIVE, Arrays, Arrivals, Baselines
 from tikf.model import StateSpaceModel, output_column
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.runtime import Service, log, ticks_to_skip
+from tikf_services.runtime import CLOCK_OFFSET_HELP, MAX_CLOCK_OFFSET_MS, Seen, Service, log, ticks_to_skip
 
 MASTER, PSM = 0, 1  # the kinds of rows the estimator takes
 
@@ -31,6 +31,7 @@ class EstimatorConfig(ServiceConfig):
                               "tick k: after the robot's tick (its --robot-phase, 0.25) and the hops back")
     max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a sample whose sequence number lies more "
                                 "than this ahead of this estimator's tick is counted (rejected_future) and skipped")
+    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     sessions: list[str] = Field([], description="serve several sessions from this one process (default: --session)")
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks "
                                "that fell due at once (late); after a longer one, skip to the current sample")
@@ -44,22 +45,6 @@ _RECEIVED = ("received_mtm", "received_psm")
 _DUPLICATE = ("rejected_duplicate_mtm", "rejected_duplicate_psm")
 _FUTURE = ("rejected_future_mtm", "rejected_future_psm")
 _STALE = ("rejected_stale_mtm", "rejected_stale_psm")
-
-
-class Seen:
-    """Which sequence numbers of one stream arrived, over the newest ``window`` of them: O(1) per message and a
-    memory fixed by the window, whatever numbers come (a ring holding the number last seen in each slot)."""
-
-    def __init__(self, window: int):
-        self.ring = np.full(window, -1, np.int64)
-
-    def add(self, seq: int) -> bool:
-        """Mark ``seq``; False when it had already come."""
-        i = seq % self.ring.size
-        if self.ring[i] == seq:
-            return False
-        self.ring[i] = seq
-        return True
 
 
 class EstimatorCore:

@@ -41,7 +41,7 @@ class Estimator:
         self.lanes: list[Lane] = []
         for j, name in enumerate(names):
             scfg = cfg.model_copy(update={"session": name, "sessions": []})
-            svc = Service("patient-estimator", scfg, stop, session=zs,
+            svc = Service("patient-estimator", scfg, stop, session=zs, max_clock_offset_ms=cfg.max_clock_offset_ms,
                           stats_offset_s=cfg.stats_period_s * j / len(names))
             core = EstimatorCore(scfg, model, svc.counters)
             # not express: an express put flushes on its own and costs more; on loopback both arrive as soon
@@ -116,6 +116,7 @@ class Estimator:
             if now >= next_sweep:  # idle lanes: keep their stats (late arrivals counted) flowing
                 next_sweep = now + 100_000_000
                 for i, lane in enumerate(self.lanes):
+                    lane.svc.beat()  # every lane's heartbeat: this loop serves them all
                     if i not in self.scheduled:
                         late = lane.core.counted_after_end  # samples of the trial that ended, still arriving
                         lane.core.counted_after_end = False

@@ -21,7 +21,16 @@ from pydantic import Field
 from tikf.data.source import DEFAULT_SYNTH_SEED, select_trial
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.runtime import Service, Stopper, log, run_fixed_rate, set_realtime
+from tikf_services.runtime import (
+    CLOCK_OFFSET_HELP,
+    MAX_CLOCK_OFFSET_MS,
+    Seen,
+    Service,
+    Stopper,
+    log,
+    run_fixed_rate,
+    set_realtime,
+)
 
 PUMP_BUDGET_S = 0.001  # at most this long taking commands per tick: a flood delays a tick by no more
 
@@ -39,6 +48,9 @@ class RobotConfig(ServiceConfig):
                                "two hops and the shaper first: 8.3 ms at 30 Hz covers that on a loaded machine)")
     max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a command whose sequence number lies more "
                                 "than this ahead of the robot's own tick is counted (rejected_future), never executed")
+    max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="a command more than this behind the robot's "
+                                 "own tick is counted (rejected_stale_mtm) and ignored")
+    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks that "
                                "fell due at once (late); after a longer one, skip to the current tick")
 
@@ -62,6 +74,8 @@ class Robot:
         self.ctl = svc.session.declare_subscriber(svc.key(wire.CONTROL), self._on_control)
         self.c: int | None = None  # the command in force (None: none known yet, joining a running trial)
         self.n = len(self.kin)
+        self.behind = 1
+        self.seen = Seen(1)  # the commands received, over the window a command may be in
 
     def _on_control(self, sample) -> None:
         msg = self.svc.decode(wire.TrialControl, sample, wire.CONTROL)
@@ -82,8 +96,9 @@ class Robot:
         return False
 
     def take_commands(self, k: int, ahead: int) -> None:
-        """Every command delivered since the last tick: the newest by sequence number wins; one beyond the trial or
-        more than ``ahead`` ticks ahead of this one is counted and skipped, never executed."""
+        """Every command delivered since the last tick: the newest by sequence number wins; one beyond the trial,
+        more than ``ahead`` ticks ahead of this one or more than ``behind`` behind is counted and skipped, never
+        executed, and a command that came already is counted as a duplicate (not as received)."""
         svc = self.svc
         end = time.perf_counter() + PUMP_BUDGET_S
         while time.perf_counter() < end:
@@ -96,14 +111,23 @@ class Robot:
             if msg.seq >= self.n or msg.seq > k + ahead:
                 svc.reject("future", wire.MTM_NET, f"command {msg.seq} at robot tick {k}")
                 continue
-            svc.counters.inc("received_mtm")
+            if msg.seq < k - self.behind:
+                svc.reject("stale_mtm", wire.MTM_NET, f"command {msg.seq} at robot tick {k}")
+                continue
             if self.c is None or msg.seq > self.c:
                 self.c = msg.seq
+                self.seen.add(msg.seq)
+                svc.counters.inc("received_mtm")
+                continue
+            svc.counters.inc("superseded_mtm")  # older than the one in force: ignored
+            if self.seen.add(msg.seq):
+                svc.counters.inc("received_mtm")
             else:
-                svc.counters.inc("superseded_mtm")  # older than the one in force: ignored
+                svc.reject("duplicate_mtm", wire.MTM_NET, f"command {msg.seq} came already")
 
     def tick(self, k: int, period_ns: int, ahead: int) -> None:
         """Robot tick k: take the commands delivered, execute the newest, publish the sample and the truth."""
+        self.svc.beat()
         self.take_commands(k, ahead)
         c = self.c
         if c is None:  # joined mid-trial: no command known yet
@@ -134,18 +158,20 @@ class Robot:
         if k0:
             svc.counters.inc("joined_mid_trial")
         ahead = int(cfg.max_ahead_ms * 1e6 // period_ns) + 1
+        self.behind = int(cfg.max_behind_ms * 1e6 // period_ns) + 1
+        self.seen = Seen(ahead + self.behind + 1)
         t0 = time.monotonic_ns() + (msg.start_time_ns - time.time_ns()) + int(cfg.robot_phase * period_ns)
         log.info("trial %s run %d: executing from tick %d, phase %g", msg.trial, msg.run, k0, cfg.robot_phase)
         res = run_fixed_rate(period_ns, lambda i, due, late: self.tick(i + k0, period_ns, ahead),
                              lambda: svc.stop.is_set() or bool(self.pending), t0_ns=t0 + k0 * period_ns,
-                             max_ticks=self.n - k0, catch_up_ns=int(cfg.catch_up_ms * 1e6))
+                             max_ticks=self.n - k0, catch_up_ns=int(cfg.catch_up_ms * 1e6), idle=svc.idle)
         svc.counters.inc("skipped", res["skipped"])
         svc.maybe_publish_stats(force=True)
 
     def run(self) -> None:
         svc = self.svc
         while not svc.stop.is_set():
-            svc.maybe_publish_stats()
+            svc.idle()
             late = 0
             while (smp := self.commands.try_recv()) is not None:  # between trials nothing is executed (the last
                 late += svc.decode(wire.MtmSample, smp, wire.MTM_NET) is not None  # trial's in flight end here)
@@ -165,7 +191,7 @@ class Robot:
 def run(cfg: RobotConfig, stop: Stopper | None = None, session=None) -> int:
     # the trial first: the liveliness token (made with the Service) then means the robot is about to subscribe
     trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
-    svc = Service("patient-robot", cfg, stop, session=session)
+    svc = Service("patient-robot", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms)
     robot = None
     try:
         robot = Robot(cfg, svc, trial)

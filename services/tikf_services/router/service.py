@@ -24,6 +24,7 @@ def run(cfg: RouterConfig, stop: Stopper | None = None) -> int:
         svc = Service("router", cfg, stop, session=session)
         log.info("router %s listening on %s, %s", session.info.zid(), ", ".join(cfg.listen), sched)
         while not stop.wait(0.2):
+            svc.beat()
             svc.gauges["peers"] = float(len(list(session.info.peers_zid())))
             svc.maybe_publish_stats()
         return 0

@@ -120,6 +120,7 @@ class Console:
 
         def tick(i, due, late):
             k = i + k0
+            svc.beat()
             if k >= n:
                 return
             self.publish(k)
@@ -130,7 +131,7 @@ class Console:
             svc.maybe_publish_stats()
 
         res = run_fixed_rate(self.period_ns, tick, svc.stop.is_set, t0_ns=t0, max_ticks=n - k0,
-                             catch_up_ns=int(cfg.catch_up_ms * 1e6))
+                             catch_up_ns=int(cfg.catch_up_ms * 1e6), idle=svc.idle)
         svc.counters.inc("skipped", res["skipped"])
         if svc.stop.is_set():
             return False  # stopped mid-trial: the state file lets a restart resume
@@ -157,11 +158,11 @@ class Console:
             if not self.play(run_no, start_wall, k0):
                 break
             run_no += 1
-            if not cfg.loop or (cfg.loops and run_no >= cfg.loops) or svc.stop.wait(cfg.gap_s):
+            if not cfg.loop or (cfg.loops and run_no >= cfg.loops) or svc.wait(cfg.gap_s):
                 break
         # stay until stopped, so that late subscribers still see this service's final statistics
         while not cfg.loop and not svc.stop.wait(0.5):
-            svc.maybe_publish_stats()
+            svc.idle()
 
 
 def run(cfg: ConsoleConfig, stop: Stopper | None = None, session=None) -> int:

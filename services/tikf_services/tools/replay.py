@@ -58,7 +58,7 @@ def run(cfg: ReplayConfig, stop: Stopper | None = None, session=None) -> int:
             return pub
 
         def should_stop() -> bool:
-            svc.maybe_publish_stats()
+            svc.idle()
             return stop.is_set()
 
         stop.wait(cfg.lead_s)  # let the router tell us about the subscribers first
