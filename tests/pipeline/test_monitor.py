@@ -44,10 +44,12 @@ def psm(k, pub, pos=None, arm="right", cls=wire.Truth):
     return cls(**common, command_seq=k, psm=vals)
 
 
-def est(k, pos, flags=0, late_ns=0, trial="t1", var=(0.0,) * 3, zoh=None):
-    """The estimate of tick k: ``pos`` now and commanded, ``zoh`` (default: pos) as zoh and dr."""
+def est(k, pos, flags=0, late_ns=0, trial="t1", var=(0.0,) * 3, zoh=None, pub_ns=None):
+    """The estimate of tick k: ``pos`` now and commanded, ``zoh`` (default: pos) as zoh and dr, published at
+    ``pub_ns`` (default: sample k's time on the T0 clock)."""
     z = pos if zoh is None else zoh
-    return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS, publish_time_ns=T0 + k * 10 * MS,
+    return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS,
+                         publish_time_ns=T0 + k * 10 * MS if pub_ns is None else pub_ns,
                          filter="tikf", pos=pos, var=list(var), commanded_pos=pos, commanded_var=list(var), zoh_pos=z,
                          dr_pos=z, age_ms=0.0, flags=flags, late_ns=late_ns, trial=trial)
 
@@ -97,7 +99,8 @@ def test_live_figures_agree_with_the_report():
     snap, acc = core.snapshot(pub(100)), core.report()["accuracy"]
     for k in ("fit_percent", "window_fit_percent", "rmse_mm", "max_error_mm"):
         assert snap[k] == pytest.approx(acc[k], rel=1e-9), k
-    assert acc["aligned"] == 100 and core.report()["samples"]["ignored"] == {"estimate_repeated_step": 1}
+    samples = core.report()["samples"]
+    assert acc["aligned"] == 100 and samples["ignored"] == {} and samples["rejected"] == {"estimate:duplicate": 1}
 
 
 def test_left_arm_uses_the_first_three_psm_values():
@@ -190,15 +193,16 @@ def test_liveliness_gaps():
     assert core.snapshot(0)["alive"] == {"surgeon-console": False, "network-shaper": False}
 
 
-def stats(service, pid=1, **counters):
-    return wire.ServiceStats(session=S, service=service, pid=pid, publish_time_ns=T0, counters=counters)
+def stats(service, pid=1, pub_ns=T0, heartbeat=0, **counters):
+    return wire.ServiceStats(session=S, service=service, pid=pid, publish_time_ns=pub_ns, counters=counters,
+                             heartbeat=heartbeat)
 
 
 def test_accounting_counts_since_trial_start():
     """Accounting takes the robot/shaper/estimator counters (feedback) and the console/shaper/robot counters
     (commands, ``forward``) minus their values at the trial's start (a new pid means a restarted service, counted
     from zero); only the receiver's refusals of well-formed samples count as rejected (garbage on the wire is not
-    part of the stream)."""
+    part of the stream); duplicates the receiver counted are shown apart."""
     core = MonitorCore()
     core.on_stats(stats("patient-robot", published_psm=100, received_mtm=90))
     core.on_stats(stats("network-shaper", dropped_psm=7, dropped_mtm=3))
@@ -211,11 +215,148 @@ def test_accounting_counts_since_trial_start():
                         rejected_future_psm=1, rejected_future_mtm=4))
     acct = core.report()["accounting"]
     assert {k: v for k, v in acct.items() if k != "forward"} == {"published": 100, "delivered": 93,
-                                                                 "dropped_by_shaper": 5, "rejected": 2,
-                                                                 "unaccounted": 0}
+                                                                 "dropped_by_shaper": 5, "rejected": 1,
+                                                                 "unaccounted": 1, "excess": 0, "duplicates": 1}
     assert acct["forward"] == {"published": 100, "delivered": 95, "dropped_by_shaper": 4, "rejected": 1,
-                               "unaccounted": 0}
+                               "unaccounted": 0, "excess": 0, "duplicates": 0}
     assert core.report()["services"]["network-shaper"]["counters"] == {"dropped_psm": 12, "dropped_mtm": 7}
+
+
+def test_accounting_is_never_negative_and_counts_excess_and_duplicates():
+    """When the receivers count more than was published (forgeries, a replay on top of the live stream), unaccounted
+    stays 0 and the surplus is ``excess``; copies the receiver or the shaper recognised are ``duplicates``, outside
+    the balance, on both links."""
+    core = MonitorCore()
+    core.on_control(ctl(), T0)
+    core.on_stats(stats("patient-robot", published_psm=50, received_mtm=48, rejected_stale_mtm=3,
+                        rejected_duplicate_mtm=2))
+    core.on_stats(stats("network-shaper", dropped_psm=10, dropped_mtm=0, rejected_duplicate_psm=1))
+    core.on_stats(stats("surgeon-console", published_mtm=50))
+    core.on_stats(stats("patient-estimator", received_psm=45, rejected_future_psm=2, rejected_duplicate_psm=4))
+    acct = core.report()["accounting"]
+    assert {k: v for k, v in acct.items() if k != "forward"} == {"published": 50, "delivered": 45,
+                                                                 "dropped_by_shaper": 10, "rejected": 2,
+                                                                 "unaccounted": 0, "excess": 7, "duplicates": 5}
+    assert acct["forward"] == {"published": 50, "delivered": 48, "dropped_by_shaper": 0, "rejected": 3,
+                               "unaccounted": 0, "excess": 1, "duplicates": 2}
+
+
+def test_implausible_messages_are_counted_by_reason_and_skipped():
+    """Well-formed messages that cannot be genuine are refused in O(1), counted by stream and reason, and change no
+    figure: publish times years ahead (they made the jitter 1.6e10 ms and the mean delay negative) or in the past,
+    sequence numbers beyond the trial or far ahead of / behind the trial clock, repeats; and stats with an absurd
+    publish time never replace a service's counters."""
+    counted = []
+    core = trial_core(n=100)
+    core.count = counted.append
+    for k in range(100):
+        core.on_net_psm(psm(k, pub(k), cls=wire.PsmSample), pub(k) + 10 * MS)
+    clean = core.report()
+    now = pub(99)
+    year = 365 * 86400 * 10**9
+    for i in range(3):  # the three samples of the issue
+        core.on_net_psm(psm(90 + i, now + year, cls=wire.PsmSample), now)
+    core.on_truth(psm(95, now - year), now)
+    core.on_estimate(est(95, truth_pos(95), pub_ns=now + year), now)
+    core.on_net_mtm(psm(10**5, now, cls=wire.MtmSample), now)  # beyond the trial's 100 samples
+    core.on_control(ctl(n=10_000, run_=1), T0)  # the next trial, longer: the clock bounds come into play (100 Hz, ±2 s / 10 s)
+    later = T0 + 20 * 10**9  # the trial clock at sample 2000
+    core.on_truth(psm(2000, later), later)
+    core.on_truth(psm(2000, later), later)  # a repeat
+    core.on_truth(psm(999, later), later)  # 10 s behind: still plausible
+    core.on_estimate(est(2000, truth_pos(2000), pub_ns=later), later)
+    core.on_estimate(est(2000, truth_pos(2000), pub_ns=later), later)
+    core.on_net_psm(psm(999, later, cls=wire.PsmSample), later)
+    core.on_net_psm(psm(998, later, cls=wire.PsmSample), later)
+    mid = T0 + 5 * 10**9
+    core.on_net_mtm(psm(800, mid, cls=wire.MtmSample), mid)  # 3 s ahead of sample 500
+    core.on_estimate(est(702, truth_pos(702), pub_ns=mid), mid)  # 202 ahead: one too many
+    core.on_stats(stats("patient-estimator", pub_ns=mid + year, received_psm=10**6), mid)
+    assert "patient-estimator" not in core.stats
+    first = core._ready[0]  # the 100-sample trial, reported when the next one started
+    for part in ("accuracy", "network"):
+        assert first[part] == clean[part], part
+    assert first["samples"]["rejected"] == {"psm/net:clock": 3, "truth:clock": 1, "estimate:clock": 1,
+                                            "mtm/net:beyond_trial": 1}
+    r = core.report()
+    assert r["samples"]["rejected"] == {"truth:duplicate": 1, "estimate:duplicate": 1, "psm/net:stale": 1,
+                                        "mtm/net:future": 1, "estimate:future": 1, "stats:clock": 1}
+    assert r["samples"]["truth"] == 2 and r["network"]["feedback"]["distinct"] == 1
+    assert sorted(counted) == sorted(["clock"] * 6 + ["beyond_trial", "duplicate", "duplicate", "stale", "future",
+                                                      "future"])
+    assert core.rejects["clock"] == 6 and core.rejects_where[wire.PSM_NET] == 4
+
+
+def test_an_end_before_the_last_sample_is_refused():
+    """An end announced well before the trial's last sample time (a forged one) is counted (early_end) and ignored:
+    the trial goes on and ends at the genuine end, whose clock step the report gives."""
+    core = MonitorCore()
+    core.on_control(ctl(n=1000), T0)  # 10 s at 100 Hz: the last sample is due at T0 + 9.99 s
+    core.on_control(ctl("end", n=1000), T0 + 3 * 10**9)
+    assert core.report()["samples"]["rejected"] == {"control:early_end": 1}
+    assert core.poll(T0 + 9 * 10**9, 10**9) == [] and core.snapshot(T0)["state"] == "running"
+    core.on_control(ctl("end", n=1000), T0 + 9 * 10**9 + 500 * MS)  # within the 1 s slack: genuine
+    (rep,) = core.poll(T0 + 11 * 10**9, 10**9)
+    assert rep["trial"]["ended"] and rep["trial"]["end_step"] == 950
+
+
+def test_a_huge_announced_trial_allocates_as_its_clock_advances():
+    """A start announcing 2**39 samples allocates nothing up front (it used to allocate ~200 MB at once): the arrays
+    grow with the samples the trial clock allows, never beyond max_trial_samples, and what lies beyond is counted."""
+    from tikf_services.monitor.core import MonitorLimits
+
+    core = MonitorCore(limits=MonitorLimits(max_trial_samples=5500))
+    core.on_control(ctl(n=2**39), T0)
+    assert core.cap == 0 and core.truth_pos.nbytes == 0
+    core.on_truth(psm(10**7, T0), T0)  # far ahead of the clock: refused, nothing allocated
+    assert core.cap == 0
+    core.on_truth(psm(500, T0 + 5 * 10**9), T0 + 5 * 10**9)
+    assert core.cap == 1024
+    t = T0 + 60 * 10**9  # the clock at sample 6000
+    for k in (4999, 5400, 5499, 5500, 6000):
+        core.on_truth(psm(k, t), t)
+    r = core.report()
+    assert core.cap == 5500 and r["samples"]["truth"] == 4
+    assert r["samples"]["ignored"] == {"truth_beyond_max_trial_samples": 2}
+    assert r["samples"]["rejected"] == {"truth:future": 1}
+
+
+def test_a_service_whose_heartbeat_stands_is_stuck_while_its_token_lasts():
+    """A service whose token is there but whose heartbeat stands (or whose stats stop) for stuck_after_s is stuck
+    — in the snapshot, the report (with its interval) — until the heartbeat advances again; a restart (new pid)
+    and stats that report no heartbeat count as advancing; a token that goes away ends the stuck interval."""
+    from tikf_services.monitor.core import MonitorLimits
+
+    S_ = 10**9
+    core = MonitorCore(expect_services=["patient-estimator", "network-shaper"],
+                       limits=MonitorLimits(stuck_after_s=2.0))
+    for svc in ("patient-estimator", "network-shaper", "patient-robot"):
+        core.on_alive(svc, True, T0)
+    for i in range(4):  # both beat until T0 + 3 s; then the estimator's heartbeat stands at 40
+        core.on_stats(stats("network-shaper", pub_ns=T0 + i * S_, heartbeat=100 * (i + 1)), T0 + i * S_)
+        core.on_stats(stats("patient-estimator", pub_ns=T0 + i * S_, heartbeat=10 * (i + 1)), T0 + i * S_)
+        core.poll(T0 + i * S_, S_)
+    for i in range(4, 8):
+        core.on_stats(stats("network-shaper", pub_ns=T0 + i * S_, heartbeat=100 * (i + 1)), T0 + i * S_)
+        core.on_stats(stats("patient-estimator", pub_ns=T0 + i * S_, heartbeat=40), T0 + i * S_)
+        core.poll(T0 + i * S_ + 1, S_)
+    snap = core.snapshot(T0 + 8 * S_)
+    assert snap["stuck"] == {"patient-estimator": True, "network-shaper": False, "patient-robot": True}
+    lv = core.report()["liveliness"]
+    assert lv["patient-estimator"]["stuck_intervals"] == [{"since_ns": T0 + 3 * S_, "detected_ns": T0 + 5 * S_ + 1,
+                                                           "to_ns": None}]
+    assert lv["patient-robot"]["stuck_intervals"][0]["since_ns"] == T0  # a token and never any stats
+    core.on_stats(stats("patient-estimator", pub_ns=T0 + 8 * S_, heartbeat=41), T0 + 8 * S_)
+    core.on_alive("patient-robot", False, T0 + 8 * S_)
+    lv = core.report()["liveliness"]
+    assert not lv["patient-estimator"]["stuck"] and lv["patient-estimator"]["n_stuck"] == 1
+    assert lv["patient-estimator"]["stuck_intervals"][0]["to_ns"] == T0 + 8 * S_
+    assert not lv["patient-robot"]["stuck"] and lv["patient-robot"]["stuck_intervals"][0]["to_ns"] == T0 + 8 * S_
+    for i in range(9, 15):  # restarted (pid 2, heartbeat from 1), then an older service that reports none (0)
+        core.on_stats(stats("patient-estimator", pid=2, pub_ns=T0 + i * S_, heartbeat=1 if i == 9 else 0),
+                      T0 + i * S_)
+        core.poll(T0 + i * S_, S_)
+    assert core.report()["liveliness"]["patient-estimator"]["n_stuck"] == 1
 
 
 def test_trials_in_a_row():
@@ -341,10 +482,10 @@ def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/2
             put(wire.MTM_NET, psm(k, pubs[k] - 20 * MS, cls=wire.MtmSample))
         for k in range(n):
             put(wire.ESTIMATE, est(k, list(np.add(truth_pos(k), (0.001, 0, 0))), trial="live",
-                                   flags=wire.STALE if 5 <= k < 10 else 0))
+                                   flags=wire.STALE if 5 <= k < 10 else 0, pub_ns=time.time_ns()))
         for svc, counters in (("patient-robot", {"published_psm": n}), ("network-shaper", {"dropped_psm": 3}),
                               ("patient-estimator", {"received_psm": n - 3})):
-            put(f"{wire.STATS}/{svc}", stats(svc, **counters))
+            put(f"{wire.STATS}/{svc}", stats(svc, pub_ns=time.time_ns(), **counters))
         time.sleep(0.3)
         put(wire.CONTROL, ctl("end", n=n, trial="live", start=now))
         th.join(20)
@@ -372,7 +513,8 @@ def test_run_live_trial_writes_report_and_exits(router, tmp_path):
     assert 20.0 <= fb["delay_ms"]["p50"] < 500.0 and r["network"]["command"]["distinct"] == 57
     assert [(i["start_step"], i["end_step"]) for i in r["stale"]["intervals"]] == [(5, 9)]
     assert {k: v for k, v in r["accounting"].items() if k != "forward"} == {
-        "published": 60, "delivered": 57, "dropped_by_shaper": 3, "rejected": 0, "unaccounted": 0}
+        "published": 60, "delivered": 57, "dropped_by_shaper": 3, "rejected": 0, "unaccounted": 0, "excess": 0,
+        "duplicates": 0}
     assert all(r["liveliness"][s]["alive"] for s in MonitorConfig().expect_services)
 
 
@@ -388,5 +530,8 @@ def test_run_counts_garbage_as_rejected(router, tmp_path):
 
     rc, r = live_trial(router, tmp_path, before=garbage)
     assert rc == 0 and r["samples"]["truth"] == 60 and r["accuracy"]["aligned"] == 60
-    assert r["rejects"]["monitor"] == {"not_msgpack": len(streams)}
-    assert r["rejects"]["monitor_by_stream"] == {s: 1 for s in streams[:5]} | {f"{wire.STATS}/**": 1}
+    # the trial repeats seq 50 on psm/net and mtm/net: refused as duplicates, beside the garbage
+    assert r["rejects"]["monitor"] == {"not_msgpack": len(streams), "duplicate": 2}
+    assert r["rejects"]["monitor_by_stream"] == {s: 1 for s in streams[:5]} | {f"{wire.STATS}/**": 1} | {
+        wire.PSM_NET: 2, wire.MTM_NET: 2}
+    assert r["samples"]["rejected"] == {"psm/net:duplicate": 1, "mtm/net:duplicate": 1}

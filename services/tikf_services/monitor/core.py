@@ -2,6 +2,13 @@
 impaired streams, the estimates, every service's stats and liveliness — and computes the live figures and the
 report. It knows nothing of Zenoh (a test feeds it messages). Times: ``recv_ns`` arguments are wall-clock
 receive times (``time.time_ns()``), comparable with the messages' ``publish_time_ns``.
+
+Every message is checked before it is used, in O(1) and against :class:`MonitorLimits` (bounds with their units):
+a publish time too far from the receive time, a sequence number beyond the trial or too far from the trial's clock
+(its announced start and rate, read on the receive time), a repeat, an end announced before the trial's last sample
+are counted by stream and reason (``samples.rejected``, ``rejects``) and skipped. The per-trial arrays grow with the
+trial clock, never beyond ``max_trial_samples``, whatever ``n_samples`` a start announces. A service whose
+heartbeat stands (or whose stats stop) for ``stuck_after_s`` while its liveliness token is there is ``stuck``.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import time
 from collections import Counter
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 from tikf.metrics import error_mm, fit_from_sums, fit_percent
 from tikf_services import wire
@@ -20,12 +28,42 @@ log = logging.getLogger("tikf.monitor")
 
 NAME = "monitor"
 SCHEMA = "tikf-monitor-report/1"
-MAX_SAMPLES = 2_000_000  # per-trial arrays are sized by the trial, capped here
+MIN_CAPACITY = 1024  # per-trial arrays start this long and double as the trial clock advances
 MAX_LIST = 1000  # STALE intervals / liveliness gaps kept (all are counted)
 LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many steps
 LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
 ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position in the 38 PSM values
 EXPECT = [s for s in wire.SERVICES if s != "router"]
+
+
+class MonitorLimits(BaseModel):
+    """The monitor's plausibility bounds and health bound (also settings of ``tikf monitor`` and ``tikf report``)."""
+
+    stuck_after_s: float = Field(3.0, gt=0, le=3600, description="a service whose liveliness token is there but whose "
+                                 "heartbeat has not advanced (or whose stats have not come) for this long is stuck")
+    max_clock_offset_ms: float = Field(60_000.0, ge=0, le=86_400_000, description="a message whose publish time is "
+                                       "further than this from its receive time is counted (clock) and skipped; "
+                                       "0: no check")
+    max_ahead_ms: float = Field(2_000.0, gt=0, le=86_400_000, description="a sample or estimate whose sequence number "
+                                "lies more than this ahead of the trial's clock is counted (future) and skipped")
+    max_behind_ms: float = Field(10_000.0, gt=0, le=86_400_000, description="one more than this behind the trial's "
+                                 "clock is counted (stale) and skipped")
+    end_slack_ms: float = Field(1_000.0, ge=0, le=3_600_000, description="an end announced earlier than this before "
+                                "the trial's last sample time is counted (early_end) and ignored")
+    max_trial_samples: int = Field(2_000_000, ge=1, le=100_000_000, description="the per-trial arrays never grow "
+                                   "beyond this many samples (what lies beyond is counted)")
+
+
+def limits_of(cfg) -> MonitorLimits:
+    """The :class:`MonitorLimits` of a configuration that has their fields (MonitorConfig, ReportConfig)."""
+    return MonitorLimits(**{k: getattr(cfg, k) for k in MonitorLimits.model_fields})
+
+
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` with its first axis grown to ``n`` (zeros appended)."""
+    out = np.zeros((n, *a.shape[1:]), a.dtype)
+    out[:a.shape[0]] = a
+    return out
 
 
 def _num(x) -> float | None:
@@ -72,14 +110,18 @@ class _Stream:
         self.max_seq = -1
         self.max_delay_ns = 0
 
-    def add(self, seq: int, publish_ns: int, recv_ns: int) -> None:
+    def grow(self, n: int) -> None:
+        self.seen, self.delay_ms = _grown(self.seen, n), _grown(self.delay_ms, n)
+
+    def add(self, seq: int, publish_ns: int, recv_ns: int) -> bool:
+        """Count one arrival; False for a duplicate."""
         self.received += 1
         if seq >= self.seen.size:
             self.out_of_range += 1
-            return
+            return True
         if self.seen[seq]:
             self.duplicates += 1
-            return
+            return False
         if seq < self.max_seq:
             self.reordered += 1
         self.max_seq = max(self.max_seq, seq)
@@ -87,6 +129,7 @@ class _Stream:
         self.distinct += 1
         self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
         self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
+        return True
 
     def figures(self, eligible: np.ndarray | None = None) -> dict:
         hi = self.max_seq + 1
@@ -143,18 +186,25 @@ BASELINES = ("commanded", "zoh", "dr")  # scored beside ``now``: (estimate field
 
 
 class MonitorCore:
-    """The monitor's state and figures for the current trial (pure logic: feed it decoded messages)."""
+    """The monitor's state and figures for the current trial (pure logic: feed it decoded messages).
 
-    def __init__(self, window_s: float = 5.0, expect_services=EXPECT,
-                 settle_s: float = 1.0, max_samples: int = MAX_SAMPLES):
+    ``count(reason)``, when set, is called for every message the core refuses (the service counts it too)."""
+
+    def __init__(self, window_s: float = 5.0, expect_services=EXPECT, settle_s: float = 1.0,
+                 limits: MonitorLimits | None = None):
         self.window_s = window_s
         self.expect = list(expect_services)
         self.settle_ns = int(settle_s * 1e9)  # a truth sample this old should have arrived on psm/net
-        self.max_samples = max_samples
+        self.limits = limits or MonitorLimits()
+        lim = self.limits
+        self.clock_ns = int(lim.max_clock_offset_ms * 1e6)
+        self.stuck_ns = int(lim.stuck_after_s * 1e9)
         self.alive: dict[str, dict] = {}
+        self.health: dict[str, dict] = {}  # by service: heartbeat, when it last advanced, stuck intervals
         self.stats: dict[str, wire.ServiceStats] = {}
         self.rejects: Counter = Counter()  # the monitor's own rejects since it started, by reason
         self.rejects_where: Counter = Counter()
+        self.count = None
         self._ready: list[dict] = []
         self._reset(None, None)
 
@@ -165,45 +215,111 @@ class MonitorCore:
         self.start_recv_ns = recv_ns
         self.end_recv_ns: int | None = None
         self.reported = False
-        n = min(trial.n_samples, self.max_samples) if trial else 0
-        self.n = n
+        lim = self.limits
+        self.n = trial.n_samples if trial else 0  # as announced: nothing is sized by it
+        self.limit = min(self.n, lim.max_trial_samples)  # the arrays never grow beyond this
+        self.cap = 0
+        if trial:
+            rate = trial.rate_hz
+            self.ahead = int(lim.max_ahead_ms * 1e-3 * rate) + 1
+            self.behind = int(lim.max_behind_ms * 1e-3 * rate) + 1
+            self.last_sample_ns = trial.start_time_ns + int((trial.n_samples - 1) * 1e9 / rate)
         self.pos = ARM_POS[trial.arm] if trial else ARM_POS["right"]
-        self.truth_pos = np.zeros((n, 3))  # where the instrument is (the command in force)
-        self.truth_cmd = np.zeros((n, 3))  # where it would be with every command executed
-        self.truth_echo = np.zeros(n, np.int64)
-        self.truth_pub = np.zeros(n, np.int64)
-        self.truth_recv = np.zeros(n, np.int64)
-        self.truth_has = np.zeros(n, bool)
+        self.truth_pos = np.zeros((0, 3))  # where the instrument is (the command in force)
+        self.truth_cmd = np.zeros((0, 3))  # where it would be with every command executed
+        self.truth_echo = np.zeros(0, np.int64)
+        self.truth_pub = np.zeros(0, np.int64)
+        self.truth_recv = np.zeros(0, np.int64)
+        self.truth_has = np.zeros(0, bool)
         self.truth_count = self.truth_dup = 0
         self.truth_max = -1
-        self.psm_net = _Stream(n)
-        self.mtm_net = _Stream(n)
-        self.est_pos = np.zeros((n, 3))  # now
-        self.est_var = np.zeros((n, 3))
-        self.est_recv = np.zeros(n, np.int64)
-        self.est_has = np.zeros(n, bool)
+        self.psm_net = _Stream(0)
+        self.mtm_net = _Stream(0)
+        self.est_pos = np.zeros((0, 3))  # now
+        self.est_var = np.zeros((0, 3))
+        self.est_recv = np.zeros(0, np.int64)
+        self.est_has = np.zeros(0, bool)
         self.est_max = -1
-        self.other = {b: np.zeros((n, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
+        self.other = {b: np.zeros((0, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
         self.scored = {b: _Scored(0) for b in ("now", *BASELINES)}  # running sums (their arrays are the ones above)
         self.al_max = -1
         self.ticks = self.late = self.stale = self.no_data = 0
-        cap = n + 10_000 if n else 0
-        self.late_ns = np.zeros(min(cap, self.max_samples), np.int64)
-        self.compute_ns = np.zeros_like(self.late_ns)
+        self.late_ns = np.zeros(0, np.int64)  # per estimate received (grown as they come)
+        self.compute_ns = np.zeros(0, np.int64)
         self.alarming = False
         self.intervals: list[dict] = []
         self.n_intervals = 0
         self._open: dict = {}
         self.filters: Counter = Counter()
         self.ignored: Counter = Counter()
+        self.refused: Counter = Counter()  # this trial's messages refused, by "stream:reason"
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
+
+    _PER_SAMPLE = ("truth_pos", "truth_cmd", "truth_echo", "truth_pub", "truth_recv", "truth_has", "est_pos",
+                   "est_var", "est_recv", "est_has")
+
+    def _ensure(self, seq: int) -> None:
+        """Room for sample ``seq`` (< ``limit``): the arrays double, so growing costs O(1) per sample."""
+        if seq < self.cap:
+            return
+        n = min(self.limit, max(seq + 1, 2 * self.cap, MIN_CAPACITY))
+        for name in self._PER_SAMPLE:
+            setattr(self, name, _grown(getattr(self, name), n))
+        self.other = {b: _grown(v, n) for b, v in self.other.items()}
+        self.psm_net.grow(n)
+        self.mtm_net.grow(n)
+        self.cap = n
 
     def _finish(self) -> None:
         self._ready.append(self.report())
         self.reported = True
 
+    # --- plausibility (O(1) per message) ------------------------------------------------------------
+    def _refuse(self, stream: str, reason: str) -> None:
+        self.refused[f"{stream}:{reason}"] += 1
+        self.on_reject(reason, stream)
+        if self.count is not None:
+            self.count(reason)
+
+    def _clock_ok(self, stream: str, publish_ns: int, recv_ns: int | None) -> bool:
+        """The publish time is within ``max_clock_offset_ms`` of the receive time (or there is none to compare)."""
+        if recv_ns is None or not self.clock_ns or abs(publish_ns - recv_ns) <= self.clock_ns:
+            return True
+        self._refuse(stream, "clock")
+        return False
+
+    def _step(self, recv_ns: int) -> int:
+        """The trial's clock at ``recv_ns``: the sample due then by the announced start and rate."""
+        return math.floor((recv_ns - self.trial.start_time_ns) * self.trial.rate_hz / 1e9)
+
+    def _plausible(self, stream: str, what: str, seq: int, publish_ns: int, recv_ns: int) -> bool:
+        """A sample or estimate of the trial that can be used: publish time, beyond the trial, ahead of or behind
+        its clock (refused, by reason); beyond ``max_trial_samples`` (ignored, counted). Grows the arrays to it."""
+        if not self._clock_ok(stream, publish_ns, recv_ns):
+            return False
+        if self.trial is None:
+            self.ignored[f"{what}_no_trial"] += 1
+            return False
+        if seq >= self.n:
+            self._refuse(stream, "beyond_trial")
+            return False
+        k = self._step(recv_ns)
+        if seq > k + self.ahead:
+            self._refuse(stream, "future")
+            return False
+        if seq < k - self.behind:
+            self._refuse(stream, "stale")
+            return False
+        if seq >= self.limit:
+            self.ignored[f"{what}_beyond_max_trial_samples"] += 1
+            return False
+        self._ensure(seq)
+        return True
+
     # --- inputs ----------------------------------------------------------------------------------
     def on_control(self, msg: wire.TrialControl, recv_ns: int) -> None:
+        if not self._clock_ok(wire.CONTROL, msg.publish_time_ns, recv_ns):
+            return
         cur = self.trial
         same = cur is not None and (msg.trial, msg.run) == (cur.trial, cur.run)
         if msg.event == "start":
@@ -212,16 +328,19 @@ class MonitorCore:
             if cur is not None and not self.reported:
                 self._finish()  # a new trial began before the last one's report: report it as it stands
             self._reset(msg, recv_ns)
-        elif same and self.end_recv_ns is None and not self.reported:
-            self.end_recv_ns = recv_ns
-        else:
+        elif not same or self.end_recv_ns is not None or self.reported:
             self.ignored["control_end_of_other_trial"] += 1
+        elif recv_ns < self.last_sample_ns - self.limits.end_slack_ms * 1e6:
+            self._refuse(wire.CONTROL, "early_end")  # before the trial's last sample: forged, or another clock
+        else:
+            self.end_recv_ns = recv_ns
 
     def on_truth(self, m: wire.Truth, recv_ns: int) -> None:
-        if not self._in_trial(m.seq, "truth"):
+        if not self._plausible(wire.TRUTH, "truth", m.seq, m.publish_time_ns, recv_ns):
             return
         if self.truth_has[m.seq]:
             self.truth_dup += 1
+            self._refuse(wire.TRUTH, "duplicate")
             return
         self.truth_pos[m.seq] = m.psm[self.pos]
         self.truth_cmd[m.seq] = m.psm_commanded[self.pos]
@@ -234,24 +353,25 @@ class MonitorCore:
         if self.est_has[m.seq]:
             self._align(m.seq)
 
+    def _on_net(self, stream: str, link: _Stream, m, recv_ns: int) -> None:
+        if self._plausible(stream, stream.replace("/", "_"), m.seq, m.publish_time_ns, recv_ns) and \
+                not link.add(m.seq, m.publish_time_ns, recv_ns):
+            self._refuse(stream, "duplicate")
+
     def on_net_psm(self, m: wire.PsmSample, recv_ns: int) -> None:
-        if self.n:
-            self.psm_net.add(m.seq, m.publish_time_ns, recv_ns)
-        else:
-            self.ignored["psm_net_no_trial"] += 1
+        self._on_net(wire.PSM_NET, self.psm_net, m, recv_ns)
 
     def on_net_mtm(self, m: wire.MtmSample, recv_ns: int) -> None:
-        if self.n:
-            self.mtm_net.add(m.seq, m.publish_time_ns, recv_ns)
-        else:
-            self.ignored["mtm_net_no_trial"] += 1
+        self._on_net(wire.MTM_NET, self.mtm_net, m, recv_ns)
 
     def on_estimate(self, e: wire.Estimate, recv_ns: int) -> None:
-        if not self.n:
-            self.ignored["estimate_no_trial"] += 1
-            return
-        if e.trial and e.trial != self.trial.trial:
+        if e.trial and self.trial is not None and e.trial != self.trial.trial:
             self.ignored["estimate_other_trial"] += 1
+            return
+        if not self._plausible(wire.ESTIMATE, "estimate", e.step, e.publish_time_ns, recv_ns):
+            return
+        if self.est_has[e.step]:
+            self._refuse(wire.ESTIMATE, "duplicate")  # the first estimate of a step is the one scored
             return
         if e.flags & wire.NO_DATA:
             self.no_data += 1
@@ -259,10 +379,26 @@ class MonitorCore:
         i = self.ticks
         self.ticks += 1
         self.late += e.late_ns > LATE_NS
-        if i < self.late_ns.size:
+        if i < self.limit + 10_000:
+            if i >= self.late_ns.size:
+                n = min(self.limit + 10_000, max(2 * self.late_ns.size, MIN_CAPACITY))
+                self.late_ns, self.compute_ns = _grown(self.late_ns, n), _grown(self.compute_ns, n)
             self.late_ns[i] = e.late_ns
             self.compute_ns[i] = e.compute_ns
         self.filters[e.filter] += 1
+        self._alarm(e, recv_ns)
+        self.est_pos[e.step] = e.pos
+        self.est_var[e.step] = e.var
+        for b, v in (("commanded", e.commanded_pos), ("zoh", e.zoh_pos), ("dr", e.dr_pos)):
+            self.other[b][e.step] = v
+        self.est_recv[e.step] = recv_ns
+        self.est_has[e.step] = True
+        self.est_max = max(self.est_max, e.step)
+        if self.truth_has[e.step]:
+            self._align(e.step)
+
+    def _alarm(self, e: wire.Estimate, recv_ns: int) -> None:
+        """STALE runs of estimates become alarm intervals."""
         if e.flags & wire.STALE:
             self.stale += 1
             if not self.alarming:
@@ -275,20 +411,6 @@ class MonitorCore:
         elif self.alarming:
             self.alarming = False
             self._open["end_ns"] = recv_ns
-        if not self._in_trial(e.step, "estimate"):
-            return
-        if self.est_has[e.step]:
-            self.ignored["estimate_repeated_step"] += 1  # the first estimate of a step is the one scored
-            return
-        self.est_pos[e.step] = e.pos
-        self.est_var[e.step] = e.var
-        for b, v in (("commanded", e.commanded_pos), ("zoh", e.zoh_pos), ("dr", e.dr_pos)):
-            self.other[b][e.step] = v
-        self.est_recv[e.step] = recv_ns
-        self.est_has[e.step] = True
-        self.est_max = max(self.est_max, e.step)
-        if self.truth_has[e.step]:
-            self._align(e.step)
 
     def _align(self, k: int) -> None:
         """Tick k has its truth and its estimate: score now (with its variance) and the others."""
@@ -299,11 +421,45 @@ class MonitorCore:
         self.scored["zoh"].add(y, self.other["zoh"][k])
         self.scored["dr"].add(y, self.other["dr"][k])
 
-    def on_stats(self, s: wire.ServiceStats) -> None:
+    def on_stats(self, s: wire.ServiceStats, recv_ns: int | None = None) -> None:
+        if not self._clock_ok(wire.STATS, s.publish_time_ns, recv_ns):
+            return
         self.stats[s.service] = s
         t = self.trial
         if t is not None and (s.trial, s.run) == (t.trial, t.run):
             self.trial_stats[s.service] = s  # the service's own per-trial counters for this trial
+        if recv_ns is not None:
+            self._beat(s, recv_ns)
+
+    def _beat(self, s: wire.ServiceStats, recv_ns: int) -> None:
+        """A service's stats came: its heartbeat advanced (or it restarted, or reports none: 0) — or not."""
+        h = self.health.setdefault(s.service, {"heartbeat": None, "pid": None, "advanced_ns": None, "stuck": False,
+                                               "n_stuck": 0, "stuck_intervals": []})
+        if s.heartbeat != h["heartbeat"] or s.pid != h["pid"] or not s.heartbeat:
+            h.update(heartbeat=s.heartbeat, pid=s.pid, advanced_ns=recv_ns)
+            self._unstick(h, recv_ns)
+
+    def _unstick(self, h: dict, t_ns: int) -> None:
+        if h["stuck"]:
+            h["stuck"] = False
+            h["stuck_intervals"][-1]["to_ns"] = t_ns
+
+    def check_health(self, now_ns: int) -> None:
+        """Mark stuck every service whose token is there but whose heartbeat has not advanced (or whose stats have
+        not come since the token appeared) for ``stuck_after_s``."""
+        for svc, r in self.alive.items():
+            if not r["alive"]:
+                continue
+            h = self.health.setdefault(svc, {"heartbeat": None, "pid": None, "advanced_ns": None, "stuck": False,
+                                             "n_stuck": 0, "stuck_intervals": []})
+            since = max(h["advanced_ns"] or 0, r["since_ns"] or 0)
+            if not h["stuck"] and now_ns - since > self.stuck_ns:
+                h["stuck"] = True
+                h["n_stuck"] += 1
+                if len(h["stuck_intervals"]) < MAX_LIST:
+                    h["stuck_intervals"].append({"since_ns": since, "detected_ns": now_ns, "to_ns": None})
+                else:  # counted; the newest interval is the one kept open
+                    h["stuck_intervals"][-1] = {"since_ns": since, "detected_ns": now_ns, "to_ns": None}
 
     def on_alive(self, service: str, alive: bool, t_ns: int) -> None:
         r = self.alive.setdefault(service, {"alive": False, "seen": False, "since_ns": None, "gaps": [], "n_gaps": 0})
@@ -316,24 +472,19 @@ class MonitorCore:
             r["n_gaps"] += 1
             if len(r["gaps"]) < MAX_LIST:
                 r["gaps"].append({"went_away_ns": t_ns, "came_back_ns": None})
+            if service in self.health:  # gone: no longer stuck, down
+                self._unstick(self.health[service], t_ns)
 
     def on_reject(self, reason: str, where: str = "") -> None:
         self.rejects[reason] += 1
         if where:
             self.rejects_where[where] += 1
 
-    def _in_trial(self, seq: int, what: str) -> bool:
-        if not self.n:
-            self.ignored[f"{what}_no_trial"] += 1
-        elif seq >= self.n:
-            self.ignored[f"{what}_out_of_range"] += 1
-        else:
-            return True
-        return False
-
     # --- outputs ---------------------------------------------------------------------------------
     def poll(self, now_ns: int, grace_ns: int) -> list[dict]:
-        """The reports that are due: a trial whose end is ``grace_ns`` old, or one cut short by a new start."""
+        """The reports that are due: a trial whose end is ``grace_ns`` old, or one cut short by a new start (and
+        the services' health at ``now_ns``)."""
+        self.check_health(now_ns)
         if self.end_recv_ns is not None and not self.reported and now_ns - self.end_recv_ns >= grace_ns:
             self._finish()
         out, self._ready = self._ready, []
@@ -392,27 +543,38 @@ class MonitorCore:
         base = self._baseline.get(service)
         return s.counters[name] - (base[1].get(name, 0) if base and base[0] == s.pid else 0)
 
-    def _rejected(self, service: str, suffix: str) -> int:
-        """Well-formed messages of the trial a service refused (``rejected_…<suffix>``: duplicates, out of range,
-        implausible); garbage on the wire is counted apart, by reason, in each service's counters."""
+    def _rejected(self, service: str, suffix: str, duplicates: bool = False) -> int:
+        """Well-formed messages of the trial a service refused (``rejected_…<suffix>``: out of range, implausible;
+        with ``duplicates`` only its ``rejected_duplicate<suffix>``, else all but those); garbage on the wire is
+        counted apart, by reason, in each service's counters."""
         st = self.trial_stats.get(service) or self.stats.get(service)
         names = set(st.counters) if st is not None else set()
-        return sum(self._counter(service, c) or 0 for c in names if c.startswith("rejected_") and c.endswith(suffix))
+        dup = f"rejected_duplicate{suffix}"
+        return sum(self._counter(service, c) or 0 for c in names
+                   if c.startswith("rejected_") and c.endswith(suffix) and (c == dup) == duplicates)
 
     def _link_accounting(self, published: int | None, receiver: str, kind: str) -> dict:
+        """published = delivered + dropped + rejected + unaccounted − excess, neither of the last two below 0:
+        ``excess`` is what the receiver and the shaper counted beyond what was published (forgeries, replays); the
+        copies the receiver (or the shaper) recognised are ``duplicates``, outside the balance. A forgery counted in
+        the balance can hide a loss: excess and unaccounted are what the counts leave over, not per message."""
         delivered = self._counter(receiver, f"received_{kind}")
         late = self._counter(receiver, f"arrived_after_end_{kind}")  # the robot's: commands after its last tick
         if delivered is not None and late:
             delivered += late
         dropped = self._counter("network-shaper", f"dropped_{kind}")
         rejected = self._rejected(receiver, f"_{kind}")
+        duplicates = self._rejected(receiver, f"_{kind}", True) + self._rejected("network-shaper", f"_{kind}", True)
         known = None not in (published, delivered, dropped)
+        balance = published - delivered - dropped - rejected if known else None
         return {"published": published, "delivered": delivered, "dropped_by_shaper": dropped, "rejected": rejected,
-                "unaccounted": published - delivered - dropped - rejected if known else None}
+                "unaccounted": None if balance is None else max(0, balance),
+                "excess": None if balance is None else max(0, -balance), "duplicates": duplicates}
 
     def _accounting(self) -> dict:
-        """The feedback (backward link) stream's published / delivered / dropped / rejected since the trial started
-        (top level), and the same for the commands on the forward link (``forward``)."""
+        """The feedback (backward link) stream's published / delivered / dropped / rejected / unaccounted / excess /
+        duplicates since the trial started (top level), and the same for the commands on the forward link
+        (``forward``)."""
         pubs = [c for c in (self._counter(svc, "published_psm") for svc in set(self.stats) | set(self.trial_stats))
                 if c is not None]
         out = self._link_accounting(sum(pubs) if pubs else None, "patient-estimator", "psm")
@@ -427,10 +589,16 @@ class MonitorCore:
         return {"robot_ticks": int(k.size), "ticks_behind": _dist(k - self.truth_echo[k])}
 
     def _liveliness(self) -> dict:
+        """Per service: its token (alive, gaps) and its health (stuck, stuck intervals, the last heartbeat)."""
         out = {}
         for svc in sorted(set(self.expect) | set(self.alive)):
             r = self.alive.get(svc, {"alive": False, "seen": False, "since_ns": None, "gaps": [], "n_gaps": 0})
-            out[svc] = {**r, "gaps": [dict(g) for g in r["gaps"]], "expected": svc in self.expect}
+            h = self.health.get(svc, {"heartbeat": None, "advanced_ns": None, "stuck": False, "n_stuck": 0,
+                                      "stuck_intervals": []})
+            out[svc] = {**r, "gaps": [dict(g) for g in r["gaps"]], "expected": svc in self.expect,
+                        "stuck": h["stuck"], "n_stuck": h["n_stuck"],
+                        "stuck_intervals": [dict(i) for i in h["stuck_intervals"]], "heartbeat": h["heartbeat"],
+                        "heartbeat_advanced_ns": h["advanced_ns"]}
         return out
 
     def _stale(self) -> dict:
@@ -462,6 +630,7 @@ class MonitorCore:
             "latency_p50_ms": acc["latency_ms"]["p50"], "latency_p99_ms": acc["latency_ms"]["p99"],
             "late_1ms": self.late, "stale_fraction": self._stale()["fraction"], "stale_alarm": self.alarming,
             "alive": {s: r["alive"] for s, r in self._liveliness().items() if r["expected"]},
+            "stuck": {s: r["stuck"] for s, r in self._liveliness().items() if r["expected"] or r["stuck"]},
         })
 
     def report(self) -> dict:
@@ -469,8 +638,10 @@ class MonitorCore:
         ``accuracy`` (of ``now``: fit %, windowed fit %, RMSE / max mm, 2σ coverage, NEES; and of ``commanded``,
         ``zoh`` and ``dr``), ``network`` (feedback and command streams: loss, delay,
         jitter, reorders, duplicates), ``latency`` (end to end), ``timing`` (late ticks), ``stale`` (alarm
-        intervals), ``liveliness`` (alive and gaps), ``services`` (latest stats), ``accounting`` (the feedback
-        stream's published / delivered / dropped / rejected since the start), ``rejects`` (the monitor's own)."""
+        intervals), ``liveliness`` (alive, gaps, stuck and stuck intervals), ``services`` (latest stats),
+        ``accounting`` (each link's published / delivered / dropped / rejected / unaccounted / excess / duplicates
+        since the start), ``rejects`` (the monitor's own since it started, garbage and implausible messages alike;
+        this trial's implausible ones by stream and reason are ``samples.rejected``)."""
         t = self.trial
         acc = self._accuracy()
         lat = acc.pop("latency_ms")
@@ -484,9 +655,12 @@ class MonitorCore:
                 "name": t.trial, "run": t.run, "arm": t.arm, "rate_hz": t.rate_hz, "n_samples": t.n_samples,
                 "seed": t.seed, "source": t.source, "start_time_ns": t.start_time_ns,
                 "start_recv_ns": self.start_recv_ns, "end_recv_ns": self.end_recv_ns,
-                "ended": self.end_recv_ns is not None, "filters": dict(self.filters)},
+                "ended": self.end_recv_ns is not None,
+                "end_step": None if self.end_recv_ns is None else self._step(self.end_recv_ns),
+                "filters": dict(self.filters)},
             "samples": {"truth": self.truth_count, "truth_duplicates": self.truth_dup, "estimates": self.ticks,
-                        "no_data_estimates": self.no_data, "aligned": acc["aligned"], "ignored": dict(self.ignored)},
+                        "no_data_estimates": self.no_data, "aligned": acc["aligned"], "ignored": dict(self.ignored),
+                        "rejected": dict(self.refused)},
             "accuracy": acc,
             "network": {"feedback": self.psm_net.figures(self._eligible(None)),
                         "command": self.mtm_net.figures(self._eligible(None))},
@@ -496,8 +670,9 @@ class MonitorCore:
                        "late_max_ms": late["max"], "compute_p50_ms": comp["p50"], "compute_p99_ms": comp["p99"]},
             "stale": self._stale(),
             "liveliness": self._liveliness(),
-            "services": {s: {"pid": m.pid, "publish_time_ns": m.publish_time_ns, "counters": dict(m.counters),
-                             "gauges": dict(m.gauges)} for s, m in sorted(self.stats.items())},
+            "services": {s: {"pid": m.pid, "publish_time_ns": m.publish_time_ns, "heartbeat": m.heartbeat,
+                             "counters": dict(m.counters), "gauges": dict(m.gauges)}
+                         for s, m in sorted(self.stats.items())},
             "accounting": self._accounting(),
             "rejects": {"monitor": dict(self.rejects), "monitor_by_stream": dict(self.rejects_where)},
         })

@@ -203,18 +203,20 @@ def _feed(core, stream: str, msg, recv_ns: int) -> None:
     elif stream == wire.CONTROL:
         core.on_control(msg, recv_ns)
     elif stream.startswith(f"{wire.STATS}/"):
-        core.on_stats(msg)
+        core.on_stats(msg, recv_ns)
     # mtm/raw, psm/raw and shaper/set are recorded but the monitor computes nothing from them
 
 
 def reports_from_recording(path, window_s: float = 5.0, expect_services=None, grace_s: float = 1.0,
-                           session: str | None = None, info: dict | None = None) -> list[dict]:
+                           session: str | None = None, info: dict | None = None, limits=None) -> list[dict]:
     """Every trial report the monitor would write for the recording (the last one as it stands when the recording
-    ends before its report was due); one idle report when there was no trial. ``info``, when given, receives
-    ``messages``, ``skipped`` and ``truncated``."""
+    ends before its report was due); one idle report when there was no trial. ``limits``: the monitor's
+    :class:`MonitorLimits` (default: its defaults). ``info``, when given, receives ``messages``, ``skipped`` and
+    ``truncated``."""
     from tikf_services.monitor.core import EXPECT, MonitorCore
 
-    core = MonitorCore(window_s, EXPECT if expect_services is None else expect_services, settle_s=max(grace_s, 0.5))
+    core = MonitorCore(window_s, EXPECT if expect_services is None else expect_services, settle_s=max(grace_s, 0.5),
+                       limits=limits)
     grace_ns = int(grace_s * 1e9)
     out: list[dict] = []
     skipped: Counter = Counter()

@@ -15,14 +15,15 @@ from pydantic import Field
 from tikf.errors import TikfError
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.monitor.core import EXPECT, NAME, MonitorCore
+from tikf_services.monitor.core import EXPECT, NAME, MonitorCore, MonitorLimits, limits_of
 from tikf_services.monitor.report import fmt, write_report
 from tikf_services.runtime import Service, Stopper
 
 log = logging.getLogger("tikf.monitor")
 
-class MonitorConfig(ServiceConfig):
-    """The monitor's settings (plus the shared transport settings)."""
+
+class MonitorConfig(ServiceConfig, MonitorLimits):
+    """The monitor's settings (plus the shared transport settings and the plausibility bounds)."""
 
     window_s: float = Field(5.0, gt=0, le=3600, description="window of the windowed fit %, seconds")
     report_dir: str = Field("tikf-out/monitor", description="directory for report.json / report.md")
@@ -38,7 +39,9 @@ class MonitorConfig(ServiceConfig):
 def _live_line(s: dict) -> str:
     alive = s["alive"]
     down = [k for k, v in alive.items() if not v]
-    tail = f"alive {len(alive) - len(down)}/{len(alive)}" + (f" (down: {', '.join(down)})" if down else "")
+    stuck = [k for k, v in s.get("stuck", {}).items() if v]
+    tail = f"alive {len(alive) - len(down)}/{len(alive)}" + (f" (down: {', '.join(down)})" if down else "") + (
+        f" STUCK: {', '.join(stuck)}" if stuck else "")
     if s["trial"] is None:
         return f"[idle] waiting for a trial; {tail}"
     return (f"[{s['trial']} run {s['run']} {s['state']}] k {s['k']}/{s['n_samples']} "
@@ -66,12 +69,14 @@ class Monitor:
 
     def __init__(self, cfg: MonitorConfig, stop: Stopper, session=None):
         self.cfg = cfg
-        self.core = MonitorCore(cfg.window_s, cfg.expect_services, settle_s=max(cfg.grace_s, 0.5))
+        self.core = MonitorCore(cfg.window_s, cfg.expect_services, settle_s=max(cfg.grace_s, 0.5),
+                                limits=limits_of(cfg))
         self.lock = threading.RLock()
         self.subs: list = []
         self.svc = self.recorder = self.dash = None
         self.reports = self.failures = 0
         self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject)
+        self.core.count = lambda reason: self.svc.counters.inc(f"rejected_{reason}")  # what the core refused
         try:
             if cfg.http:
                 from tikf_services.monitor.dashboard import Dashboard, parse_http
@@ -118,7 +123,7 @@ class Monitor:
         self.subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
         self.subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
         self.subscribe(wire.CONTROL, wire.TrialControl, core.on_control)
-        self.subscribe(f"{wire.STATS}/**", wire.ServiceStats, lambda m, _t: core.on_stats(m))
+        self.subscribe(f"{wire.STATS}/**", wire.ServiceStats, core.on_stats)
         if self.recorder is not None:  # recorded only: the monitor computes nothing from these
             for stream, cls in ((wire.MTM_RAW, wire.MtmSample), (wire.PSM_RAW, wire.PsmSample),
                                 (wire.SHAPER_SET, wire.ShaperSet)):
@@ -161,6 +166,7 @@ class Monitor:
         grace_ns = int(self.cfg.grace_s * 1e9)
         next_live = time.monotonic()
         while not stop.wait(0.1):
+            self.svc.beat()
             now = time.time_ns()
             with self.lock:
                 due = self.core.poll(now, grace_ns)

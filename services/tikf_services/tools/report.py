@@ -10,6 +10,7 @@ from pydantic import Field
 
 from tikf.errors import TikfError
 from tikf_services.config import Settings
+from tikf_services.monitor.core import MonitorLimits, limits_of
 from tikf_services.monitor.recorder import reports_from_recording
 from tikf_services.monitor.report import fmt, write_report
 
@@ -30,13 +31,14 @@ def summary(r: dict, info: dict, paths) -> str:
              f"RMSE {fmt(acc['rmse_mm'], ' mm', 3)}, max {fmt(acc['max_error_mm'], ' mm', 3)}",
              f"feedback: loss {fmt(loss, ' %')}, delay p50 {fmt(fb['delay_ms']['p50'], ' ms')}, "
              f"jitter {fmt(fb['jitter_ms'], ' ms')}, reordered {fb['reordered']}, duplicates {fb['duplicates']}",
-             "accounting: " + ", ".join(f"{k} {fmt(v)}" for k, v in acct.items()),
+             "accounting (feedback): " + ", ".join(f"{k} {fmt(v)}" for k, v in acct.items() if k != "forward"),
+             "accounting (commands): " + ", ".join(f"{k} {fmt(v)}" for k, v in acct["forward"].items()),
              f"report: {paths[0]}, {paths[1]}"]
     return "\n".join(lines)
 
 
-class ReportConfig(Settings):
-    """Which recording, where the report goes, and the monitor's scoring settings."""
+class ReportConfig(Settings, MonitorLimits):
+    """Which recording, where the report goes, and the monitor's scoring settings and bounds."""
 
     READS_ENVIRONMENT: ClassVar[bool] = False
     POSITIONAL: ClassVar[tuple[str, ...]] = ("file",)
@@ -51,7 +53,8 @@ class ReportConfig(Settings):
 def run(cfg: ReportConfig) -> int:
     """Recompute the report of ``cfg.file``, write it into ``cfg.out``, print a summary (or the report)."""
     info: dict = {}
-    report = reports_from_recording(cfg.file, window_s=cfg.window_s, grace_s=cfg.grace_s, info=info)[-1]
+    report = reports_from_recording(cfg.file, window_s=cfg.window_s, grace_s=cfg.grace_s, info=info,
+                                    limits=limits_of(cfg))[-1]
     try:
         paths = write_report(report, cfg.out)
     except OSError as e:
