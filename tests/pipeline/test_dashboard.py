@@ -103,3 +103,36 @@ def test_metrics_and_report_endpoints(live_dashboard):
     assert len(live["series"]["truth"][0]) == len(live["series"]["step"]) > 0
     with pytest.raises(urllib.error.HTTPError):
         urllib.request.urlopen(live_dashboard + "nope", timeout=5)
+
+
+def test_a_stuck_service_shows_in_metrics_the_live_api_and_the_page(tmp_path):
+    """A service whose token is there but whose heartbeat stands is 1 in ``tikf_service_stuck``, stuck in
+    /api/live and STUCK in the page's services table (headless chromium, when installed); a beating one is not."""
+    from tikf_services.monitor.core import MonitorLimits
+
+    core, lock = MonitorCore(limits=MonitorLimits(stuck_after_s=0.5)), threading.RLock()
+    dash = Dashboard(core, lock, "127.0.0.1", 0).start()
+    try:
+        t0 = time.time_ns()
+        with lock:
+            for svc in ("patient-estimator", "network-shaper"):
+                core.on_alive(svc, True, t0)
+            for i in range(8):  # the shaper beats for 0.8 s; the estimator's heartbeat stands at 7
+                t = t0 + i * 100_000_000
+                for svc, hb in (("network-shaper", 10 * i + 1), ("patient-estimator", 7)):
+                    core.on_stats(wire.ServiceStats(session="demo", service=svc, pid=1, publish_time_ns=t,
+                                                    heartbeat=hb), t)
+                core.poll(t, 10**9)
+        url = f"http://127.0.0.1:{dash.address[1]}/"
+        metrics = urllib.request.urlopen(url + "metrics", timeout=5).read().decode()
+        assert re.search(r'^tikf_service_stuck\{service="patient-estimator"\} 1\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_stuck\{service="network-shaper"\} 0\.0$', metrics, re.M)
+        live = json.loads(urllib.request.urlopen(url + "api/live", timeout=5).read())
+        assert live["stuck"] == {**live["stuck"], "patient-estimator": True, "network-shaper": False}
+        assert live["services"]["patient-estimator"]["heartbeat"] == 7
+        if CHROMIUM is not None:
+            dom = _browser(url, tmp_path, "--dump-dom").stdout
+            assert re.search(r'data-service="patient-estimator" data-state="STUCK"', dom), dom[-2000:]
+            assert re.search(r'data-service="network-shaper" data-state="alive"', dom)
+    finally:
+        dash.close()

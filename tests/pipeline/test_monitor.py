@@ -259,7 +259,7 @@ def test_implausible_messages_are_counted_by_reason_and_skipped():
     core.on_truth(psm(95, now - year), now)
     core.on_estimate(est(95, truth_pos(95), pub_ns=now + year), now)
     core.on_net_mtm(psm(10**5, now, cls=wire.MtmSample), now)  # beyond the trial's 100 samples
-    core.on_control(ctl(n=10_000, run_=1), T0)  # the next trial, longer: the clock bounds come into play (100 Hz, ±2 s / 10 s)
+    core.on_control(ctl(n=10_000, run_=1), T0)  # the next trial, longer: the clock bounds (100 Hz, ±2 s / 10 s)
     later = T0 + 20 * 10**9  # the trial clock at sample 2000
     core.on_truth(psm(2000, later), later)
     core.on_truth(psm(2000, later), later)  # a repeat

@@ -285,6 +285,39 @@ def test_replay_renames_the_session_retimes_and_paces(tmp_path):
         assert abs(sent_ns - got.publish_time_ns - age_ns) < 20 * MS  # as old when sent as when recorded
 
 
+def test_replay_keeps_one_start_time_per_trial(tmp_path):
+    """A replay re-times every announcement of one trial (the console repeats it each second) and its end to one
+    start time, however late each is sent — a receiver keeps taking them for one trial — and the next trial (run 1)
+    to its own; publish times still keep each message's age."""
+    path = tmp_path / "trials.mcap"
+    start0, start1 = T0 + 1000 * MS, T0 + 5000 * MS
+    sent = [ctl("start", 300, start0, T0), ctl("start", 300, start0, T0 + 1000 * MS),
+            ctl("start", 300, start0, T0 + 2000 * MS), ctl("end", 300, start0, T0 + 4000 * MS),
+            ctl("start", 300, start1, T0 + 4500 * MS).model_copy(update={"run": 1}),
+            ctl("start", 300, start1, T0 + 5500 * MS).model_copy(update={"run": 1})]
+    with Recorder(path) as rec:
+        for m in sent:
+            record_message(rec, wire.key(S, wire.CONTROL), m, m.publish_time_ns + MS)
+    out = []
+
+    class Pub:
+        def __init__(self, key):
+            pass
+
+        def put(self, payload):
+            out.append(wire.decode(wire.TrialControl, payload))
+
+    W = 1_800_000_000 * 10**9
+    late = iter([0, 3, 11, 5, 2, 17])  # ms each message is sent later than its pace
+    walls = [W + (m.publish_time_ns + MS - T0) + next(late) * MS for m in sent]
+    res = replay(path, None, Pub, speed=0, wall=iter(walls).__next__)
+    assert res["published"] == len(sent)
+    assert {m.start_time_ns for m in out[:4]} == {start0 + W - T0}
+    assert {m.start_time_ns for m in out[4:]} == {start1 + W - T0 + 2 * MS}
+    for got, w in zip(out, walls, strict=True):
+        assert w - got.publish_time_ns == MS  # as old when sent as when recorded
+
+
 # --- live: a router on loopback, the monitor as a process -----------------------------------------------------
 def _zenoh_config(mode: str, ep: str):
     import zenoh

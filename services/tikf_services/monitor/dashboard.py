@@ -1,6 +1,7 @@
 """The monitor's web dashboard: a self-contained page (no CDN, no external assets) with live plots of true
 vs estimated PSM position per axis, the error in mm, the network's observed delay and loss, end-to-end
-latency, each service's liveliness and counters and the STALE alarm; ``/api/live`` (what the page polls),
+latency, each service's liveliness, health (stuck: its token is there, its loop's heartbeat stands) and counters and
+the STALE alarm; ``/api/live`` (what the page polls),
 ``/api/report`` (the report so far) and ``/metrics`` (Prometheus text format, via prometheus-client)."""
 
 from __future__ import annotations
@@ -80,6 +81,11 @@ class _Collector:
         for s, v in snap["alive"].items():
             alive.add_metric([s], 1.0 if v else 0.0)
         yield alive
+        stuck = g("tikf_service_stuck", "1 while the service's token is present but its loop's heartbeat stands",
+                  labels=["service"])
+        for s, v in snap["stuck"].items():
+            stuck.add_metric([s], 1.0 if v else 0.0)
+        yield stuck
         counter = g("tikf_service_counter", "a service's counter (latest stats)", labels=["service", "name"])
         gauge = g("tikf_service_gauge", "a service's gauge (latest stats)", labels=["service", "name"])
         for s, (cs, gs) in sorted(stats.items()):
@@ -143,10 +149,13 @@ class Dashboard:
         with self.lock:
             snap = self.core.snapshot(time.time_ns())
             ser = series(self.core)
-            services = {s: {"counters": dict(m.counters), "gauges": dict(m.gauges)}
+            services = {s: {"counters": dict(m.counters), "gauges": dict(m.gauges), "heartbeat": m.heartbeat}
                         for s, m in sorted(self.core.stats.items())}
-            alive = {s: r["alive"] for s, r in self.core._liveliness().items()}
-        return {"snapshot": snap, "series": ser, "services": services, "alive": alive, "time_ns": time.time_ns()}
+            lv = self.core._liveliness()
+        alive = {s: r["alive"] for s, r in lv.items()}
+        stuck = {s: r["stuck"] for s, r in lv.items()}
+        return {"snapshot": snap, "series": ser, "services": services, "alive": alive, "stuck": stuck,
+                "time_ns": time.time_ns()}
 
     def start(self) -> Dashboard:
         self.thread.start()

@@ -25,10 +25,10 @@ from tikf_services import wire
 log = logging.getLogger("tikf.recorder")
 
 REORDER_WINDOW_NS = 1_000_000_000  # messages are written in receive order, give or take threads: 1 s is plenty
+MAX_TRIAL_SHIFTS = 1024  # a replay remembers the start-time shift of this many trials (the newest)
 _STREAMS = {wire.PSM_RAW: wire.PsmSample, wire.PSM_NET: wire.PsmSample, wire.TRUTH: wire.Truth,
             wire.ESTIMATE: wire.Estimate,
             wire.CONTROL: wire.TrialControl, wire.SHAPER_SET: wire.ShaperSet}
-_WALL_FIELDS = ("publish_time_ns", "start_time_ns")  # the wall-clock fields a replay re-times
 
 
 def split_key(key: str) -> tuple[str, str] | None:
@@ -133,14 +133,31 @@ def in_log_time_order(items: Iterable[tuple], window_ns: int = REORDER_WINDOW_NS
 
 
 # --- replay ----------------------------------------------------------------------------------------------
-def _retimed(msg, shift_ns: int, session: str | None):
+def _retimed(msg, shift_ns: int, start_shift_ns: int, session: str | None):
+    """``msg`` with its publish time moved by ``shift_ns``, a trial's start time by ``start_shift_ns``."""
     doc = msg.model_dump()
-    for f in _WALL_FIELDS:
-        if f in doc and shift_ns:
-            doc[f] = min(max(doc[f] + shift_ns, wire.MIN_WALL_NS), wire.MAX_WALL_NS)
+    for f, shift in (("publish_time_ns", shift_ns), ("start_time_ns", start_shift_ns)):
+        if f in doc and shift:
+            doc[f] = min(max(doc[f] + shift, wire.MIN_WALL_NS), wire.MAX_WALL_NS)
     if session is not None:
         doc["session"] = session
     return type(msg).model_validate(doc)
+
+
+class _TrialShifts:
+    """One start-time shift per trial of a replay — the one of its first announcement — so that every repeat of
+    the announcement (and its end) names the same start, and a receiver keeps taking it for the same trial."""
+
+    def __init__(self):
+        self.shifts: dict[tuple, int] = {}
+
+    def of(self, session: str, msg, shift_ns: int) -> int:
+        key = (session, msg.trial, msg.run, msg.start_time_ns)
+        if key not in self.shifts:
+            if len(self.shifts) >= MAX_TRIAL_SHIFTS:
+                self.shifts.pop(next(iter(self.shifts)))
+            self.shifts[key] = shift_ns
+        return self.shifts[key]
 
 
 def replay(path, session: str | None, publisher_factory: Callable[[str], object], speed: float = 1.0,
@@ -151,9 +168,10 @@ def replay(path, session: str | None, publisher_factory: Callable[[str], object]
     (None: the recorded session), in log-time order at real time × ``speed`` (0: as fast as possible).
 
     ``publisher_factory(key)`` gives an object with ``put(bytes)`` (called once per key). With ``retime`` each
-    message's wall-clock fields (``publish_time_ns``, ``start_time_ns``) are moved by (wall time at sending −
-    recorded receive time), so a receiver sees each message exactly as old as the recorder did. Returns counts:
-    ``published``, ``by_topic``, ``skipped``, ``truncated``, ``stopped``."""
+    message's ``publish_time_ns`` is moved by (wall time at sending − recorded receive time), so a receiver sees each
+    message exactly as old as the recorder did, and a trial's ``start_time_ns`` by the shift of its first
+    announcement, the same in all of them: one trial stays one trial, its clock where its samples are. Returns
+    counts: ``published``, ``by_topic``, ``skipped``, ``truncated``, ``stopped``."""
     if speed < 0:
         raise ValueError("speed must be ≥ 0")
     pubs: dict[str, object] = {}
@@ -162,6 +180,7 @@ def replay(path, session: str | None, publisher_factory: Callable[[str], object]
     reading: list = []
     t0 = first = None
     stopped = False
+    trials = _TrialShifts()
     for topic, msg, log_ns in in_log_time_order(messages(path, skipped, reading)):
         if first is None:
             t0, first = clock(), log_ns
@@ -176,8 +195,10 @@ def replay(path, session: str | None, publisher_factory: Callable[[str], object]
             break
         orig_session, stream = split_key(topic)
         out_key = wire.key(session or orig_session, stream)
+        shift = wall() - log_ns if retime else 0
+        start_shift = trials.of(orig_session, msg, shift) if retime and isinstance(msg, wire.TrialControl) else 0
         try:
-            out = _retimed(msg, wall() - log_ns if retime else 0, session)
+            out = _retimed(msg, shift, start_shift, session)
         except ValidationError:
             skipped["unretimable"] += 1
             continue

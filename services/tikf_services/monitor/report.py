@@ -55,15 +55,20 @@ def _markdown(r: dict) -> str:
     if st["intervals"]:
         lines += ["", "| STALE from step | to step |", "|---|---|"]
         lines += [f"| {i['start_step']} | {i['end_step']} |" for i in st["intervals"][:50]]
-    lines += ["", "## Feedback-stream accounting (since the trial started)", "", "| published | delivered | dropped by "
-              "shaper | rejected | unaccounted |", "|---|---|---|---|---|",
-              " | ".join(["", *(fmt(acct[k]) for k in ("published", "delivered", "dropped_by_shaper", "rejected",
-                                                       "unaccounted")), ""]).strip(),
-              "", "## Services", "", "| service | alive | gaps | counters |", "|---|---|---|---|"]
+    cols = ("published", "delivered", "dropped_by_shaper", "rejected", "unaccounted", "excess", "duplicates")
+    lines += ["", "## Accounting (since the trial started; excess: counted beyond what was published — forgeries, "
+              "replays)", "", "| link | " + " | ".join(c.replace("_", " ") for c in cols) + " |",
+              "|---|" + "---|" * len(cols)]
+    for name, a in (("feedback (PSM samples)", acct), ("commands", acct.get("forward", {}))):
+        lines.append(f"| {name} | " + " | ".join(fmt(a.get(c)) for c in cols) + " |")
+    lines += ["", "## Services", "", "| service | alive | gaps | stuck | counters |", "|---|---|---|---|---|"]
     for svc, lv in r["liveliness"].items():
         counters = r["services"].get(svc, {}).get("counters", {})
-        lines.append(f"| {svc} | {fmt(lv['alive']) if lv['seen'] else 'never seen'} | {lv['n_gaps']} | "
+        stuck = f"{'STUCK now, ' if lv.get('stuck') else ''}{lv.get('n_stuck', 0)}"
+        lines.append(f"| {svc} | {fmt(lv['alive']) if lv['seen'] else 'never seen'} | {lv['n_gaps']} | {stuck} | "
                      + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())) + " |")
+    if r["samples"].get("rejected"):
+        lines += ["", f"Refused as implausible this trial (stream:reason): {r['samples']['rejected']}"]
     if r["rejects"]["monitor"]:
         lines += ["", f"Monitor rejected: {r['rejects']['monitor']} on {r['rejects']['monitor_by_stream']}"]
     return "\n".join(lines) + "\n"
