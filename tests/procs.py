@@ -1,0 +1,107 @@
+"""A pipeline of real processes for the tests: a router on a free loopback port, services as processes (each in its
+own process group, logging to a file), a client session that watches every service's stats, and a stop of all."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+import urllib.request
+
+from tikf_services import wire
+from tikf_services.launch import TIKF, free_port
+
+# SCHED_FIFO loops as root (see test_live): on a loaded 2-core machine this keeps the ticks on time; the router too,
+# or the loops that preempt it would wait on it
+RT = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+
+
+class Pipeline:
+    """The processes of one test and its client session (``stats``: each service's newest ServiceStats)."""
+
+    def __init__(self, tmp_path, session: str):
+        self.dir, self.session = tmp_path, session
+        self.ep = f"tcp/127.0.0.1:{free_port()}"
+        self.common = ["--session", session, "--connect", self.ep]
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.stats: dict[str, wire.ServiceStats] = {}
+        self.lock = threading.Lock()
+        self.s = None
+        self.subs: list = []
+
+    def start(self, label: str, service: str, *args: str, rt: bool = True) -> subprocess.Popen:
+        """``tikf <service> --session … --connect … ARGS`` (the router: ``--listen``), logged to ``<label>.log``."""
+        where = ["--session", self.session, "--listen", self.ep] if service == "router" else self.common
+        with open(self.dir / f"{label}.log", "w") as log:  # the child keeps its own descriptor
+            p = subprocess.Popen([*TIKF, service, *where, *args, *(RT if rt else [])], stdout=subprocess.DEVNULL,
+                                 stderr=log, start_new_session=True)
+        self.procs[label] = p
+        return p
+
+    def open(self) -> None:
+        """The test's client session, subscribed to every service's stats."""
+        from tikf_services.config import ServiceConfig
+        from tikf_services.runtime import open_session
+
+        self.s = open_session(ServiceConfig(session=self.session, connect=[self.ep], connect_timeout_s=20))
+
+        def on_stats(smp):
+            try:
+                m = wire.decode(wire.ServiceStats, smp.payload.to_bytes())
+            except wire.WireError:
+                return
+            with self.lock:
+                self.stats[m.service] = m
+
+        self.subscribe(f"{wire.STATS}/*", on_stats)
+
+    def subscribe(self, stream: str, callback) -> None:
+        self.subs.append(self.s.declare_subscriber(wire.key(self.session, stream), callback))
+
+    def counters(self, service: str) -> dict[str, int]:
+        with self.lock:
+            m = self.stats.get(service)
+            return dict(m.counters) if m is not None else {}
+
+    def wait_stats(self, names, timeout_s: float = 60) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not all(n in self.stats for n in names):
+            assert time.monotonic() < deadline, f"no stats from {set(names) - set(self.stats)}: {self.logs()}"
+            self.check()
+            time.sleep(0.2)
+
+    def check(self) -> None:
+        """Every process still runs (else: which, and the end of its log)."""
+        for label, p in self.procs.items():
+            assert p.poll() is None or p.returncode == 0, f"{label} exited with {p.returncode}: {self.logs(label)}"
+
+    def logs(self, label: str | None = None) -> str:
+        names = [label] if label else list(self.procs)
+        return " | ".join(f"{n}: " + " / ".join((self.dir / f"{n}.log").read_text(errors="replace")
+                                                .strip().splitlines()[-3:]) for n in names)
+
+    def wait(self, label: str, timeout_s: float) -> int:
+        return self.procs[label].wait(timeout_s)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        if self.s is not None:
+            self.s.close()
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGCONT)  # a test may have stopped one
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def get_json(url: str) -> dict:
+    return json.loads(urllib.request.urlopen(url, timeout=5).read())
