@@ -32,9 +32,10 @@ class Pipeline:
         self.s = None
         self.subs: list = []
 
-    def start(self, label: str, service: str, *args: str, rt: bool = True) -> subprocess.Popen:
+    def start(self, label: str, service: str, *args: str, rt: bool = True, session: str | None = None
+              ) -> subprocess.Popen:
         """``tikf <service> --session … --connect … ARGS`` (the router: ``--listen``), logged to ``<label>.log``."""
-        where = ["--session", self.session, "--listen", self.ep] if service == "router" else self.common
+        where = ["--session", session or self.session, "--listen" if service == "router" else "--connect", self.ep]
         with open(self.dir / f"{label}.log", "w") as log:  # the child keeps its own descriptor
             p = subprocess.Popen([*TIKF, service, *where, *args, *(RT if rt else [])], stdout=subprocess.DEVNULL,
                                  stderr=log, start_new_session=True)

@@ -14,6 +14,7 @@ import time
 from collections import Counter
 
 import pytest
+from procs import Pipeline
 
 from tikf.errors import DataError
 from tikf.recording import Recorder, read
@@ -500,3 +501,50 @@ def test_tikf_report_command(recorded, tmp_path):
     assert p3.returncode == 2 and p3.stdout == ""
     assert p3.stderr.startswith(f"tikf report: error: {bad}: not an MCAP file") and "Traceback" not in p3.stderr
     assert len(p3.stderr.strip().splitlines()) == 1
+
+
+def test_a_recorded_trial_replayed_into_a_live_monitor_reports_as_tikf_report(tmp_path):
+    """A 10-s trial of the real pipeline, recorded by its monitor and replayed in real time by `tikf replay` into a
+    live monitor of another session, is one trial there, ended at its last sample, with the fit, RMSE, samples
+    and accounting that `tikf report` computes from the recording (the replayed announcements used to carry
+    different start times, and the live monitor ended the trial after a second)."""
+    p = Pipeline(tmp_path, "rd")
+    rec, n = tmp_path / "demo.mcap", 300
+    try:
+        p.start("router", "router")
+        time.sleep(0.5)
+        p.start("network-shaper", "network-shaper")
+        p.start("patient-robot", "patient-robot", "--duration-s", "10")
+        p.start("patient-estimator", "patient-estimator")
+        p.start("monitor", "monitor", "--no-display", "--report-dir", str(tmp_path / "recorded"),
+                "--exit-after-trials", "1", "--record", str(rec), rt=False)
+        p.open()
+        p.wait_stats(("network-shaper", "patient-robot", "patient-estimator", "monitor"))
+        p.start("surgeon-console", "surgeon-console", "--duration-s", "10", "--lead-s", "1")
+        assert p.wait("monitor", 60) == 0, p.logs("monitor")
+        up = []
+        p.subs.append(p.s.declare_subscriber("tikf/again/stats/monitor", lambda _s: up.append(1)))
+        p.start("again", "monitor", "--no-display", "--report-dir", str(tmp_path / "again"), "--exit-after-trials",
+                "1", session="again", rt=False)
+        deadline = time.monotonic() + 30
+        while not up:
+            assert time.monotonic() < deadline, p.logs("again")
+            time.sleep(0.1)
+        r = subprocess.run([*TIKF, "replay", str(rec), "--session", "again", "--connect", p.ep, "--log-level",
+                            "warning"], capture_output=True, text=True, timeout=120, env=_env())
+        assert r.returncode == 0, r.stderr
+        assert p.wait("again", 30) == 0, p.logs("again")
+    finally:
+        p.close()
+    live = json.loads((tmp_path / "again" / "report.json").read_text())
+    r = subprocess.run([*TIKF, "report", str(rec), "--out", str(tmp_path / "report")], capture_output=True, text=True,
+                       timeout=60, env=_env())
+    assert r.returncode == 0, r.stderr
+    offline = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert sorted(q.name for q in (tmp_path / "again").glob("report-*.json")) == ["report-0.json"]
+    assert live["trial"]["ended"] and live["trial"]["end_step"] >= n - 1 and live["samples"]["truth"] == n
+    for key in ("fit_percent", "rmse_mm", "max_error_mm", "aligned"):
+        assert live["accuracy"][key] == pytest.approx(offline["accuracy"][key], abs=1e-9), key
+    assert live["accounting"] == offline["accounting"] and live["accounting"]["unaccounted"] == 0
+    assert {k: live["samples"][k] for k in ("truth", "estimates", "rejected")} == {
+        k: offline["samples"][k] for k in ("truth", "estimates", "rejected")}
