@@ -128,6 +128,8 @@ class Robot:
     def tick(self, k: int, period_ns: int, ahead: int) -> None:
         """Robot tick k: take the commands delivered, execute the newest, publish the sample and the truth."""
         self.svc.beat()
+        if k >= self.n:  # skipped past the trial's end after a stall (max_ticks counts the ticks run, not skipped)
+            return
         self.take_commands(k, ahead)
         c = self.c
         if c is None:  # joined mid-trial: no command known yet
