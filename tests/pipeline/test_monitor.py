@@ -321,6 +321,20 @@ def test_a_huge_announced_trial_allocates_as_its_clock_advances():
     assert r["samples"]["rejected"] == {"truth:future": 1}
 
 
+def test_names_of_services_are_bounded():
+    """Stats and tokens under ever new service names (a flood of forgeries) keep at most MAX_SERVICES of them; the
+    rest are counted, and a known service's stats still count."""
+    from tikf_services.monitor.core import MAX_SERVICES
+
+    core = MonitorCore()
+    for i in range(MAX_SERVICES + 10):
+        core.on_stats(stats(f"svc{i}"), T0)
+        core.on_alive(f"svc{i}", True, T0)
+    core.on_stats(stats("svc0", received_psm=1), T0)
+    assert len(core.stats) == len(core.alive) == MAX_SERVICES and core.stats["svc0"].counters == {"received_psm": 1}
+    assert core.rejects["too_many_services"] == 20 and core.rejects_where == {"stats": 10, "alive": 10}
+
+
 def test_a_service_whose_heartbeat_stands_is_stuck_while_its_token_lasts():
     """A service whose token is there but whose heartbeat stands (or whose stats stop) for stuck_after_s is stuck
     — in the snapshot, the report (with its interval) — until the heartbeat advances again; a restart (new pid)

@@ -30,6 +30,7 @@ NAME = "monitor"
 SCHEMA = "tikf-monitor-report/1"
 MIN_CAPACITY = 1024  # per-trial arrays start this long and double as the trial clock advances
 MAX_LIST = 1000  # STALE intervals / liveliness gaps kept (all are counted)
+MAX_SERVICES = 256  # services followed (stats, tokens); names beyond are counted, never kept
 LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many steps
 LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
 ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position in the 38 PSM values
@@ -424,6 +425,9 @@ class MonitorCore:
     def on_stats(self, s: wire.ServiceStats, recv_ns: int | None = None) -> None:
         if not self._clock_ok(wire.STATS, s.publish_time_ns, recv_ns):
             return
+        if s.service not in self.stats and len(self.stats) >= MAX_SERVICES:
+            self._refuse(wire.STATS, "too_many_services")
+            return
         self.stats[s.service] = s
         t = self.trial
         if t is not None and (s.trial, s.run) == (t.trial, t.run):
@@ -462,6 +466,9 @@ class MonitorCore:
                     h["stuck_intervals"][-1] = {"since_ns": since, "detected_ns": now_ns, "to_ns": None}
 
     def on_alive(self, service: str, alive: bool, t_ns: int) -> None:
+        if service not in self.alive and len(self.alive) >= MAX_SERVICES:
+            self.on_reject("too_many_services", wire.ALIVE)
+            return
         r = self.alive.setdefault(service, {"alive": False, "seen": False, "since_ns": None, "gaps": [], "n_gaps": 0})
         if alive and not r["alive"]:
             if r["gaps"] and r["gaps"][-1]["came_back_ns"] is None:
