@@ -127,6 +127,7 @@ def test_a_stuck_service_shows_in_metrics_the_live_api_and_the_page(tmp_path):
         metrics = urllib.request.urlopen(url + "metrics", timeout=5).read().decode()
         assert re.search(r'^tikf_service_stuck\{service="patient-estimator"\} 1\.0$', metrics, re.M)
         assert re.search(r'^tikf_service_stuck\{service="network-shaper"\} 0\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_heartbeat\{service="network-shaper"\} 71\.0$', metrics, re.M)
         live = json.loads(urllib.request.urlopen(url + "api/live", timeout=5).read())
         assert live["stuck"] == {**live["stuck"], "patient-estimator": True, "network-shaper": False}
         assert live["services"]["patient-estimator"]["heartbeat"] == 7

@@ -48,7 +48,7 @@ class MonitorLimits(BaseModel):
     max_ahead_ms: float = Field(2_000.0, gt=0, le=86_400_000, description="a sample or estimate whose sequence number "
                                 "lies more than this ahead of the trial's clock is counted (future) and skipped")
     max_behind_ms: float = Field(10_000.0, gt=0, le=86_400_000, description="one more than this behind the trial's "
-                                 "clock is counted (stale) and skipped")
+                                 "clock is counted (stale) and skipped (raise it for a link whose delay comes near)")
     end_slack_ms: float = Field(1_000.0, ge=0, le=3_600_000, description="an end announced earlier than this before "
                                 "the trial's last sample time is counted (early_end) and ignored")
     max_trial_samples: int = Field(2_000_000, ge=1, le=100_000_000, description="the per-trial arrays never grow "

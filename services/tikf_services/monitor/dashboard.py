@@ -60,6 +60,7 @@ class _Collector:
         with self.lock:
             snap = self.core.snapshot(time.time_ns())
             stats = {s: (dict(m.counters), dict(m.gauges)) for s, m in self.core.stats.items()}
+            heartbeats = {s: m.heartbeat for s, m in self.core.stats.items()}
         g = GaugeMetricFamily
         figures = {"fit_percent": "running fit % of the estimate", "window_fit_percent": "windowed fit %",
                    "rmse_mm": "RMSE of the estimate, mm", "max_error_mm": "max error of the estimate, mm",
@@ -86,6 +87,11 @@ class _Collector:
         for s, v in snap["stuck"].items():
             stuck.add_metric([s], 1.0 if v else 0.0)
         yield stuck
+        beat = g("tikf_service_heartbeat", "a service's heartbeat (passes of its loop, latest stats)",
+                 labels=["service"])
+        for s, hb in sorted(heartbeats.items()):
+            beat.add_metric([s], float(hb))
+        yield beat
         counter = g("tikf_service_counter", "a service's counter (latest stats)", labels=["service", "name"])
         gauge = g("tikf_service_gauge", "a service's gauge (latest stats)", labels=["service", "name"])
         for s, (cs, gs) in sorted(stats.items()):

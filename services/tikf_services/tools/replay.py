@@ -1,6 +1,8 @@
 """tikf replay FILE.mcap: republish a recording onto the wire, on the same keys (under ``--session``, default the
 recorded session), at real time × ``--speed`` (0: as fast as possible), each message re-timed so that it arrives
-exactly as old as it was when it was recorded."""
+exactly as old as it was when it was recorded, and each trial's announcements re-timed to one start time (a live
+monitor takes them for one trial, as the recording did). A live monitor reads the trial's clock in real time:
+faster than that, raise its ``--max-ahead-ms``."""
 
 from __future__ import annotations
 
