@@ -46,7 +46,7 @@ def test_bench_quick_json():
     live, khz, ses = doc["live"], doc["khz"], doc["sessions"]
     assert live["estimates"] > 0 and live["added_latency_ms"]["p50"] > 0 and live["raw_tcp_one_way_ms"]["p50"] > 0
     assert khz["rate_hz"] == 1000.0 and khz["trial_ended"] and khz["estimates"] > 0.9 * khz["trial_samples"]
-    assert khz["lost_beyond_injected"] == {"psm": 0, "mtm": 0} and set(khz["targets"]) == {
+    assert khz["lost_beyond_injected"] == {"psm": 0, "mtm": 0, "mtm_local": 0} and set(khz["targets"]) == {
         "rate_within_0.1_percent", "ticks_within_1ms_at_least_99_percent", "compute_p99_under_100us",
         "no_loss_beyond_injected"}
     assert [row["sessions"] for row in ses["rows"]] == [10, 50]
