@@ -188,16 +188,19 @@ def _make_ca(ca: Path, ca_key: Path) -> tuple[x509.Certificate, ec.EllipticCurve
     return cert, key
 
 
-def _load_ca(ca: Path, ca_key: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+def _load_ca(ca: Path, ca_key: Path, remedy: str) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """The CA in ``ca`` / ``ca_key``; a ConfigError naming the file and ending with ``(remedy)`` if it is unusable."""
     try:
         cert, key = load_cert(ca), _load_key(ca_key)
     except ConfigError as e:
-        raise ConfigError(f"{e} (use --force to make a new CA)") from None
+        raise ConfigError(f"{e} ({remedy})") from None
     if not _same_key(cert.public_key(), key.public_key()):
-        raise ConfigError(f"{ca_key}: not the key of {ca} (use --force to make a new CA)")
+        raise ConfigError(f"{ca_key}: not the key of {ca} ({remedy})")
     bc = _ext(cert, x509.BasicConstraints)
     if bc is None or not bc.ca:
-        raise ConfigError(f"{ca}: not a CA certificate (use --force to make a new CA)")
+        raise ConfigError(f"{ca}: not a CA certificate ({remedy})")
+    if cert.not_valid_after_utc < dt.datetime.now(dt.UTC) + dt.timedelta(days=1):
+        raise ConfigError(f"{ca}: the CA expires on {cert.not_valid_after_utc:%Y-%m-%d} ({remedy})")
     return cert, key
 
 
@@ -223,7 +226,8 @@ def _issue(cert_path: Path, key_path: Path, name: str, sans: list[str], server: 
 
 
 def make_certs(out_dir, services: Sequence[str] | None = None, sans: Sequence[str] = DEFAULT_SANS,
-               force: bool = False, days: int = CERT_DAYS, servers: Sequence[str] = ("router",)) -> dict:
+               force: bool = False, days: int = CERT_DAYS, servers: Sequence[str] = ("router",),
+               remedy: str = "use --force to make a new CA") -> dict:
     """A CA and one key + certificate per service (CN = the service name, SAN = ``sans``) in ``out_dir``.
 
     ``services`` defaults to :func:`default_services`. Only the names in ``servers`` get the TLS server usage
@@ -231,8 +235,8 @@ def make_certs(out_dir, services: Sequence[str] | None = None, sans: Sequence[st
     whatever its SANs.
 
     Files: ``ca.pem``, ``ca-key.pem``, ``<service>.pem``, ``<service>-key.pem`` (keys mode 0600). An existing CA
-    is re-used unless ``force``; an existing service certificate is kept when it is signed by that CA for the
-    same name, SANs and usage.
+    is re-used unless ``force`` (an unusable one is a ConfigError naming the file, ending with ``(remedy)``); an
+    existing service certificate is kept when it is signed by that CA for the same name, SANs and usage.
     Returns ``{"ca": path, "ca_key": path, "services": {name: {"cert": path, "key": path}}}``.
     The router's SANs must include every address clients dial (e.g. ``IP:198.18.0.1`` for a namespace host).
     """
@@ -250,7 +254,7 @@ def make_certs(out_dir, services: Sequence[str] | None = None, sans: Sequence[st
         raise ConfigError(f"{out}: cannot create it ({e.strerror or e})") from None
     ca, ca_key = out / "ca.pem", out / "ca-key.pem"
     new_ca = force or not (ca.is_file() and ca_key.is_file())
-    ca_cert, ca_priv = _make_ca(ca, ca_key) if new_ca else _load_ca(ca, ca_key)
+    ca_cert, ca_priv = _make_ca(ca, ca_key) if new_ca else _load_ca(ca, ca_key, remedy)
     result = {"ca": ca, "ca_key": ca_key, "services": {}}
     for name in services:
         cert, key = out / f"{name}.pem", out / f"{name}-key.pem"

@@ -1,6 +1,7 @@
 """tikf demo: the whole two-way loop on this machine — a Zenoh router and the five services (surgeon-console,
 network-shaper, patient-robot, patient-estimator at the surgeon side, monitor) as separate OS processes on loopback
-(a free port) — replaying one trial under one network condition (``--profile two-way``: on both links). Prints the
+(a free port) — replaying one trial under one network condition (``--profile two-way``: on both links). Mutual TLS
+and the default-deny ACL unless ``--insecure`` (certificates made in, or reused from, ``<out>/certs``). Prints the
 monitor's final report beside the offline evaluation of the same trial, condition, seeds and tick phases; the two
 must agree within ``agree_pp`` percentage points. Ctrl-C stops every child."""
 
@@ -15,13 +16,14 @@ from typing import ClassVar
 from pydantic import Field
 
 from tikf.errors import TikfError
-from tikf_services.config import Settings, build
+from tikf_services.config import build
 from tikf_services.launch import Children, free_port, wait_alive
+from tikf_services.tools.common import SecureTool, insecure_warning, local_configs, output_folder, summary_line
 
 SERVICE_ORDER = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
 
 
-class DemoConfig(Settings):
+class DemoConfig(SecureTool):
     """What to replay, under which condition, and where the output goes."""
 
     READS_ENVIRONMENT: ClassVar[bool] = False
@@ -50,8 +52,6 @@ class DemoConfig(Settings):
     session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     agree_pp: float = 0.5
     json_out: bool = Field(False, description="print the final report as one JSON document")
-    secure: bool = Field(False, description="mutual TLS and the default-deny ACL: a CA and one certificate per "
-                         "service are made in <out>/certs")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
     startup_timeout_s: float = 30.0
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
@@ -87,22 +87,16 @@ class Demo:
         from tikf.model import load_model
 
         self.cfg = cfg
-        self.out = Path(cfg.out)
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.out = output_folder(cfg.out)
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
         self.model = load_model(cfg.model)
         self.endpoint = f"{'tls' if cfg.secure else 'tcp'}/127.0.0.1:{free_port()}"
-        self.zconf: dict[str, str] = self._secure_configs() if cfg.secure else {}
+        self.certs = str(self.out / "certs") if cfg.secure else None
+        # each service's Zenoh file (mutual TLS, the router's with the ACL), by service; none when insecure
+        self.zconf: dict[str, str] = local_configs(self.out / "certs", self.endpoint) if cfg.secure else {}
+        self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
-
-    def _secure_configs(self) -> dict[str, str]:
-        """Certificates in ``<out>/certs`` and each service's Zenoh file (mutual TLS, the ACL), by service."""
-        from tikf_services.security import make_certs, write_configs
-
-        certs = self.out / "certs"
-        make_certs(certs, sans=("IP:127.0.0.1", "DNS:localhost"))
-        return {k: str(v) for k, v in write_configs(certs, self.endpoint, self.endpoint, certs).items()}
 
     def say(self, msg: str) -> None:
         if not self.cfg.json_out:
@@ -148,7 +142,8 @@ class Demo:
     def run_pipeline(self, kids: Children) -> None:
         """Start the router and the services, then the console once they are up; wait for the monitor's report."""
         cfg, trial = self.cfg, self.trial
-        self.say(f"tikf demo: router on {self.endpoint}; trial {trial.name} ({len(trial)} samples at "
+        security = "mutual TLS, default-deny ACL" if cfg.secure else "INSECURE: plain TCP"
+        self.say(f"tikf demo: router on {self.endpoint} ({security}); trial {trial.name} ({len(trial)} samples at "
                  f"{trial.rate_hz:g} Hz, {trial.source}); network delay {cfg.delay_ms:g} ms, jitter "
                  f"{cfg.jitter_ms:g} ms, loss {cfg.loss:g}, profile {cfg.profile}, seed {cfg.net_seed}; filter "
                  f"{cfg.filter}; logs in {self.out}/")
@@ -175,7 +170,8 @@ class Demo:
         live_fit = report["accuracy"]["fit_percent"]
         off_fit = off["fit_percent"].get(cfg.filter)
         agree = live_fit is not None and (off_fit is None or abs(live_fit - off_fit) <= cfg.agree_pp)
-        return {"tikf_demo": 1, "endpoint": self.endpoint, "secure": cfg.secure, "trial": trial.name,
+        return {"tikf_demo": 1, "endpoint": self.endpoint, "secure": cfg.secure, "certs": self.certs,
+                "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "net_seed": cfg.net_seed, "trial_seed": cfg.seed,
                 "live": report, "offline": off,
@@ -195,6 +191,7 @@ def print_summary(doc: dict, out: Path) -> None:
     f = lambda x, d=2: "–" if x is None else f"{x:.{d}f}"  # noqa: E731
     print(f"\ntikf demo — {doc['trial']}, {doc['samples']} samples, {off['condition']}, profile {doc['profile']}, "
           f"seed {doc['net_seed']}, filter {filt}; the estimator at the surgeon side")
+    print(summary_line(doc["secure"], doc["certs"]))
     cov = acc.get("coverage_2sigma")
     print(f"  live now:       fit {f(acc['fit_percent'], 3)} %   RMSE {f(acc['rmse_mm'], 3)} mm   max "
           f"{f(acc['max_error_mm'], 3)} mm   ±2σ holds {f(None if cov is None else 100 * cov, 1)} %")

@@ -1,17 +1,19 @@
 """Separate hosts on one machine: four Linux network namespaces — surgeon, network, patient, monitor —
 joined by veth links in 198.18.0.0/15 (the benchmarking range), the router and the services running
-across them on their real addresses, and a second shaping backend: ``tc netem`` on the patient's link,
-exported from the same :class:`tikf.network.Condition`. Needs root.
+across them on their real addresses — with mutual TLS and the default-deny ACL unless ``--insecure`` — and a second
+shaping backend: ``tc netem`` on the patient's link, exported from the same :class:`tikf.network.Condition`. Needs
+root.
 
 Placement (the feedback path is what the paper impairs)::
 
     surgeon 198.18.1.2 ── 198.18.1.1 ┐                 surgeon: surgeon-console, patient-estimator (the master is local)
     patient 198.18.2.2 ── 198.18.2.1 ├ network         network: router, network-shaper
-    monitor 198.18.3.2 ── 198.18.3.1 ┘ (forwarding)    patient: patient-robot (over a UDP Zenoh link)
+    monitor 198.18.3.2 ── 198.18.3.1 ┘ (forwarding)    patient: patient-robot (TLS; --insecure: a UDP Zenoh link)
                                                        monitor: monitor
 
     tikf hosts up|down [--prefix tikf]       build / remove the namespaces
     tikf hosts run --backend app|netem       build, run one trial across the hosts, report, tear down
+                   [--insecure]             plain TCP/UDP, no TLS, no access control
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ from pydantic import Field
 
 from tikf.errors import TikfError
 from tikf.network import Condition, netem_args
-from tikf_services.config import Settings, build
+from tikf_services.config import build
 from tikf_services.launch import Children, popen, wait_alive
+from tikf_services.tools.common import SecureTool, insecure_warning, output_folder, summary_line
 
 LEAVES = {"surgeon": 1, "patient": 2, "monitor": 3}
 PORT = 7447
@@ -144,7 +147,7 @@ def netem_available() -> tuple[bool, str]:
         _ip("netns", "del", ns, check=False)
 
 
-class HostsConfig(Settings):
+class HostsConfig(SecureTool):
     """The action, the topology's condition and output; for ``wait``, whom to wait for."""
 
     READS_ENVIRONMENT: ClassVar[bool] = False
@@ -155,7 +158,6 @@ class HostsConfig(Settings):
     names: list[str] = Field([], description="with wait: services whose liveliness to wait for")
     connect: str = Field("tcp/127.0.0.1:7447", description="with wait: the router")
     zenoh_config: str | None = Field(None, description="with wait: a Zenoh file (TLS)")
-    secure: bool = Field(False, description="with run: mutual TLS and the default-deny ACL")
     prefix: str = Field("tikf", description="names of the namespaces: <prefix>-surgeon, … (1–8 letters or digits)")
     backend: Literal["app", "netem"] = Field("app", description="who shapes the traffic: app (the network-shaper) "
                                              "or netem (tc netem on the patient's link)")
@@ -177,6 +179,8 @@ class Topology:
         self.session, self.secure = session, secure
         self.listen = hosts.router_endpoints()
         self.zconf: dict[str, str] = self._secure_configs() if secure else {}
+        self.certs = str(out / "certs") if secure else None
+        self.warning = None if secure else insecure_warning("hosts", ", ".join(self.listen))
 
     def _secure_configs(self) -> dict[str, str]:
         """Certificates for the router's addresses, TLS listeners, and each client's Zenoh file, by name."""
@@ -184,7 +188,8 @@ class Topology:
 
         hosts, certs = self.hosts, self.out / "certs"
         routers = [hosts.addr(h, "n") for h in LEAVES]
-        make_certs(certs, sans=("IP:127.0.0.1", *(f"IP:{a}" for a in routers)))
+        make_certs(certs, sans=("IP:127.0.0.1", *(f"IP:{a}" for a in routers)),
+                   remedy=f"remove {certs} to make new certificates")
         self.listen = ["tls/127.0.0.1:7447", *(f"tls/{a}:{PORT}" for a in routers)]
         docs = {"router": router_config(self.listen, certs)}
         for name, host in (("network-shaper", "network"), ("patient-estimator", "surgeon"), ("monitor", "monitor"),
@@ -260,19 +265,21 @@ class Topology:
         if code != 0 or not report_file.is_file():
             raise TikfError(f"monitor ended with {code} and no report (see {self.out}/monitor.log)")
         report = json.loads(report_file.read_text())
-        report["hosts"] = {"backend": self.backend, "secure": self.secure,
+        report["hosts"] = {"backend": self.backend, "secure": self.secure, "certs": self.certs,
+                           "warnings": [self.warning] if self.warning else [],
                            "netem": netem_args(self.condition) if self.backend == "netem" else None,
                            "router": list(self.listen), "condition": self.condition.model_dump()}
         return report
 
 
 def run_topology(hosts: Hosts, backend: str, condition: Condition, duration_s: float, out: Path, seed: int = 0,
-                 trial_seed: int = 1000, session: str = "hosts", secure: bool = False) -> dict:
-    """One trial across the four hosts with the ``app`` (network-shaper) or ``netem`` backend; returns the
-    monitor's report. Every process is stopped and the namespaces removed afterwards, also on failure."""
+                 trial_seed: int = 1000, session: str = "hosts", secure: bool = True) -> dict:
+    """One trial across the four hosts with the ``app`` (network-shaper) or ``netem`` backend, secured (mutual TLS,
+    the ACL, certificates in ``out/certs``) unless not ``secure``; returns the monitor's report. Every process is
+    stopped and the namespaces removed afterwards, also on failure."""
     if backend not in ("app", "netem"):
         raise TikfError(f"--backend {backend!r}: app or netem")
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
     topology = Topology(hosts, backend, condition, duration_s, out, seed, trial_seed, session, secure)
     hosts.up()
     kids = Children(out)
@@ -311,6 +318,7 @@ def run(cfg: HostsConfig) -> int:
             print(f"hosts run ({cfg.backend}, {cond.name}): fit {acc['fit_percent']:.3f} %, RMSE "
                   f"{acc['rmse_mm']:.3f} mm, max {acc['max_error_mm']:.3f} mm; observed loss {fb['loss']:.3f}, "
                   f"delay p50 {fb['delay_ms']['p50']:.2f} ms; report in {out}")
+            print(summary_line(rep["hosts"]["secure"], rep["hosts"]["certs"]))
     return 0
 
 

@@ -2,8 +2,8 @@
 time, latency percentiles, message accounting (zero unexplained loss) and accuracy per trial.
 
 One router; per session a network-shaper, a patient-robot, a patient-estimator, a monitor and a looping
-surgeon-console, all
-separate processes on loopback."""
+surgeon-console, all separate processes on loopback. Mutual TLS and the default-deny ACL unless ``--insecure``: one
+CA and one certificate per role for the whole run, in ``<out>/certs``."""
 
 from __future__ import annotations
 
@@ -16,13 +16,14 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
-from tikf_services.config import Settings, build
+from tikf_services.config import build
 from tikf_services.launch import Children, free_port, wait_alive
+from tikf_services.tools.common import SecureTool, insecure_warning, local_configs, output_folder, summary_line
 
 SERVICES = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
 
 
-class SoakConfig(Settings):
+class SoakConfig(SecureTool):
     """How long, how many sessions, which condition, and where the report goes."""
 
     READS_ENVIRONMENT: ClassVar[bool] = False
@@ -80,12 +81,20 @@ class Soak:
 
     def __init__(self, cfg: SoakConfig):
         self.cfg = cfg
-        self.out = Path(cfg.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.out = output_folder(cfg.out)
+        self.endpoint = f"{'tls' if cfg.secure else 'tcp'}/127.0.0.1:{free_port()}"
+        self.certs = str(self.out / "certs") if cfg.secure else None
+        # each role's Zenoh file (mutual TLS, the router's with the ACL): every session's children share them
+        self.zconf: dict[str, str] = local_configs(self.out / "certs", self.endpoint) if cfg.secure else {}
+        self.warning = None if cfg.secure else insecure_warning("soak", self.endpoint)
         self.names = [f"soak{i}" for i in range(cfg.sessions)]
         self.memory: list[dict] = []
         self.t0 = time.monotonic()
+
+    def child(self, model, service: str, **values):
+        """A child's configuration: ``values`` and, when secure, its role's Zenoh file."""
+        zc = {"zenoh_config": self.zconf[service]} if service in self.zconf else {}
+        return build(model, f"{service} configuration", **values, **zc)
 
     def start(self, kids: Children) -> None:
         """The router, each session's services, and once they are up each session's looping console."""
@@ -96,26 +105,25 @@ class Soak:
         from tikf_services.router import RouterConfig
         from tikf_services.surgeon_console import ConsoleConfig
 
-        cfg, ep = self.cfg, self.endpoint
-        kids.start("router", "router", build(RouterConfig, "router configuration", listen=[ep]))
+        cfg, ep, c = self.cfg, self.endpoint, self.child
+        kids.start("router", "router", c(RouterConfig, "router", listen=[ep]))
         for s in self.names:
             common = {"session": s, "connect": [ep]}
-            kids.start(f"{s}-network-shaper", "network-shaper", build(
-                ShaperConfig, "network-shaper configuration", **common, delay_ms=cfg.delay_ms,
-                jitter_ms=cfg.jitter_ms, loss=cfg.loss))
-            kids.start(f"{s}-patient-robot", "patient-robot", build(
-                RobotConfig, "patient-robot configuration", **common, duration_s=cfg.trial_s))
-            kids.start(f"{s}-patient-estimator", "patient-estimator", build(
-                EstimatorConfig, "patient-estimator configuration", **common))
-            kids.start(f"{s}-monitor", "monitor", build(
-                MonitorConfig, "monitor configuration", **common, display=False, report_dir=str(self.out / s),
-                grace_s=2.5))
+            kids.start(f"{s}-network-shaper", "network-shaper", c(
+                ShaperConfig, "network-shaper", **common, delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms,
+                loss=cfg.loss))
+            kids.start(f"{s}-patient-robot", "patient-robot", c(
+                RobotConfig, "patient-robot", **common, duration_s=cfg.trial_s))
+            kids.start(f"{s}-patient-estimator", "patient-estimator", c(
+                EstimatorConfig, "patient-estimator", **common))
+            kids.start(f"{s}-monitor", "monitor", c(
+                MonitorConfig, "monitor", **common, display=False, report_dir=str(self.out / s), grace_s=2.5))
         for s in self.names:
-            wait_alive(ep, s, SERVICES, 60, kids.check)
+            wait_alive(ep, s, SERVICES, 60, kids.check, self.zconf.get("monitor"))
         for s in self.names:
-            kids.start(f"{s}-surgeon-console", "surgeon-console", build(
-                ConsoleConfig, "surgeon-console configuration", session=s, connect=[ep], loop=True,
-                duration_s=cfg.trial_s, lead_s=1, gap_s=4))
+            kids.start(f"{s}-surgeon-console", "surgeon-console", c(
+                ConsoleConfig, "surgeon-console", session=s, connect=[ep], loop=True, duration_s=cfg.trial_s,
+                lead_s=1, gap_s=4))
 
     def watch(self, kids: Children) -> None:
         """Until the soak's time is up: check the children, read their memory every ``sample_s``; then let the
@@ -143,7 +151,9 @@ class Soak:
                 for k in ("published", "delivered", "dropped_by_shaper", "rejected", "unaccounted")}
         fits = [t["fit_percent"] for t in trials if t["fit_percent"] is not None]
         lat = [t["latency_p99_ms"] for t in trials if t["latency_p99_ms"] is not None]
-        return {"duration_s": cfg.duration_s, "sessions": cfg.sessions, "trial_s": cfg.trial_s, "trials": len(trials),
+        return {"secure": cfg.secure, "endpoint": self.endpoint, "certs": self.certs,
+                "warnings": [self.warning] if self.warning else [],
+                "duration_s": cfg.duration_s, "sessions": cfg.sessions, "trial_s": cfg.trial_s, "trials": len(trials),
                 "condition": {"delay_ms": cfg.delay_ms, "jitter_ms": cfg.jitter_ms, "loss": cfg.loss},
                 "fit_percent": {"min": min(fits) if fits else None, "mean": float(np.mean(fits)) if fits else None},
                 "latency_p50_ms_median": float(np.median([t["latency_p50_ms"] for t in trials])) if trials else None,
@@ -174,6 +184,7 @@ def soak(cfg: SoakConfig) -> dict:
 def print_summary(res: dict, out: Path) -> None:
     print(f"tikf soak — {res['duration_s']:.0f} s, {res['sessions']} session(s), {res['trials']} trials of "
           f"{res['trial_s']:g} s")
+    print(summary_line(res["secure"], res["certs"]))
     print(f"  accuracy: fit min {res['fit_percent']['min']:.3f} %, mean {res['fit_percent']['mean']:.3f} %")
     print(f"  latency (sample publish → estimate received): p50 median {res['latency_p50_ms_median']:.2f} ms, "
           f"worst trial p99 {res['latency_p99_ms_max']:.2f} ms")

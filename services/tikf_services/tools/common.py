@@ -1,0 +1,73 @@
+"""What the tools (demo, soak, hosts run) share: their output folder, and their choice of security — mutual TLS
+and the default-deny ACL unless ``--insecure`` is given. Certificates are made on the fly into the run's output
+folder (``<out>/certs``), or reused when they are there and valid; an insecure run says so on stderr and in its
+result document."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from pydantic import Field, model_validator
+
+from tikf.errors import ConfigError
+from tikf_services.config import Settings
+
+LOCAL_SANS = ("IP:127.0.0.1", "DNS:localhost")  # what a router on this machine is dialled by
+
+
+def output_folder(path) -> Path:
+    """``path`` (``--out``) made if need be; one that cannot be is a ConfigError naming it."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot create it ({e.strerror or e})") from None
+    return out
+
+
+class SecureTool(Settings):
+    """A tool's choice of security: ``secure`` unless ``--insecure`` (or ``--no-secure``); ``--secure`` is accepted
+    and changes nothing. Both fields always agree once built."""
+
+    secure: bool = Field(True, description="mutual TLS and the default-deny ACL, certificates made in (or reused "
+                         "from) <out>/certs; the default (--no-secure is --insecure)")
+    insecure: bool = Field(False, description="plain TCP with no TLS and no access control: anyone who reaches the "
+                           "router may read every stream and command the robot")
+
+    @model_validator(mode="after")
+    def _one_choice(self):
+        given = self.model_fields_set
+        if self.secure == self.insecure:
+            if {"secure", "insecure"} <= given:
+                raise ConfigError("--secure and --insecure contradict each other (secure is the default; "
+                                  "--insecure turns it off)")
+            if "insecure" in given:
+                self.secure = not self.insecure
+            else:
+                self.insecure = not self.secure
+        return self
+
+
+def local_configs(certs: Path, endpoint: str) -> dict[str, str]:
+    """Certificates for a router on this machine in ``certs`` (made, or reused when valid) and each role's Zenoh
+    file there (mutual TLS to ``endpoint``, the router's with the ACL), by role."""
+    from tikf_services.security import make_certs, write_configs
+
+    make_certs(certs, sans=LOCAL_SANS, remedy=f"remove {certs} to make new certificates")
+    return {k: str(v) for k, v in write_configs(certs, endpoint, endpoint, certs).items()}
+
+
+def insecure_warning(tool: str, where: str) -> str:
+    """The warning line of an insecure run of ``tool`` whose router listens on ``where``; printed on stderr."""
+    line = (f"tikf {tool}: WARNING: insecure run (--insecure): plain {where}, no TLS and no access control — any "
+            "process that reaches the router may read every stream and command the robot")
+    print(line, file=sys.stderr, flush=True)
+    return line
+
+
+def summary_line(secure: bool, certs: str | None) -> str:
+    """The security line of a tool's printed summary."""
+    if secure:
+        return f"  security: mutual TLS, default-deny ACL; certificates in {certs}"
+    return "  security: INSECURE (--insecure): no TLS, no access control"
