@@ -5,7 +5,8 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
-RUN pip install . && useradd --create-home tikf && mkdir -p /out && chown tikf /out
+# /certs owned by tikf: a new named volume mounted there takes its owner, so the certs service can write it
+RUN pip install . && useradd --create-home tikf && mkdir -p /out /certs && chown tikf /out /certs
 USER tikf
 ENTRYPOINT ["tikf"]
 CMD ["--help"]

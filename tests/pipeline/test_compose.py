@@ -1,19 +1,25 @@
 """docker-compose.yml cannot be started here (no Docker engine), so it is validated: it parses, every
-service's command is a valid `tikf` invocation under its environment, and the endpoints agree."""
+service's command is a valid `tikf` invocation under its environment, the endpoints agree and are TLS, every service
+reads its Zenoh file from the certificate volume, and the certs service's own command, run here into a temporary
+folder, makes certificates and configs that a real router and client open a mutual-TLS session with."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 
 import pytest
 import yaml
+from cryptography import x509
 from support import ROOT  # noqa: E402
 
 from tikf_services.launch import TIKF
 
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SERVICES = ("router", "surgeon-console", "network-shaper", "patient-robot", "patient-estimator", "monitor")
+CLIENTS = SERVICES[1:]
 
 
 def _resolved(name: str) -> dict:
@@ -26,14 +32,41 @@ def _resolved(name: str) -> dict:
     return json.loads(p.stdout)
 
 
-def test_compose_has_the_six_services_from_one_image():
-    """The router and the five services of the loop are all there, built from deploy/Dockerfile as one image."""
-    assert set(COMPOSE["services"]) == set(SERVICES)
+def _mount(name: str, volume: str = "certs") -> tuple[str, str]:
+    """Where service ``name`` mounts the named ``volume`` and how (``ro`` or ``rw``)."""
+    for v in COMPOSE["services"][name].get("volumes", []):
+        parts = v.split(":")
+        if parts[0] == volume:
+            return parts[1], parts[2] if len(parts) > 2 else "rw"
+    raise AssertionError(f"{name} does not mount the {volume} volume")
+
+
+def _run_certs_service(out) -> subprocess.CompletedProcess:
+    """The certs service's entrypoint and command as its container would run them, with its volume at ``out`` and
+    a ``tikf`` on PATH that is this checkout's (as the image's is)."""
+    svc = COMPOSE["services"]["certs"]
+    bin_dir = out.parent / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    shim = bin_dir / "tikf"
+    shim.write_text(f'#!/bin/sh\nexec {sys.executable} -m tikf_services.cli "$@"\n')
+    shim.chmod(0o755)
+    # compose turns $$ into a literal $ (its own interpolation is ${...}); the container sees the result
+    argv = [*svc["entrypoint"], *(a.replace("$$", "$") for a in svc["command"])]
+    env = {**{k: str(v) for k, v in svc["environment"].items()}, "CERTS": str(out),
+           "PATH": f"{bin_dir}:/usr/bin:/bin", "HOME": os.environ.get("HOME", "/tmp")}
+    return subprocess.run(argv, capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_compose_has_the_services_from_one_image():
+    """The one-shot certs service, the router and the five services of the loop are all there, built from
+    deploy/Dockerfile as one image that gives the certificate folder to its user."""
+    assert set(COMPOSE["services"]) == {"certs", *SERVICES}
     build = COMPOSE["services"]["router"]["build"]
     assert (ROOT / build["context"] / build["dockerfile"]).is_file()
     assert {s["image"] for s in COMPOSE["services"].values()} == {"tikf:latest"}
     dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "pip install ." in dockerfile and 'ENTRYPOINT ["tikf"]' in dockerfile
+    assert "chown tikf /out /certs" in dockerfile
 
 
 @pytest.mark.parametrize("name", SERVICES)
@@ -43,14 +76,80 @@ def test_each_command_is_a_valid_invocation(name):
     assert cfg["session"] == "demo"
 
 
-def test_endpoints_agree():
-    """Every client connects to the address the router listens on, by the router's service name."""
-    listen = _resolved("router")["listen"]
-    assert listen == ["tcp/0.0.0.0:7447"]
-    for name in SERVICES[1:]:
+def test_endpoints_agree_and_are_tls():
+    """The router listens on TLS only; every client dials that TLS listener by the router's service name."""
+    router = _resolved("router")
+    assert router["listen"] == ["tls/0.0.0.0:7447"]
+    for name in CLIENTS:
         cfg = _resolved(name)
-        assert cfg["mode"] == "client" and cfg["connect"] == ["tcp/router:7447"], name
+        assert cfg["mode"] == "client" and cfg["connect"] == ["tls/router:7447"], name
     assert "127.0.0.1:7447:7447" in COMPOSE["services"]["router"]["ports"]
+
+
+def test_every_service_waits_for_the_certificates_and_reads_them_from_the_volume():
+    """The certs service runs once (no restart) with the volume writable; every other service starts only after it
+    succeeded, mounts the same volume read-only and takes its own Zenoh file from it."""
+    assert "certs" in COMPOSE["volumes"]
+    certs = COMPOSE["services"]["certs"]
+    assert certs["restart"] == "no" and _mount("certs")[1] == "rw"
+    where = _mount("certs")[0]
+    assert certs["environment"]["CERTS"] == where
+    for name in SERVICES:
+        deps = COMPOSE["services"][name]["depends_on"]
+        assert deps["certs"] == {"condition": "service_completed_successfully"}, name
+        mount, mode = _mount(name)
+        assert (mount, mode) == (where, "ro"), name
+        assert _resolved(name)["zenoh_config"] == f"{where}/{name}.json5", name
+
+
+def test_the_certs_command_makes_working_tls_configs(tmp_path):
+    """The certs service's command, run here into a folder, makes a CA and certificates whose router SANs hold the
+    router's DNS name and 127.0.0.1, and every service's Zenoh file: mutual TLS with its own certificate from that
+    folder, the compose endpoints, the router's with the default-deny ACL; run again it keeps the CA; a real router
+    and client with these files (on loopback) open a mutual-TLS session."""
+    out = tmp_path / "certs"
+    p = _run_certs_service(out)
+    assert p.returncode == 0, p.stderr
+    router_cert = x509.load_pem_x509_certificate((out / "router.pem").read_bytes())
+    san = router_cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "router" in san.get_values_for_type(x509.DNSName)
+    assert "127.0.0.1" in {str(a) for a in san.get_values_for_type(x509.IPAddress)}
+    for name in SERVICES:
+        doc = json.loads((out / f"{name}.json5").read_text())
+        tls = doc["transport"]["link"]["tls"]
+        assert doc["transport"]["link"]["protocols"] == ["tls"] and tls["enable_mtls"] is True, name
+        assert tls["root_ca_certificate"] == str(out / "ca.pem"), name
+        own = tls["listen_certificate" if name == "router" else "connect_certificate"]
+        assert own == str(out / f"{name}.pem") and (out / f"{name}-key.pem").is_file(), name
+        if name == "router":
+            assert doc["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+            assert doc["access_control"]["default_permission"] == "deny"
+        else:
+            assert doc["mode"] == "client" and doc["connect"]["endpoints"] == ["tls/router:7447"], name
+    ca = (out / "ca.pem").read_bytes()
+    assert _run_certs_service(out).returncode == 0 and (out / "ca.pem").read_bytes() == ca
+    _open_with(out)
+
+
+def _open_with(certs) -> None:
+    """A router and a monitor client from the files in ``certs`` (their endpoints moved to a free loopback port)
+    open a session: the handshake needs the CA, both certificates and the router's SAN 127.0.0.1."""
+    from tikf_services.config import ServiceConfig
+    from tikf_services.launch import free_port
+    from tikf_services.runtime import open_session
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = open_session(ServiceConfig(mode="router", listen=[ep], connect=[],
+                                        zenoh_config=str(certs / "router.json5")))
+    try:
+        client = open_session(ServiceConfig(connect=[ep], zenoh_config=str(certs / "monitor.json5"),
+                                            connect_timeout_s=5))
+        try:
+            assert list(client.info.routers_zid()) == [router.info.zid()]
+        finally:
+            client.close()
+    finally:
+        router.close()
 
 
 def test_monitor_report_is_reachable_from_the_host():
