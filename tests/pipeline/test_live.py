@@ -56,10 +56,19 @@ def _demo(out, *args) -> dict:
 
 
 def test_demo_end_to_end(tmp_path):
-    """`tikf demo --json` (the paper profile: a perfect forward link) runs router + five services as processes and
-    passes every check of :func:`_check_demo`; tikf beats zoh and the dead reckoner is beside it."""
-    doc = _demo(tmp_path / "demo", "--duration-s", "12")
-    _check_demo(doc, tmp_path / "demo")
+    """`tikf demo --json` with no security flag (the paper profile: a perfect forward link) runs router + five
+    services as processes over mutual TLS with the ACL, certificates made in <out>/certs, and passes every check of
+    :func:`_check_demo`; tikf beats zoh and the dead reckoner is beside it."""
+    out = tmp_path / "demo"
+    doc = _demo(out, "--duration-s", "12")
+    _check_demo(doc, out)
+    assert doc["secure"] is True and doc["endpoint"].startswith("tls/127.0.0.1:") and doc["warnings"] == []
+    assert doc["certs"] == str(out / "certs") and (out / "certs" / "ca.pem").is_file()
+    router = json.loads((out / "router.config.json").read_text())
+    assert router["listen"] == [doc["endpoint"]] and router["zenoh_config"] == str(out / "certs" / "router.json5")
+    for name in ("network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console"):
+        child = json.loads((out / f"{name}.config.json").read_text())
+        assert child["zenoh_config"] == str(out / "certs" / f"{name}.json5"), name
     live = doc["live"]
     assert live["accuracy"]["fit_percent"] > 99.0
     assert doc["offline"]["fit_percent"]["tikf"] > doc["offline"]["fit_percent"]["zoh"]
@@ -259,14 +268,47 @@ def test_monitor_serves_dashboard_and_metrics(pipeline):
     assert rep["samples"]["estimates"] > 0
 
 
-def test_demo_secure(tmp_path):
-    """`tikf demo --secure` runs the pipeline with mutual TLS and the default-deny ACL, end to end."""
-    p = subprocess.run([*TIKF, "demo", "--secure", "--duration", "15", "--json", "--out",
-                        str(tmp_path / "d")], capture_output=True, text=True, timeout=240)
+def test_demo_insecure_says_so(tmp_path):
+    """`tikf demo --insecure` runs over plain TCP with no certificates, passes every check of :func:`_check_demo`,
+    and says it is insecure: a warning line on stderr, its printed summary and ``"secure": false`` with the warning
+    in the document."""
+    out = tmp_path / "demo"
+    rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+    p = subprocess.run([*TIKF, "demo", "--insecure", "--duration", "12", "--out", str(out), *rt],
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]
-    doc = json.loads(p.stdout)
-    assert doc["secure"] and doc["endpoint"].startswith("tls/") and doc["agreement"]["ok"]
-    assert doc["live"]["accounting"]["unaccounted"] == 0 and doc["live"]["accounting"]["forward"]["unaccounted"] == 0
+    warning = [line for line in p.stderr.splitlines() if line.startswith("tikf demo: WARNING: insecure run")]
+    assert len(warning) == 1 and "no TLS and no access control" in warning[0]
+    assert "security: INSECURE (--insecure)" in p.stdout
+    doc = json.loads((out / "demo.json").read_text())
+    _check_demo(doc, out)
+    assert doc["secure"] is False and doc["endpoint"].startswith("tcp/") and doc["warnings"] == warning
+    assert doc["certs"] is None and not (out / "certs").exists()
+    assert "zenoh_config" not in json.loads((out / "monitor.config.json").read_text())
+
+
+def test_demo_reuses_its_certificates_and_names_bad_ones(tmp_path):
+    """A secure demo's certificates are reused from <out>/certs when valid (same CA, same files); an unusable CA
+    there, an --out that is a file, or --secure with --insecure stop the demo with one line naming the input."""
+    from tikf_services.tools.common import local_configs
+
+    certs = tmp_path / "ok" / "certs"
+    first = local_configs(certs, "tls/127.0.0.1:7447")
+    ca, router = (certs / "ca.pem").read_bytes(), (certs / "router.pem").read_bytes()
+    assert local_configs(certs, "tls/127.0.0.1:7448") == first
+    assert (certs / "ca.pem").read_bytes() == ca and (certs / "router.pem").read_bytes() == router
+    bad = tmp_path / "bad"
+    (bad / "certs").mkdir(parents=True)
+    (bad / "certs" / "ca.pem").write_text("not a certificate\n")
+    (bad / "certs" / "ca-key.pem").write_text("not a key\n")
+    (tmp_path / "file").write_text("")
+    for args, needle in ((["--out", str(bad)], f"{bad / 'certs' / 'ca.pem'}: not a PEM certificate (remove "
+                                                 f"{bad / 'certs'} to make new certificates)"),
+                         (["--out", str(tmp_path / "file")], f"--out {tmp_path / 'file'}: cannot create it"),
+                         (["--secure", "--insecure"], "--secure and --insecure contradict each other")):
+        p = subprocess.run([*TIKF, "demo", *args], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
 def test_one_estimator_serves_several_sessions(tmp_path):
