@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 
@@ -9,6 +10,8 @@ import pytest
 
 from tikf.errors import TikfError
 from tikf.network import Condition
+from tikf_services.launch import TIKF
+from tikf_services.security import cert_sans
 from tikf_services.tools.hosts import Hosts, netem_available, run_topology
 
 
@@ -27,33 +30,45 @@ pytestmark = pytest.mark.skipif(not OK, reason=WHY)
 COND = Condition(delay_ms=7, jitter_ms=5, loss=0.2)
 
 
-def test_pipeline_across_four_hosts(tmp_path):
-    """Router and services run in four namespaces over their 198.18 addresses (the robot's sensor over a UDP
-    link): accurate estimates, every PSM sample accounted for, and every namespace removed afterwards."""
-    hosts = Hosts(f"t{os.getpid() % 10000}")
-    rep = run_topology(hosts, "app", COND, 15.0, tmp_path)
-    assert not hosts.exists()
+def _hosts_run(tmp_path, prefix: str, *args: str) -> tuple[dict, str]:
+    """``tikf hosts run --json`` with ``args``: the report and stderr; the namespaces are gone afterwards."""
+    p = subprocess.run([*TIKF, "hosts", "run", "--json", "--prefix", prefix, "--out", str(tmp_path), *args],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert not Hosts(prefix).exists()
+    return json.loads(p.stdout), p.stderr
+
+
+def test_pipeline_across_four_hosts_insecure(tmp_path):
+    """`tikf hosts run --insecure`: router and services in four namespaces over their 198.18 addresses in plain TCP
+    (the robot's sensor over a UDP link), accurate estimates, every PSM sample accounted for, every namespace
+    removed afterwards — and the run says it is insecure on stderr and in the report."""
+    rep, err = _hosts_run(tmp_path, f"t{os.getpid() % 10000}", "--insecure", "--duration-s", "15")
     assert rep["accuracy"]["fit_percent"] > 99.0, (rep["accuracy"], rep["samples"], rep["network"]["feedback"])
     assert all(e.startswith(("tcp/127.0.0.1", "tcp/198.18.", "udp/198.18.")) for e in rep["hosts"]["router"])
     acct = rep["accounting"]
     assert acct["published"] == acct["delivered"] + acct["dropped_by_shaper"] + acct["rejected"]
     assert 0.1 < rep["network"]["feedback"]["loss"] < 0.3
     assert all(v["alive"] for k, v in rep["liveliness"].items() if v["expected"])
+    warning = [line for line in err.splitlines() if line.startswith("tikf hosts: WARNING: insecure run")]
+    assert len(warning) == 1 and rep["hosts"]["secure"] is False and rep["hosts"]["warnings"] == warning
 
 
-def test_secure_across_hosts(tmp_path):
-    """The same topology with mutual TLS and the default-deny ACL: certificates carry the router's 198.18
-    addresses, every role does its job, the estimate stays accurate."""
-    hosts = Hosts(f"s{os.getpid() % 10000}")
-    rep = run_topology(hosts, "app", COND, 12.0, tmp_path, secure=True)
-    assert not hosts.exists()
-    assert rep["hosts"]["secure"] and all(e.startswith("tls/") for e in rep["hosts"]["router"])
+def test_secure_by_default_across_hosts(tmp_path):
+    """`tikf hosts run` with no security flag uses mutual TLS and the default-deny ACL: certificates carry the
+    router's 198.18 addresses, every listener is TLS, every role does its job, the estimate stays accurate."""
+    rep, err = _hosts_run(tmp_path, f"s{os.getpid() % 10000}", "--duration-s", "12")
+    assert rep["hosts"]["secure"] is True and rep["hosts"]["warnings"] == [] and "insecure" not in err
+    assert all(e.startswith("tls/") for e in rep["hosts"]["router"])
+    certs = tmp_path / "app" / "certs"
+    assert rep["hosts"]["certs"] == str(certs)
+    assert {"IP:198.18.1.1", "IP:198.18.2.1", "IP:198.18.3.1"} <= cert_sans(certs / "router.pem")
     assert rep["accuracy"]["fit_percent"] > 99.0
     assert rep["accounting"]["unaccounted"] == 0
 
 
 def test_teardown_after_a_failure(tmp_path, monkeypatch):
-    """A failure while the topology runs still stops every process and removes every namespace."""
+    """A failure while the (secured) topology runs still stops every process and removes every namespace."""
     hosts = Hosts(f"f{os.getpid() % 10000}")
     calls = []
     real = Hosts.spawn

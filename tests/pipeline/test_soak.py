@@ -9,13 +9,20 @@ from tikf_services.launch import TIKF
 
 
 def test_two_minute_soak_two_sessions(tmp_path):
-    """Two sessions looping trials for 2 minutes: every trial reported, zero unexplained loss in the message
-    accounting, accurate estimates throughout, memory read over time, every child stopped."""
+    """Two sessions looping trials for 2 minutes, secured by default (one CA for the run, every child over mutual
+    TLS): every trial reported, zero unexplained loss in the message accounting, accurate estimates throughout,
+    memory read over time, every child stopped."""
     p = subprocess.run([*TIKF, "soak", "--duration", "120", "--sessions", "2", "--trial-s",
                         "20", "--sample-s", "10", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
                        timeout=400)
     assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-4000:])
     res = json.loads(p.stdout)
+    assert res["secure"] is True and res["endpoint"].startswith("tls/127.0.0.1:") and res["warnings"] == []
+    assert res["certs"] == str(tmp_path / "certs") and (tmp_path / "certs" / "ca.pem").is_file()
+    zenoh_files = {json.loads(f.read_text()).get("zenoh_config") for f in tmp_path.glob("*.config.json")}
+    assert len(list(tmp_path.glob("*.config.json"))) == 11  # the router and 5 children per session
+    assert zenoh_files == {str(tmp_path / "certs" / f"{r}.json5") for r in (
+        "router", "network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console")}
     assert res["trials"] >= 8
     assert res["unexplained_loss"] == 0
     a = res["accounting"]
@@ -27,3 +34,16 @@ def test_two_minute_soak_two_sessions(tmp_path):
     mem = json.loads((tmp_path / "soak.json").read_text())["memory"]
     assert len(mem) >= 10 and all(v is not None for v in mem[-1]["rss_mb"].values())
     assert set(res["exit_codes"].values()) <= {0}
+
+
+def test_short_insecure_soak_says_so(tmp_path):
+    """`tikf soak --insecure` runs over plain TCP with no certificates and says it is insecure: one warning line on
+    stderr, a line in its printed summary and ``"secure": false`` with the warning in its document."""
+    p = subprocess.run([*TIKF, "soak", "--insecure", "--duration", "10", "--trial-s", "4", "--sample-s", "2",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=200)
+    assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-2000:])
+    warning = [line for line in p.stderr.splitlines() if line.startswith("tikf soak: WARNING: insecure run")]
+    assert len(warning) == 1 and "security: INSECURE (--insecure)" in p.stdout
+    res = json.loads((tmp_path / "soak.json").read_text())
+    assert res["secure"] is False and res["endpoint"].startswith("tcp/") and res["warnings"] == warning
+    assert res["trials"] >= 1 and res["unexplained_loss"] == 0 and not (tmp_path / "certs").exists()
