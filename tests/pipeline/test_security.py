@@ -443,6 +443,28 @@ def test_make_certs_reuses_the_ca_and_names_a_corrupt_ca(tmp_path):
         security.make_certs(d, services=("router",))
 
 
+def test_a_ca_about_to_expire_is_refused_with_the_callers_remedy(tmp_path):
+    """An existing CA valid for less than a day is not reused: a ConfigError names the file, its expiry date and
+    the remedy the caller gave (a demo says to remove its certificate folder)."""
+    import datetime as dt
+
+    from cryptography.hazmat.primitives import hashes
+
+    d = tmp_path / "c"
+    security.make_certs(d, services=("router",))
+    key = serialization.load_pem_private_key((d / "ca-key.pem").read_bytes(), None)
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "tikf-ca")])
+    now = dt.datetime.now(dt.UTC)
+    old = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+           .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(days=10))
+           .not_valid_after(now + dt.timedelta(hours=1))
+           .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True).sign(key, hashes.SHA256()))
+    (d / "ca.pem").write_bytes(old.public_bytes(serialization.Encoding.PEM))
+    with pytest.raises(ConfigError, match=rf"ca\.pem: the CA expires on {now + dt.timedelta(hours=1):%Y-%m-%d} "
+                                          r"\(remove the folder\)$"):
+        security.make_certs(d, services=("router",), remedy="remove the folder")
+
+
 @pytest.mark.parametrize(("san", "match"), [("IP:not-an-ip", "not an IP address"), ("DNS:", "not a DNS name"),
                                             ("DNS:a b", "not a DNS name"), ("URI:x", "expected IP:")])
 def test_a_bad_subject_alt_name_is_refused_by_name(tmp_path, san, match):
