@@ -8,6 +8,24 @@ import subprocess
 from tikf_services.launch import TIKF
 
 
+def _offline_fits(trial_s: float, runs: int) -> list[float]:
+    """tikf's fit % offline for soak runs 0 … runs-1: the services' default trial cut to ``trial_s``, the soak's
+    condition, each run's network seeds (the shaper's, by run number) and the services' tick phases."""
+    from tikf.data.source import select_trial
+    from tikf.evaluate import evaluate
+    from tikf.model import load_model
+    from tikf.network import Condition
+    from tikf_services.patient_estimator import EstimatorConfig
+    from tikf_services.patient_robot import RobotConfig
+
+    robot = RobotConfig()
+    trial = select_trial(None, robot.task, None, robot.seed, trial_s, None)
+    ev = evaluate(load_model(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=runs,
+                  base_seed=0, profile="paper", tick_phase=EstimatorConfig().tick_phase,
+                  robot_phase=robot.robot_phase)
+    return [r.fit["tikf"] for r in ev.runs]
+
+
 def test_two_minute_soak_two_sessions(tmp_path):
     """Two sessions looping trials for 2 minutes, secured by default (one CA for the run, every child over mutual
     TLS): every trial reported, zero unexplained loss in the message accounting, accurate estimates throughout,
@@ -27,10 +45,12 @@ def test_two_minute_soak_two_sessions(tmp_path):
     assert res["unexplained_loss"] == 0
     a = res["accounting"]
     assert a["published"] == a["delivered"] + a["dropped_by_shaper"] + a["rejected"] > 0
-    # every trial accurate, the run as a whole as accurate as the hour-long soak (docs/soak-1h.json: mean 99.61 %,
-    # worst trial 98.92 % — one trial of a fresh-clone CI run on this loaded 2-core VM gave 98.95 %)
+    # every trial accurate (the hour-long soak's worst trial, docs/soak-1h.json: 98.92 %), and each as accurate as
+    # the offline evaluation of the same trial, run seeds and tick phases, as the demo is
     assert res["fit_percent"]["min"] > 98.5
-    assert res["fit_percent"]["mean"] > 99.3
+    offline = _offline_fits(20.0, max(t["run"] for t in res["per_trial"]) + 1)
+    gaps = [t["fit_percent"] - offline[t["run"]] for t in res["per_trial"]]
+    assert all(abs(g) <= 0.5 for g in gaps) and abs(sum(gaps) / len(gaps)) <= 0.25, (gaps, offline)
     mem = json.loads((tmp_path / "soak.json").read_text())["memory"]
     assert len(mem) >= 10 and all(v is not None for v in mem[-1]["rss_mb"].values())
     assert set(res["exit_codes"].values()) <= {0}
