@@ -23,7 +23,7 @@ from contextvars import ContextVar
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
-from pydantic import Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 from pydantic_settings import (
     BaseSettings,
     EnvSettingsSource,
@@ -191,6 +191,26 @@ class ServiceConfig(Settings):
     cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
         [], description="pin the service — its process and the Zenoh threads it starts — to these CPUs, e.g. 1 or "
         "0,1 (default: any); an estimator on a core of its own keeps its caches warm")
+
+
+MAX_CLOCK_OFFSET_MS = 60_000.0  # default: generous for clocks across hosts, absurd for a publish time
+
+
+class Window(BaseModel):
+    """How far from a receiver's own clock a message may be (O(1) checks: outside, it is counted by reason and
+    skipped, whatever number it carries)."""
+
+    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a message whose sequence number lies more than "
+                                "this ahead of the trial's clock here is counted (future) and skipped, never used")
+    max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="one more than this behind the trial's clock "
+                                 "is counted (stale) and skipped")
+    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description="a message whose publish "
+                                       "time is further than this from this host's wall clock is counted (clock) and "
+                                       "skipped; 0: no check")
+
+
+class WindowConfig(ServiceConfig, Window):
+    """A service that takes samples or commands, with its :class:`Window`."""
 
 
 def _is_list(annotation) -> bool:

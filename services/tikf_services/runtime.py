@@ -163,9 +163,6 @@ def set_realtime(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
-MAX_CLOCK_OFFSET_MS = 60_000.0  # default: generous for clocks across hosts, absurd for a publish time
-CLOCK_OFFSET_HELP = ("a message whose publish time is further than this from this host's wall clock is counted "
-                     "(rejected_clock) and skipped; 0: no check")
 IDLE_SLICE_NS = 100_000_000  # a loop waiting longer than this wakes every so often to beat and publish its stats
 
 

@@ -19,10 +19,11 @@ import time
 from collections import Counter
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from tikf.metrics import error_mm, fit_from_sums, fit_percent
 from tikf_services import wire
+from tikf_services.config import Window
 
 log = logging.getLogger("tikf.monitor")
 
@@ -37,18 +38,11 @@ ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position i
 EXPECT = [s for s in wire.SERVICES if s != "router"]
 
 
-class MonitorLimits(BaseModel):
+class MonitorLimits(Window):
     """The monitor's plausibility bounds and health bound (also settings of ``tikf monitor`` and ``tikf report``)."""
 
     stuck_after_s: float = Field(3.0, gt=0, le=3600, description="a service whose liveliness token is there but whose "
                                  "heartbeat has not advanced (or whose stats have not come) for this long is stuck")
-    max_clock_offset_ms: float = Field(60_000.0, ge=0, le=86_400_000, description="a message whose publish time is "
-                                       "further than this from its receive time is counted (clock) and skipped; "
-                                       "0: no check")
-    max_ahead_ms: float = Field(2_000.0, gt=0, le=86_400_000, description="a sample or estimate whose sequence number "
-                                "lies more than this ahead of the trial's clock is counted (future) and skipped")
-    max_behind_ms: float = Field(10_000.0, gt=0, le=86_400_000, description="one more than this behind the trial's "
-                                 "clock is counted (stale) and skipped (raise it for a link whose delay comes near)")
     end_slack_ms: float = Field(1_000.0, ge=0, le=3_600_000, description="an end announced earlier than this before "
                                 "the trial's last sample time is counted (early_end) and ignored")
     max_trial_samples: int = Field(2_000_000, ge=1, le=100_000_000, description="the per-trial arrays never grow "

@@ -24,10 +24,8 @@ from pydantic import Field, ValidationError
 from tikf.errors import ConfigError
 from tikf.network import Condition, GilbertElliott, LinkDraws, run_seed
 from tikf_services import wire
-from tikf_services.config import ServiceConfig
+from tikf_services.config import WindowConfig
 from tikf_services.runtime import (
-    CLOCK_OFFSET_HELP,
-    MAX_CLOCK_OFFSET_MS,
     Service,
     Stopper,
     WakeLateness,
@@ -42,7 +40,7 @@ OUT_KEY = {BACKWARD: wire.PSM_NET, FORWARD: wire.MTM_NET}
 PATHS = {"backward": (BACKWARD,), "forward": (FORWARD,), "both": (BACKWARD, FORWARD)}
 
 
-class ShaperConfig(ServiceConfig):
+class ShaperConfig(WindowConfig):
     profile: str = Field("paper", pattern=r"^(paper|two-way)$", description="paper: a perfect forward link (the "
                          "paper's experiment); two-way: the forward link impaired too")
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="backward link: mean one-way delay")
@@ -61,12 +59,6 @@ class ShaperConfig(ServiceConfig):
     max_queued: int = Field(65_536, ge=1, le=10_000_000, description="messages waiting to be decoded at most; "
                             "beyond, new ones are counted (dropped_overflow) and dropped, so a flood faster than "
                             "the loop cannot grow the memory without bound")
-    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a packet whose sequence number puts it "
-                                "more than this ahead of the trial's clock (its start time and rate as announced, "
-                                "read on this host's clock) is counted (rejected_future) and not forwarded")
-    max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="a packet more than this behind the "
-                                 "trial's clock is counted (rejected_stale) and not forwarded")
-    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     wake_early_us: float = Field(500.0, ge=0, le=5_000, description="at most this much early, the loop wakes before a "
                                  "release by as much as its wake-ups have been late (learnt) and waits out the "
                                  "rest on the clock; 0: sleep until the release")

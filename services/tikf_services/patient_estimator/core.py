@@ -14,13 +14,13 @@ from tikf.data.columns import column_slice
 from tikf.filters import LIVE, Arrays, Arrivals, Baselines
 from tikf.model import StateSpaceModel, output_column
 from tikf_services import wire
-from tikf_services.config import ServiceConfig
-from tikf_services.runtime import CLOCK_OFFSET_HELP, MAX_CLOCK_OFFSET_MS, Seen, Service, log, ticks_to_skip
+from tikf_services.config import WindowConfig
+from tikf_services.runtime import Seen, Service, log, ticks_to_skip
 
 MASTER, PSM = 0, 1  # the kinds of rows the estimator takes
 
 
-class EstimatorConfig(ServiceConfig):
+class EstimatorConfig(WindowConfig):
     model: str | None = Field(None, description="model JSON from `tikf sysid` (default: the built-in model "
                               "for the synthetic generator)")
     filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$", description="estimator")
@@ -29,9 +29,6 @@ class EstimatorConfig(ServiceConfig):
                              "links' delays: a sample comes back after the forward and the backward one)")
     tick_phase: float = Field(0.5, ge=0, lt=1, description="tick k runs at (k + phase) sample periods and estimates "
                               "tick k: after the robot's tick (its --robot-phase, 0.25) and the hops back")
-    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a sample whose sequence number lies more "
-                                "than this ahead of this estimator's tick is counted (rejected_future) and skipped")
-    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     sessions: list[str] = Field([], description="serve several sessions from this one process (default: --session)")
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks "
                                "that fell due at once (late); after a longer one, skip to the current sample")

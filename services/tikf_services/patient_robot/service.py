@@ -20,10 +20,8 @@ from pydantic import Field
 
 from tikf.data.source import DEFAULT_SYNTH_SEED, select_trial
 from tikf_services import wire
-from tikf_services.config import ServiceConfig
+from tikf_services.config import WindowConfig
 from tikf_services.runtime import (
-    CLOCK_OFFSET_HELP,
-    MAX_CLOCK_OFFSET_MS,
     Seen,
     Service,
     Stopper,
@@ -35,7 +33,7 @@ from tikf_services.runtime import (
 PUMP_BUDGET_S = 0.001  # at most this long taking commands per tick: a flood delays a tick by no more
 
 
-class RobotConfig(ServiceConfig):
+class RobotConfig(WindowConfig):
     data: str | None = Field(None, description="JIGSAWS folder of the trial to execute (default: the synthetic "
                              "generator) — the same as the console's")
     task: str = Field("Suturing", description="task of --trial")
@@ -46,11 +44,6 @@ class RobotConfig(ServiceConfig):
     robot_phase: float = Field(0.25, ge=0, lt=1, description="the robot ticks this fraction of a period after each "
                                "sample instant and executes the newest command received by then (the commands cross "
                                "two hops and the shaper first: 8.3 ms at 30 Hz covers that on a loaded machine)")
-    max_ahead_ms: float = Field(2_000.0, gt=0, le=600_000, description="a command whose sequence number lies more "
-                                "than this ahead of the robot's own tick is counted (rejected_future), never executed")
-    max_behind_ms: float = Field(10_000.0, gt=0, le=600_000, description="a command more than this behind the robot's "
-                                 "own tick is counted (rejected_stale_mtm) and ignored")
-    max_clock_offset_ms: float = Field(MAX_CLOCK_OFFSET_MS, ge=0, le=86_400_000, description=CLOCK_OFFSET_HELP)
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, run the ticks that "
                                "fell due at once (late); after a longer one, skip to the current tick")
 
