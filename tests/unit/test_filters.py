@@ -296,3 +296,22 @@ def test_arrivals_refuse_columns_outside_a_row():
         Arrivals([0, 38], [1])
     with pytest.raises(ValueError, match="outside"):
         Arrivals([0], [-1])
+
+
+def test_arrivals_pack_twice_and_add_after_pack():
+    """A second pack with nothing added leaves the packed rows as they were, and a row added after a pack is
+    packed by the next one (the estimator packs once per reader in a tick)."""
+    from tikf.filters import Arrivals
+
+    arr = Arrivals([0], [1], width=3, capacity=1)
+    arr.add(0, 4, [1.0, 2.0, 3.0])
+    arr.pack()
+    first = arr.buf[:arr.n].copy()
+    arr.pack()
+    np.testing.assert_array_equal(arr.buf[:arr.n], first)
+    arr.add(1, 5, [4.0, 5.0, 6.0], echo=3)
+    arr.pack()
+    assert arr.n == 2 and arr.buf[1].tolist()[:3] == [1.0, 5.0, 3.0]
+    arr.clear()
+    arr.pack()
+    assert arr.n == 0

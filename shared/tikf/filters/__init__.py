@@ -94,6 +94,7 @@ class Arrivals:
         self._added: list[tuple] = []
         self._alloc(capacity)
         self.n = 0  # rows packed
+        self._dirty = False  # rows added since the last pack
 
     def _alloc(self, cap: int) -> None:
         self.buf = np.zeros((cap, K.ROW_VALUES + self.width))
@@ -106,20 +107,25 @@ class Arrivals:
         """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM (``echo``: the command in
         force when it was taken; by default its own step, as on a perfect forward link)."""
         self._added.append((kind, step, step if echo is None else echo, *row))
+        self._dirty = True
 
     def pack(self) -> None:
-        """Copy the rows added since the last :meth:`clear` into ``buf``; ``n`` is their number. A row of
-        another length raises ValueError."""
+        """Copy the rows added since the last :meth:`clear` into ``buf``; ``n`` is their number (a second pack
+        with nothing added in between copies nothing). A row of another length raises ValueError."""
+        if not self._dirty:
+            return
         n = len(self._added)
         if n > self.buf.shape[0]:
             self._alloc(max(n, 2 * self.buf.shape[0]))
         if n:
             self.buf[:n] = self._added
         self.n = n
+        self._dirty = False
 
     def clear(self) -> None:
         self._added.clear()
         self.n = 0
+        self._dirty = False
 
     def held(self, kind: int) -> tuple[np.ndarray, np.ndarray]:
         """(steps, the read columns of the rows) of ``kind`` added since the last clear, as new arrays; a PSM row's
