@@ -12,3 +12,19 @@ def jigsaws_dir():
     if not JIGSAWS.is_dir():
         pytest.skip(f"real JIGSAWS data not found at {JIGSAWS} (set TIKF_JIGSAWS; the data is optional)")
     return JIGSAWS
+
+
+@pytest.fixture(scope="module")
+def router_ep():
+    """A Zenoh router in this process on a free loopback port, for the tests' own sessions; gives its endpoint."""
+    import zenoh
+    from procs import zenoh_config
+
+    from tikf_services.launch import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = zenoh.open(zenoh_config("router", ep))
+    try:
+        yield ep
+    finally:
+        r.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -36,10 +37,12 @@ class Pipeline:
               ) -> subprocess.Popen:
         """``tikf <service> --session … --connect … ARGS`` (the router: ``--listen``), logged to ``<label>.log``."""
         where = ["--session", session or self.session, "--listen" if service == "router" else "--connect", self.ep]
-        with open(self.dir / f"{label}.log", "w") as log:  # the child keeps its own descriptor
+        with open(self.dir / f"{label}.log", "a") as log:  # the child keeps its own descriptor; a restart appends
             p = subprocess.Popen([*TIKF, service, *where, *args, *(RT if rt else [])], stdout=subprocess.DEVNULL,
                                  stderr=log, start_new_session=True)
         self.procs[label] = p
+        if service == "router":
+            wait_listening(self.ep, p, self.dir / f"{label}.log")
         return p
 
     def open(self) -> None:
@@ -61,6 +64,18 @@ class Pipeline:
 
     def subscribe(self, stream: str, callback) -> None:
         self.subs.append(self.s.declare_subscriber(wire.key(self.session, stream), callback))
+
+    def wait_alive(self, names, timeout_s: float = 30, sessions=None) -> None:
+        """Wait until every service in ``names`` holds its liveliness token in each of ``sessions`` (default: the
+        pipeline's session)."""
+        want = {wire.key(n, f"{wire.ALIVE}/{svc}") for n in (sessions or [self.session]) for svc in names}
+
+        def alive() -> set[str]:
+            self.check()
+            return {str(r.ok.key_expr) for r in self.s.liveliness().get(f"tikf/*/{wire.ALIVE}/*", timeout=1.0)
+                    if r.ok}
+
+        until(lambda: want <= alive(), timeout_s, f"not alive after {timeout_s} s: {want - alive()}", every_s=0.1)
 
     def counters(self, service: str) -> dict[str, int]:
         with self.lock:
@@ -84,6 +99,11 @@ class Pipeline:
         return " | ".join(f"{n}: " + " / ".join((self.dir / f"{n}.log").read_text(errors="replace")
                                                 .strip().splitlines()[-3:]) for n in names)
 
+    def kill9(self, label: str) -> None:
+        """SIGKILL ``label``'s process group and reap it."""
+        os.killpg(self.procs[label].pid, signal.SIGKILL)
+        self.procs[label].wait()
+
     def wait(self, label: str, timeout_s: float) -> int:
         return self.procs[label].wait(timeout_s)
 
@@ -104,5 +124,38 @@ class Pipeline:
                 p.wait()
 
 
+def until(cond, timeout_s: float, what: str, every_s: float = 0.05) -> float:
+    """Poll ``cond`` every ``every_s`` until it holds (else fail saying ``what``); the monotonic time it first held."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(every_s)
+    return time.monotonic()
+
+
+def wait_listening(ep: str, proc: subprocess.Popen | None = None, log=None, timeout_s: float = 20) -> None:
+    """Wait until the router started as ``proc`` accepts TCP connections on ``ep`` (``tcp/host:port``)."""
+    host, port = ep.split("/", 1)[1].rsplit(":", 1)
+
+    def up() -> bool:
+        assert proc is None or proc.poll() is None, f"the router exited: {log.read_text() if log else ''}"
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            return s.connect_ex((host, int(port))) == 0
+
+    until(up, timeout_s, f"the router is not listening on {ep} after {timeout_s} s")
+
+
 def get_json(url: str) -> dict:
     return json.loads(urllib.request.urlopen(url, timeout=5).read())
+
+
+def zenoh_config(mode: str, ep: str):
+    """A bare Zenoh config: a router listening on ``ep`` or a client connecting to it, no multicast scouting."""
+    import zenoh
+
+    zc = zenoh.Config()
+    zc.insert_json5("mode", json.dumps(mode))
+    zc.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([ep]))
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    return zc

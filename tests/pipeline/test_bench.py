@@ -34,17 +34,27 @@ def test_bench_quick_json():
     assert {"step", "reproduce", "live", "khz", "sessions"} <= doc.keys() and doc["quick"]
     assert [s["n"] for s in doc["step"]] == [3, 6, 12]
     for s in doc["step"]:
-        assert s["ratio"] > 0 and s["tikf_us"] > 0 and s["filterpy_us"] > 0 and s["max_abs_diff"] <= TOL
+        # the ratio is the median of the paired ratios: near the ratio of the median times, whatever the machine
+        assert s["ratio"] == pytest.approx(s["filterpy_us"] / s["tikf_us"], rel=0.5) and s["max_abs_diff"] <= TOL
     r = doc["reproduce"]
     assert r["seeds"] == 3 and r["runs"] == r["trials"] * r["conditions"] * 3
-    assert r["ratio"] > 0 and r["subset"]["ratio"] > 0 and r["threads"]["speedup"] > 0
-    assert r["filterpy"]["extrapolated_s"] > 0 and r["filterpy"]["measured_runs"] > 0
+    # every ratio is what the reported times give (the report's arithmetic, not a speed target)
+    assert r["ratio"] == pytest.approx(r["filterpy"]["extrapolated_s"] / r["tikf"]["seconds"], rel=1e-9)
+    assert r["subset"]["ratio"] == pytest.approx(r["subset"]["filterpy_s"] / r["subset"]["tikf_s"], rel=1e-9)
+    assert r["threads"]["speedup"] == pytest.approx(r["threads"]["serial_s"] / r["threads"]["parallel_s"], rel=0.5)
+    assert r["filterpy"]["measured_runs"] == r["subset"]["runs"] >= 2
+    # the extrapolation is the measured per-step cost times the full run's steps
+    fp = r["filterpy"]
+    per_step_s = (fp["paper_us_per_step"] + fp["delay_aware_us_per_step"]) * 1e-6
+    assert fp["extrapolated_s"] == pytest.approx(per_step_s * r["filter_steps_per_filter"], rel=0.05)
     assert r["threads"]["identical"]
     ag = r["agreement"]
     assert ag["paper_max_abs_diff"] <= TOL and ag["tikf_max_abs_diff"] <= TOL
     assert ag["replayed_steps_tikf"] == ag["replayed_steps_filterpy"]
     live, khz, ses = doc["live"], doc["khz"], doc["sessions"]
-    assert live["estimates"] > 0 and live["added_latency_ms"]["p50"] > 0 and live["raw_tcp_one_way_ms"]["p50"] > 0
+    lat = live["added_latency_ms"]
+    assert live["estimates"] >= 0.9 * live["samples"] > 0
+    assert 0 < lat["p50"] <= lat["p99"] and live["raw_tcp_one_way_ms"]["p50"] > 0
     assert khz["rate_hz"] == 1000.0 and khz["trial_ended"] and khz["estimates"] > 0.9 * khz["trial_samples"]
     assert khz["lost_beyond_injected"] == {"psm": 0, "mtm": 0, "mtm_local": 0} and set(khz["targets"]) == {
         "rate_within_0.1_percent", "ticks_within_1ms_at_least_99_percent", "compute_p99_under_100us",

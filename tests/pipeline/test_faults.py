@@ -3,55 +3,31 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import threading
 import time
 
 import numpy as np
+from procs import Pipeline
 
 from tikf_services import wire
-from tikf_services.launch import TIKF, free_port
 
 SESSION = "f"
-
-
-def _start(name, *args, log=None):
-    return subprocess.Popen([*TIKF, name, *args], stdout=subprocess.DEVNULL,
-                            stderr=log or subprocess.DEVNULL, start_new_session=True)
-
-
-def _kill9(p):
-    os.killpg(p.pid, signal.SIGKILL)
-    p.wait()
 
 
 def test_kill9_and_restart_every_part_mid_trial(tmp_path):
     """Each service and the router, killed with SIGKILL and restarted mid-trial: the pipeline recovers by
     itself (clients retry the router, the console resumes the same trial, a restarted estimator or robot joins it),
     the estimate is accurate again within 1 s of measurements resuming, and the monitor reports every gap."""
-    from tikf_services.config import ServiceConfig
-    from tikf_services.runtime import open_session
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--session", SESSION, "--connect", ep]
+    p = Pipeline(tmp_path, SESSION)
     state = tmp_path / "console.json"
-    logs = {n: open(tmp_path / f"{n}.log", "wb") for n in ("router", "shaper", "robot", "est", "mon", "con")}
-    router = lambda: _start("router", "--session", SESSION, "--listen", ep, log=logs["router"])  # noqa: E731
-    shaper = lambda: _start("network-shaper", *common, log=logs["shaper"])  # noqa: E731
-    est = lambda: _start("patient-estimator", *common, log=logs["est"])  # noqa: E731
-    robot = lambda: _start("patient-robot", *common, "--duration-s", "40", log=logs["robot"])  # noqa: E731
-    console = lambda: _start("surgeon-console", *common, "--duration-s", "40", "--lead-s", "1",  # noqa: E731
-                             "--state-file", str(state), log=logs["con"])
-    procs = {"router": router()}
-    time.sleep(1.0)
-    procs.update(shaper=shaper(), est=est(), robot=robot(),
-                 mon=_start("monitor", *common, "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials",
-                            "1", "--grace-s", "1", log=logs["mon"]))
+    again = {"router": lambda: p.start("router", "router"),
+             "shaper": lambda: p.start("shaper", "network-shaper"),
+             "est": lambda: p.start("est", "patient-estimator"),
+             "robot": lambda: p.start("robot", "patient-robot", "--duration-s", "40"),
+             "con": lambda: p.start("con", "surgeon-console", "--duration-s", "40", "--lead-s", "1",
+                                    "--state-file", str(state))}
     truth, est_pos, net_steps = {}, {}, set()
     lock = threading.Lock()
-    s = open_session(ServiceConfig(session=SESSION, connect=[ep], connect_timeout_s=20))
 
     def on_truth(smp):
         m = wire.decode(wire.Truth, smp.payload.to_bytes())
@@ -69,37 +45,28 @@ def test_kill9_and_restart_every_part_mid_trial(tmp_path):
             with lock:
                 est_pos.setdefault(e.step, e.pos)
 
-    subs = [s.declare_subscriber(wire.key(SESSION, wire.TRUTH), on_truth),
-            s.declare_subscriber(wire.key(SESSION, wire.PSM_NET), on_net),
-            s.declare_subscriber(wire.key(SESSION, wire.ESTIMATE), on_est)]
     try:
-        time.sleep(3.0)
-        procs["con"] = console()
-        plan = [(6, "est", est), (11, "shaper", shaper), (17, "router", router), (24, "con", console),
-                (31, "robot", robot)]
+        for name in ("router", "shaper", "est", "robot"):
+            again[name]()
+        p.start("mon", "monitor", "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials", "1",
+                "--grace-s", "1", rt=False)
+        p.open()
+        p.subscribe(wire.TRUTH, on_truth)
+        p.subscribe(wire.PSM_NET, on_net)
+        p.subscribe(wire.ESTIMATE, on_est)
+        p.wait_stats(("network-shaper", "patient-estimator", "patient-robot", "monitor"))
+        again["con"]()
+        plan = [(6, "est"), (11, "shaper"), (17, "router"), (24, "con"), (31, "robot")]
         t0 = time.monotonic()
-        for at, name, again in plan:
-            time.sleep(max(0.0, t0 + at - time.monotonic()))
-            _kill9(procs[name])
-            time.sleep(1.0)
-            procs[name] = again()
-        procs["mon"].wait(90)
-        assert procs["mon"].returncode == 0
+        for at, name in plan:
+            time.sleep(max(0.0, t0 + at - time.monotonic()))  # the fault schedule, in trial time
+            p.kill9(name)
+            time.sleep(1.0)  # the outage
+            again[name]()
+        assert p.wait("mon", 90) == 0, p.logs("mon")
         report = json.loads((tmp_path / "report.json").read_text())
     finally:
-        for x in subs:
-            x.undeclare()
-        s.close()
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                _kill9(p)
-        for f in logs.values():
-            f.close()
+        p.close()
 
     # the monitor saw each service go away and come back
     live = report["liveliness"]

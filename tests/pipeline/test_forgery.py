@@ -166,7 +166,6 @@ def test_well_formed_forgeries_are_counted_by_their_receivers_and_change_nothing
     p = Pipeline(tmp_path, SESSION)
     try:
         p.start("router", "router")
-        time.sleep(0.5)
         for name, *args in (("network-shaper",), ("patient-robot", "--duration-s", str(TRIAL_S)),
                             ("patient-estimator",)):
             p.start(name, name, *args)

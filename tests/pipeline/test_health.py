@@ -10,22 +10,13 @@ import signal
 import time
 import urllib.request
 
-from procs import Pipeline, get_json
+from procs import Pipeline, get_json, until
 
 from tikf_services.launch import free_port
 
 SESSION = "h"
 BOUND_S = 2.0  # the monitor's --stuck-after-s
 TRIAL_S = 20
-
-
-def _until(cond, timeout_s: float, what: str) -> float:
-    """Poll ``cond`` every 50 ms; the monotonic time it first held."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.05)
-    return time.monotonic()
 
 
 def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
@@ -36,7 +27,6 @@ def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
     url = f"http://127.0.0.1:{free_port()}/"
     try:
         p.start("router", "router")
-        time.sleep(0.5)
         p.start("network-shaper", "network-shaper")
         p.start("patient-robot", "patient-robot", "--duration-s", str(TRIAL_S))
         est = p.start("patient-estimator", "patient-estimator")
@@ -46,12 +36,12 @@ def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
         p.wait_stats(("network-shaper", "patient-robot", "patient-estimator", "monitor"))
         p.start("surgeon-console", "surgeon-console", "--duration-s", str(TRIAL_S), "--lead-s", "1")
         live = lambda: get_json(url + "api/live")  # noqa: E731
-        _until(lambda: (live()["snapshot"]["k"] or 0) > 120, 30, "the trial did not start")
+        until(lambda: (live()["snapshot"]["k"] or 0) > 120, 30, "the trial did not start")
         assert not any(live()["stuck"].values()), live()["stuck"]
 
         os.kill(est.pid, signal.SIGSTOP)
         t_stop = time.monotonic()
-        t_stuck = _until(lambda: live()["stuck"].get("patient-estimator"), BOUND_S + 5, "never marked stuck")
+        t_stuck = until(lambda: live()["stuck"].get("patient-estimator"), BOUND_S + 5, "never marked stuck")
         snap = live()
         assert t_stuck - t_stop <= BOUND_S + 0.5, t_stuck - t_stop
         assert snap["alive"]["patient-estimator"], "the token should outlive the bound (a ~10 s lease)"
@@ -63,7 +53,7 @@ def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
 
         os.kill(est.pid, signal.SIGCONT)
         t_cont = time.monotonic()
-        t_back = _until(lambda: not live()["stuck"].get("patient-estimator"), 5, "still stuck after SIGCONT")
+        t_back = until(lambda: not live()["stuck"].get("patient-estimator"), 5, "still stuck after SIGCONT")
         assert t_back - t_cont <= 2.5  # its next stats, a period later at most
         assert p.wait("monitor", TRIAL_S + 30) == 0, p.logs("monitor")
         report = json.loads((tmp_path / "report.json").read_text())

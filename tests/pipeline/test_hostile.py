@@ -4,18 +4,16 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
 import threading
 import time
 
 import msgpack
 import numpy as np
 import zenoh
+from procs import Pipeline, until
 
 from tikf_services import wire
-from tikf_services.launch import TIKF, free_port
+from tikf_services.launch import free_port
 
 SESSION = "x"
 PER_KEY = 10_000
@@ -62,16 +60,6 @@ def payloads(n: int, seed: int) -> list[bytes]:
     return out
 
 
-RT = ["--rt-priority", "10"] if os.geteuid() == 0 else []  # SCHED_FIFO loops as root (see test_live)
-
-
-def _start(name, *args, log_dir=None):
-    """A service process; its log goes to a file (a pipe nobody reads would fill and block its writer)."""
-    err = open(log_dir / f"{name}.log", "w") if log_dir is not None else subprocess.DEVNULL
-    return subprocess.Popen([*TIKF, name, *args], stdout=subprocess.DEVNULL,
-                            stderr=err, text=True, start_new_session=True)
-
-
 def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     """With a trial running, 10,000 random and crafted payloads on each of the 9 subscribed keys: no service
     crashes, every payload is counted as rejected by every service that receives it, and the live accuracy
@@ -80,49 +68,29 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     from tikf.evaluate import evaluate
     from tikf.model import default_model
     from tikf.network import Condition
-    from tikf_services.config import ServiceConfig
     from tikf_services.patient_estimator import EstimatorConfig
     from tikf_services.patient_robot import RobotConfig
-    from tikf_services.runtime import open_session
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--session", SESSION, "--connect", ep]
-    # the router too: loops that preempt the router they depend on would wait on it (priority inversion)
-    procs = [_start("router", "--session", SESSION, "--listen", ep, *RT, log_dir=tmp_path)]
-    time.sleep(0.5)
-    procs += [_start("network-shaper", *common, *RT, log_dir=tmp_path),
-              _start("patient-robot", *common, "--duration-s", "50", *RT, log_dir=tmp_path),
-              _start("patient-estimator", *common, *RT, log_dir=tmp_path),
-              _start("monitor", *common, "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials", "1",
-                     log_dir=tmp_path)]
-    s = open_session(ServiceConfig(session=SESSION, connect=[ep], connect_timeout_s=20))
-    stats: dict[str, wire.ServiceStats] = {}
-    lock = threading.Lock()
-
-    def on_stats(smp):
-        try:
-            m = wire.decode(wire.ServiceStats, smp.payload.to_bytes())
-        except wire.WireError:
-            return
-        with lock:
-            stats[m.service] = m
+    p = Pipeline(tmp_path, SESSION)
 
     def rejected(svc: str) -> int:
-        with lock:
-            return sum(v for k, v in stats[svc].counters.items() if k.startswith("rejected_"))
+        return sum(v for k, v in p.counters(svc).items() if k.startswith("rejected_"))
 
-    sub = s.declare_subscriber(wire.key(SESSION, f"{wire.STATS}/*"), on_stats)
     try:
-        deadline = time.monotonic() + 60
+        p.start("router", "router")  # real-time too: loops that preempt their router would wait on it
+        p.start("network-shaper", "network-shaper")
+        p.start("patient-robot", "patient-robot", "--duration-s", "50")
+        p.start("patient-estimator", "patient-estimator")
+        p.start("monitor", "monitor", "--no-display", "--report-dir", str(tmp_path), "--exit-after-trials", "1",
+                rt=False)
+        p.open()
         targets = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
-        while time.monotonic() < deadline and not all(t in stats for t in targets):
-            time.sleep(0.2)
+        p.wait_stats(targets)
         duration = 50
-        procs.append(_start("surgeon-console", *common, "--duration-s", str(duration), "--lead-s", "1", *RT,
-                            log_dir=tmp_path))
-        time.sleep(4.0)
+        p.start("surgeon-console", "surgeon-console", "--duration-s", str(duration), "--lead-s", "1")
+        until(lambda: p.counters("patient-estimator").get("received_psm", 0) > 30, 20, "the trial did not start")
         before = {t: rejected(t) for t in targets}
-        pubs = {k: s.declare_publisher(wire.key(SESSION, k), congestion_control=zenoh.CongestionControl.BLOCK)
+        pubs = {k: p.s.declare_publisher(wire.key(SESSION, k), congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in KEYS}
         bad = payloads(PER_KEY, seed=7)
         t_blast = time.monotonic()
@@ -132,25 +100,17 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
             if i % 50 == 49:
                 time.sleep(0.2)  # about 2,000 payloads a second in all, through most of the trial
         blast_s = time.monotonic() - t_blast
-        time.sleep(3.0)
-        for p in procs:
-            assert p.poll() is None, [f.name for f in tmp_path.glob("*.log")]
         expected = {t: PER_KEY * sum(t in rx for rx in KEYS.values()) for t in targets}
+        until(lambda: {t: rejected(t) - before[t] for t in targets} == expected, 10,
+              f"not every payload was counted as rejected: {({t: rejected(t) - before[t] for t in targets})}, "
+              f"expected {expected}")
+        p.check()  # no service crashed
         got = {t: rejected(t) - before[t] for t in targets}
         assert got == expected, (got, expected, blast_s)
-        procs[4].wait(duration + 30)
+        assert p.wait("monitor", duration + 30) == 0, p.logs("monitor")
         report = json.loads((tmp_path / "report.json").read_text())
     finally:
-        sub.undeclare()
-        s.close()
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+        p.close()
     trial = select_trial(duration_s=duration)
     off = evaluate(default_model(), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
                    tick_phase=EstimatorConfig().tick_phase, robot_phase=RobotConfig().robot_phase)

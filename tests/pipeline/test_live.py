@@ -11,6 +11,7 @@ import time
 
 import msgpack
 import pytest
+from procs import Pipeline, until
 
 from tikf_services import wire
 from tikf_services.launch import TIKF, free_port
@@ -91,81 +92,47 @@ def test_demo_two_way(tmp_path):
     assert 0.90 <= acc["coverage_2sigma"] <= 0.99
 
 
-def _start(name, *args):
-    return subprocess.Popen([*TIKF, name, *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
-
-
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-
-
-def _client(endpoint):
-    from tikf_services.config import ServiceConfig
-    from tikf_services.runtime import open_session
-
-    return open_session(ServiceConfig(session="h", connect=[endpoint], connect_timeout_s=20))
-
-
-def _wait_alive(s, names, timeout=30):
-    prefix = "tikf/h/alive/"
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        alive = {str(r.ok.key_expr)[len(prefix):] for r in s.liveliness().get(prefix + "*", timeout=1.0) if r.ok}
-        if set(names) <= alive:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"not alive: {set(names) - alive}")
-
-
 SERVICES = ("network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console")
-STATE: dict = {}
 
 
 @pytest.fixture()
-def pipeline():
-    """A router and the services (session h) on a free loopback port; stopped afterwards."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    procs = [_start("router", "--session", "h", "--listen", ep)]
-    common = ["--session", "h", "--connect", ep]
-    http = f"127.0.0.1:{free_port()}"
-    procs += [_start("network-shaper", *common), _start("patient-robot", *common, "--duration-s", "4"),
-              _start("patient-estimator", *common),
-              _start("monitor", *common, "--no-display", "--report-dir", "/tmp/tikf-test-monitor-h", "--http", http),
-              _start("surgeon-console", *common, "--duration-s", "4", "--lead-s", "0.5")]
-    s = _client(ep)
+def pipeline(tmp_path):
+    """A router and the services (session h) on a free loopback port, the monitor serving HTTP at ``p.http``,
+    and the test's client session; stopped afterwards."""
+    p = Pipeline(tmp_path, "h")
+    p.http = f"127.0.0.1:{free_port()}"
     try:
-        _wait_alive(s, SERVICES)
-        STATE["http"] = http
-        yield ep, s, procs
+        p.start("router", "router", rt=False)
+        p.start("network-shaper", "network-shaper", rt=False)
+        p.start("patient-robot", "patient-robot", "--duration-s", "4", rt=False)
+        p.start("patient-estimator", "patient-estimator", rt=False)
+        p.start("monitor", "monitor", "--no-display", "--report-dir", str(tmp_path / "report"), "--http", p.http,
+                rt=False)
+        p.start("surgeon-console", "surgeon-console", "--duration-s", "4", "--lead-s", "0.5", rt=False)
+        p.open()
+        p.wait_alive(SERVICES)
+        yield p
     finally:
-        s.close()
-        _stop(procs)
+        p.close()
 
 
 def test_sigterm_stops_each_service_within_a_second(pipeline):
     """SIGTERM makes every service (and the router) exit 0 within 1 s, its session closed."""
-    _, _, procs = pipeline
-    for p in procs[1:] + procs[:1]:
+    labels = [*SERVICES, "router"]
+    assert set(labels) == set(pipeline.procs)
+    for label in labels:
+        proc = pipeline.procs[label]
         t = time.monotonic()
-        p.send_signal(signal.SIGTERM)
-        code = p.wait(5)
-        assert code == 0, p.stderr.read()[-2000:]
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(5)
+        assert code == 0, pipeline.logs(label)
         assert time.monotonic() - t < 1.0
 
 
 def test_hostile_payloads_are_counted_not_fatal(pipeline):
     """Garbage and crafted payloads on every subscribed key are counted as rejected by every service that
     receives them, and no service crashes."""
-    _, s, procs = pipeline
+    s = pipeline.s
     now = time.time_ns()
     good = wire.PsmSample(session="h", seq=1, command_seq=1, sample_time_ns=0, publish_time_ns=now,
                           psm=[0.0] * 38).model_dump()
@@ -174,60 +141,48 @@ def test_hostile_payloads_are_counted_not_fatal(pipeline):
                 msgpack.packb({**good, "extra": True}), msgpack.packb({**good, "session": "other"})]
     keys = [wire.PSM_RAW, wire.MTM_RAW, wire.PSM_NET, wire.MTM_NET, wire.TRUTH, wire.CONTROL, wire.SHAPER_SET,
             wire.ESTIMATE, f"{wire.STATS}/x"]
-    stats = {}
-    sub = s.declare_subscriber("tikf/h/stats/*", lambda smp: stats.__setitem__(
-        str(smp.key_expr).rsplit("/", 1)[1], wire.decode(wire.ServiceStats, smp.payload.to_bytes())))
-    try:
-        pubs = {k: s.declare_publisher(wire.key("h", k)) for k in keys}
-        rounds = 20
-        for _ in range(rounds):
-            for k in keys:
-                for pl in payloads:
-                    pubs[k].put(pl)
-            time.sleep(0.01)
-        time.sleep(2.5)
-        for p in procs:
-            assert p.poll() is None, p.stderr.read()[-2000:]
+    pubs = {k: s.declare_publisher(wire.key("h", k)) for k in keys}
+    rounds = 20
+    for _ in range(rounds):
+        for k in keys:
+            for pl in payloads:
+                pubs[k].put(pl)
+        time.sleep(0.01)
 
-        def rejected(svc):
-            return sum(v for c, v in stats[svc].counters.items() if c.startswith("rejected_"))
-        n = rounds * len(payloads)
-        assert rejected("network-shaper") >= 4 * n  # psm/raw, mtm/raw, control, shaper/set
-        assert rejected("patient-robot") >= 2 * n  # mtm/net, control
-        assert rejected("patient-estimator") >= 3 * n  # mtm/raw, psm/net, control
-        assert rejected("monitor") >= 6 * n  # truth, psm/net, mtm/net, control, estimate, stats
-    finally:
-        sub.undeclare()
+    def rejected(svc):
+        return sum(v for c, v in pipeline.counters(svc).items() if c.startswith("rejected_"))
+    n = rounds * len(payloads)
+    # psm/raw, mtm/raw, control, shaper/set; mtm/net, control; mtm/raw, psm/net, control; truth, psm/net,
+    # mtm/net, control, estimate, stats
+    want = {"network-shaper": 4 * n, "patient-robot": 2 * n, "patient-estimator": 3 * n, "monitor": 6 * n}
+    until(lambda: all(rejected(svc) >= w for svc, w in want.items()), 10,
+          f"not all counted as rejected: {({svc: rejected(svc) for svc in want})}, want at least {want}")
+    pipeline.check()  # and no service crashed
 
 
 def test_condition_changes_at_run_time_and_sessions_are_isolated(pipeline):
     """A ShaperSet message changes the shaper's condition without a restart, and a second session on the
     same router sees nothing of the first."""
-    ep, s, procs = pipeline
-    other = _start("patient-estimator", "--session", "other", "--connect", ep)
+    p = pipeline
+    p.start("other", "patient-estimator", session="other", rt=False)
     got = {"h": 0, "other": 0}
-    stats = {}
-    subs = [s.declare_subscriber("tikf/h/estimate", lambda _: got.__setitem__("h", got["h"] + 1)),
-            s.declare_subscriber("tikf/other/estimate", lambda _: got.__setitem__("other", got["other"] + 1)),
-            s.declare_subscriber("tikf/h/stats/network-shaper", lambda smp: stats.__setitem__(
-                "shaper", wire.decode(wire.ServiceStats, smp.payload.to_bytes())))]
-    try:
-        msg = wire.ShaperSet(session="h", path="backward", condition={"delay_ms": 42.0, "loss": 0.05},
-                             publish_time_ns=time.time_ns())
-        s.put("tikf/h/shaper/set", wire.encode(msg))
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and (stats.get("shaper") is None
-                                               or stats["shaper"].gauges.get("backward_delay_ms") != 42.0):
-            time.sleep(0.1)
-        g = stats["shaper"].gauges
-        assert g["backward_delay_ms"] == 42.0 and g["backward_loss"] == 0.05 and g["forward_delay_ms"] == 0.0
-        assert stats["shaper"].counters.get("condition_changes") == 1
-        time.sleep(1.0)
-        assert got["other"] == 0
-    finally:
-        for x in subs:
-            x.undeclare()
-        _stop([other])
+    p.subs += [p.s.declare_subscriber("tikf/h/estimate", lambda _: got.__setitem__("h", got["h"] + 1)),
+               p.s.declare_subscriber("tikf/other/estimate", lambda _: got.__setitem__("other", got["other"] + 1))]
+    p.wait_alive(["patient-estimator"], sessions=["other"])
+    msg = wire.ShaperSet(session="h", path="backward", condition={"delay_ms": 42.0, "loss": 0.05},
+                         publish_time_ns=time.time_ns())
+    p.s.put("tikf/h/shaper/set", wire.encode(msg))
+
+    def gauges() -> dict:
+        with p.lock:
+            m = p.stats.get("network-shaper")
+            return dict(m.gauges) if m is not None else {}
+    until(lambda: gauges().get("backward_delay_ms") == 42.0, 10, f"the condition did not change: {gauges()}")
+    g = gauges()
+    assert g["backward_delay_ms"] == 42.0 and g["backward_loss"] == 0.05 and g["forward_delay_ms"] == 0.0
+    assert p.counters("network-shaper").get("condition_changes") == 1
+    time.sleep(1.0)  # a second more of session h's estimates: none reaches session other
+    assert got["other"] == 0
 
 
 def test_demo_ctrl_c_stops_every_child(tmp_path):
@@ -254,7 +209,7 @@ def test_monitor_serves_dashboard_and_metrics(pipeline):
     """The monitor process serves its page, /metrics (Prometheus text) and /api/report while a trial runs."""
     import urllib.request
 
-    base = f"http://{STATE['http']}"
+    base = f"http://{pipeline.http}"
     deadline = time.monotonic() + 20
     metrics = ""
     sample = re.compile(r"^tikf_fit_percent \S+$", re.M)  # the value line, not the "# HELP" line
@@ -318,15 +273,9 @@ def test_one_estimator_serves_several_sessions(tmp_path):
 
     from tikf.metrics import fit_percent
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    procs = [_start("router", "--listen", ep)]
-    procs.append(_start("patient-estimator", "--connect", ep, "--sessions", "m1,m2"))
-    for name, seed in (("m1", "11"), ("m2", "12")):
-        procs.append(_start("network-shaper", "--session", name, "--connect", ep))
-        procs.append(_start("patient-robot", "--session", name, "--connect", ep, "--seed", seed, "--duration-s", "6"))
+    p = Pipeline(tmp_path, "m1")
     truth: dict = {"m1": {}, "m2": {}}
     est: dict = {"m1": {}, "m2": {}}
-    s = _client(ep)
 
     def on_truth(smp):
         m = wire.decode(wire.Truth, smp.payload.to_bytes())
@@ -336,25 +285,23 @@ def test_one_estimator_serves_several_sessions(tmp_path):
         e = wire.decode(wire.Estimate, smp.payload.to_bytes())
         est[e.session].setdefault(e.step, e.pos)
 
-    subs = [s.declare_subscriber("tikf/*/truth", on_truth), s.declare_subscriber("tikf/*/estimate", on_est)]
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            alive = {str(r.ok.key_expr) for r in s.liveliness().get("tikf/*/alive/*", timeout=1.0) if r.ok}
-            want = {f"tikf/{n}/alive/{svc}" for n in ("m1", "m2")
-                    for svc in ("patient-estimator", "network-shaper", "patient-robot")}
-            if want <= alive:
-                break
-            time.sleep(0.2)
+        p.start("router", "router", rt=False)
+        p.start("estimator", "patient-estimator", "--sessions", "m1,m2", rt=False)
         for name, seed in (("m1", "11"), ("m2", "12")):
-            procs.append(_start("surgeon-console", "--session", name, "--connect", ep, "--seed", seed,
-                                "--duration-s", "6", "--lead-s", "1"))
-        time.sleep(9.0)
+            p.start(f"shaper-{name}", "network-shaper", session=name, rt=False)
+            p.start(f"robot-{name}", "patient-robot", "--seed", seed, "--duration-s", "6", session=name, rt=False)
+        p.open()
+        p.subs += [p.s.declare_subscriber("tikf/*/truth", on_truth), p.s.declare_subscriber("tikf/*/estimate", on_est)]
+        p.wait_alive(("patient-estimator", "network-shaper", "patient-robot"), sessions=["m1", "m2"])
+        for name, seed in (("m1", "11"), ("m2", "12")):
+            p.start(f"console-{name}", "surgeon-console", "--seed", seed, "--duration-s", "6", "--lead-s", "1",
+                    session=name, rt=False)
+        for name in ("m1", "m2"):  # each console exits once its trial has been published
+            assert p.wait(f"console-{name}", 30) == 0, p.logs(f"console-{name}")
+        time.sleep(1.0)  # the last samples' estimates
     finally:
-        for x in subs:
-            x.undeclare()
-        s.close()
-        _stop(procs)
+        p.close()
     for name in ("m1", "m2"):
         steps = sorted(k for k in est[name] if k in truth[name])
         assert len(steps) >= 170, (name, len(steps))

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
+from procs import zenoh_config
 
 from tikf_services import wire
 from tikf_services.monitor import MonitorConfig, MonitorCore, main, run, write_report
@@ -435,33 +436,6 @@ def test_main_print_config_and_bad_value(capsys):
 
 
 # --- live, against an in-process router ------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def router():
-    zenoh = pytest.importorskip("zenoh")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    zc = zenoh.Config()
-    zc.insert_json5("mode", '"router"')
-    zc.insert_json5("listen/endpoints", json.dumps([ep]))
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    r = zenoh.open(zc)
-    try:
-        yield ep
-    finally:
-        r.close()
-
-
-def client(ep):
-    import zenoh
-
-    zc = zenoh.Config()
-    zc.insert_json5("mode", '"client"')
-    zc.insert_json5("connect/endpoints", json.dumps([ep]))
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(zc)
-
-
 def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/20/30, swaps 40/41, repeats 50
     """Start run() in a thread, wait until it publishes stats, call ``before(session)``, publish a trial of
     ``n`` samples and return (run's return code, the report)."""
@@ -470,7 +444,7 @@ def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/2
     stop = Stopper(install=False)
     result = {}
     th = threading.Thread(target=lambda: result.setdefault("rc", run(cfg, stop)), daemon=True)
-    sess = client(ep)
+    sess = zenoh.open(zenoh_config("client", ep))
     try:
         up = threading.Event()
         sub = sess.declare_subscriber(wire.key(S, f"{wire.STATS}/monitor"), lambda _s: up.set())
@@ -515,10 +489,10 @@ def live_trial(ep, tmp_path, before=None, n=60):  # n > 50: the trial drops 10/2
     return result.get("rc"), json.loads((tmp_path / "report.json").read_text())
 
 
-def test_run_live_trial_writes_report_and_exits(router, tmp_path):
+def test_run_live_trial_writes_report_and_exits(router_ep, tmp_path):
     """run() follows a fake trial through a real router, writes a report with the right figures and returns 0
     after exit_after_trials=1."""
-    rc, r = live_trial(router, tmp_path)
+    rc, r = live_trial(router_ep, tmp_path)
     assert rc == 0 and (tmp_path / "report.md").is_file() and (tmp_path / "report-0.json").is_file()
     assert r["trial"]["name"] == "live" and r["trial"]["ended"] and r["samples"]["truth"] == 60
     assert r["accuracy"]["aligned"] == 60 and r["accuracy"]["rmse_mm"] == pytest.approx(1.0)
@@ -532,7 +506,7 @@ def test_run_live_trial_writes_report_and_exits(router, tmp_path):
     assert all(r["liveliness"][s]["alive"] for s in MonitorConfig().expect_services)
 
 
-def test_run_counts_garbage_as_rejected(router, tmp_path):
+def test_run_counts_garbage_as_rejected(router_ep, tmp_path):
     """Garbage bytes on every subscribed key are counted as rejected (by reason and stream) and do not stop
     the monitor, which still reports the trial that follows."""
     streams = [wire.TRUTH, wire.PSM_NET, wire.MTM_NET, wire.ESTIMATE, wire.CONTROL, f"{wire.STATS}/x"]
@@ -542,7 +516,7 @@ def test_run_counts_garbage_as_rejected(router, tmp_path):
             sess.put(wire.key(S, stream), b"\xc1 not msgpack")
         time.sleep(0.2)
 
-    rc, r = live_trial(router, tmp_path, before=garbage)
+    rc, r = live_trial(router_ep, tmp_path, before=garbage)
     assert rc == 0 and r["samples"]["truth"] == 60 and r["accuracy"]["aligned"] == 60
     # the trial repeats seq 50 on psm/net and mtm/net: refused as duplicates, beside the garbage
     assert r["rejects"]["monitor"] == {"not_msgpack": len(streams), "duplicate": 2}

@@ -7,14 +7,13 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from collections import Counter
 
 import pytest
-from procs import Pipeline
+from procs import Pipeline, zenoh_config
 
 from tikf.errors import DataError
 from tikf.recording import Recorder, read
@@ -320,29 +319,6 @@ def test_replay_keeps_one_start_time_per_trial(tmp_path):
 
 
 # --- live: a router on loopback, the monitor as a process -----------------------------------------------------
-def _zenoh_config(mode: str, ep: str):
-    import zenoh
-
-    zc = zenoh.Config()
-    zc.insert_json5("mode", json.dumps(mode))
-    zc.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([ep]))
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    return zc
-
-
-@pytest.fixture(scope="module")
-def router_ep():
-    zenoh = pytest.importorskip("zenoh")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    r = zenoh.open(_zenoh_config("router", ep))
-    try:
-        yield ep
-    finally:
-        r.close()
-
-
 def _env() -> dict:
     return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -359,7 +335,7 @@ def recorded(router_ep, tmp_path_factory):
            str(path), "--report-dir", str(report_dir), "--no-display", "--grace-s", "0.3", "--stats-period-s", "0.2",
            "--connect-timeout-s", "10", "--log-level", "warning"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
-    sess = zenoh.open(_zenoh_config("client", router_ep))
+    sess = zenoh.open(zenoh_config("client", router_ep))
     published: Counter = Counter()
     sub = None
     try:
@@ -452,7 +428,7 @@ def test_tikf_replay_republishes_the_recording(router_ep, recorded):
     a subscriber of the new session, then exits 0."""
     import zenoh
 
-    sess = zenoh.open(_zenoh_config("client", router_ep))
+    sess = zenoh.open(zenoh_config("client", router_ep))
     got: Counter = Counter()
     sub = sess.declare_subscriber("tikf/again/**", lambda s: got.update([str(s.key_expr)]))
     try:
@@ -512,7 +488,6 @@ def test_a_recorded_trial_replayed_into_a_live_monitor_reports_as_tikf_report(tm
     rec, n = tmp_path / "demo.mcap", 300
     try:
         p.start("router", "router")
-        time.sleep(0.5)
         p.start("network-shaper", "network-shaper")
         p.start("patient-robot", "patient-robot", "--duration-s", "10")
         p.start("patient-estimator", "patient-estimator")

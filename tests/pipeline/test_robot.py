@@ -4,17 +4,14 @@ commands whose sequence numbers cannot be."""
 
 from __future__ import annotations
 
-import subprocess
 import threading
 import time
 
 import numpy as np
+from procs import Pipeline
 
 from tikf.data.source import select_trial
 from tikf_services import wire
-from tikf_services.config import ServiceConfig
-from tikf_services.launch import TIKF, free_port, stop_processes
-from tikf_services.runtime import open_session
 
 S = "rb"
 RATE = 30.0
@@ -25,14 +22,11 @@ def test_robot_executes_the_newest_command_and_echoes_it(tmp_path):
     one far behind: every sample's echo is the newest command received by its tick (12 and 13 are never executed),
     it holds 14 through the gap, the truth is the recording at the echo and at the tick, and the implausible
     command is counted, never executed."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    log = open(tmp_path / "robot.log", "wb")
-    procs = {"router": subprocess.Popen([*TIKF, "router", "--session", S, "--listen", ep], stdout=log, stderr=log,
-                                        start_new_session=True)}
-    time.sleep(0.5)
-    procs["robot"] = subprocess.Popen([*TIKF, "patient-robot", "--session", S, "--connect", ep, "--duration-s", "3",
-                                       "--stats-period-s", "0.2"], stdout=log, stderr=log, start_new_session=True)
-    s = open_session(ServiceConfig(session=S, connect=[ep], connect_timeout_s=20))
+    p = Pipeline(tmp_path, S)
+    p.start("router", "router", rt=False)
+    p.start("robot", "patient-robot", "--duration-s", "3", "--stats-period-s", "0.2", rt=False)
+    p.open()
+    s = p.s
     trial = select_trial(None, "Suturing", None, 1000, 3.0, None)  # what the robot loads by default
     got: dict[int, tuple] = {}
     stats: dict = {}
@@ -92,9 +86,7 @@ def test_robot_executes_the_newest_command_and_echoes_it(tmp_path):
     finally:
         for x in subs:
             x.undeclare()
-        s.close()
-        stop_processes(procs)
-        log.close()
+        p.close()
     with lock:
         rows = {k: v for k, v in got.items() if v[1] is not None and v[2] is not None}
     assert set(range(0, 45)) <= set(rows), sorted(set(range(45)) - set(rows))

@@ -343,7 +343,7 @@ def test_real_export_matches_family(suturing):
 
 def test_on_the_synthetic_generator():
     """On the embedded generator (same-side pairing, lag, 20 µm noise) the pairing, R and one-step fit hold."""
-    synthetic = pytest.importorskip("tikf.data.synthetic")
+    from tikf.data import synthetic
     trials = synthetic.generate_dataset(seed=0, users="BCD", trials_per_user=1, duration_s=40.0)
     noise = trials[0].meta["params"]["sensor_noise_m"]
     rep, ssm = sysid.run_sysid(trials, arm="right", families=("arx", "ss"))

@@ -165,8 +165,9 @@ def in_force_weights(law, top, j_star, c_star, k, lo, w):
 
 
 @njit(cache=True)
-def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm):
-    """``now`` at tick k (the mixture over the command in force) into y, v; w, ym (H × p), vm are scratch."""
+def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm, y_k, v_k):
+    """``now`` at tick k (the mixture over the command in force) into y, v; ``y_k``, ``v_k``: the output at index k
+    (``commanded``, already computed); w, ym (H × p), vm are scratch."""
     H = xs.shape[0]
     p = C.shape[0]
     lo = ls[LS_C]
@@ -181,8 +182,11 @@ def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm):
     for e in range(n):
         if w[e] < W_MIN:
             continue
-        s = (lo + e) % H
-        _out(C, xs[s], Ps[s], ym[e], vm[e])
+        if lo + e == k:
+            ym[e], vm[e] = y_k, v_k
+        else:
+            s = (lo + e) % H
+            _out(C, xs[s], Ps[s], ym[e], vm[e])
         for a in range(p):
             y[a] += w[e] * ym[e, a]
     for e in range(n):
@@ -216,14 +220,11 @@ def calibrate(cal, pub, Rd, j, z, k):
     cal[1] += 1.0
 
 
-@njit(cache=True)
-def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps, in_vals,
-              z_seq, z_echo, z_vals, memory, learn, u, AP, Pc, y_now, v_now, y_cmd, v_cmd, w, ym, vm):
-    """One surgeon-side tick: master rows by their step; PSM samples (own tick ``z_seq``, echo ``z_echo``, values)
-    applied as measurements at their echo; each sample calibrates the reported spread against the estimate once
-    published for its tick; the law learns from each echo (unless ``learn`` is false: a law given in advance);
-    then ``commanded`` (the estimate at index k) and ``now`` (its variance scaled by λ; ``pub`` keeps it unscaled).
-    Returns the age in ticks of the newest sample (k − j*)."""
+@njit(cache=True, inline="always")
+def loop_learn(Rd, fl, law, ls, cal, pub, k_new, z_seq, z_echo, z_vals, memory, learn):
+    """What the PSM samples (own tick ``z_seq``, echo ``z_echo``, values) of one tick teach before the filter runs:
+    each calibrates the reported spread against the estimate once published for its tick; the law learns from each
+    echo (unless ``learn`` is false: a law given in advance, only j* and c* move)."""
     for e in range(z_seq.shape[0]):
         calibrate(cal, pub, Rd, z_seq[e], z_vals[e], k_new)
     for e in range(z_seq.shape[0]):
@@ -236,12 +237,16 @@ def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal
                 ls[LS_C] = z_echo[e]
     if learn and z_seq.shape[0]:
         law_update(law, ls)
-    _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_echo, z_vals, u, AP,
-               Pc)
+
+
+@njit(cache=True, inline="always")
+def loop_out(C, xs, Ps, st, law, ls, cal, pub, y_now, v_now, y_cmd, v_cmd, w, ym, vm):
+    """After the filter's tick: ``commanded`` (the estimate at index k) and ``now`` (its variance scaled by λ;
+    ``pub`` keeps it unscaled). Returns the age in ticks of the newest sample (k − j*)."""
     k = st[ST_K]
     H = xs.shape[0]
     _out(C, xs[k % H], Ps[k % H], y_cmd, v_cmd)
-    now_estimate(C, xs, Ps, k, law, ls, y_now, v_now, w, ym, vm)
+    now_estimate(C, xs, Ps, k, law, ls, y_now, v_now, w, ym, vm, y_cmd, v_cmd)
     p = C.shape[0]
     lam = np.exp(cal[0])
     for a in range(p):
@@ -249,6 +254,18 @@ def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal
         pub[k % H, p + a] = v_now[a]
         v_now[a] *= lam
     return k - ls[LS_J]
+
+
+@njit(cache=True)
+def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps, in_vals,
+              z_seq, z_echo, z_vals, memory, learn, u, AP, Pc, y_now, v_now, y_cmd, v_cmd, w, ym, vm):
+    """One surgeon-side tick: master rows by their step; PSM samples (own tick ``z_seq``, echo ``z_echo``, values)
+    applied as measurements at their echo after :func:`loop_learn`; then :func:`loop_out`. Returns the age in ticks
+    of the newest sample (k − j*)."""
+    loop_learn(Rd, fl, law, ls, cal, pub, k_new, z_seq, z_echo, z_vals, memory, learn)
+    _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_echo, z_vals, u, AP,
+               Pc)
+    return loop_out(C, xs, Ps, st, law, ls, cal, pub, y_now, v_now, y_cmd, v_cmd, w, ym, vm)
 
 
 @njit(cache=True, nogil=True)
@@ -284,9 +301,11 @@ def run_twoway(A, B, C, Q, Rd, is_delta, P0, H, law0, learn, memory, raw, Z, z_s
     for k in range(1, N):
         zb = after(z_tick, za, k)
         one[0] = k
-        age[k] = loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k, one,
-                           raw[k:k + 1], z_seq[za:zb], z_echo[za:zb], z_vals[za:zb], memory, learn, u, AP, Pc, Yn[k],
-                           Vn[k], Yc[k], Vc[k], w, ym, vm)
+        # loop_tick in its parts, inlined: one call with its 37 arguments cost about 0.6 µs a tick more
+        loop_learn(Rd, fl, law, ls, cal, pub, k, z_seq[za:zb], z_echo[za:zb], z_vals[za:zb], memory, learn)
+        _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k, one, raw[k:k + 1], z_echo[za:zb],
+                   z_vals[za:zb], u, AP, Pc)
+        age[k] = loop_out(C, xs, Ps, st, law, ls, cal, pub, Yn[k], Vn[k], Yc[k], Vc[k], w, ym, vm)
         za = zb
     return Yn, Vn, Yc, Vc, age, st, law, cal
 
