@@ -208,6 +208,14 @@ class Pipeline:
         k.start("patient-estimator", "patient-estimator", self.config(EstimatorConfig, 0, a.own, **self.client(),
                                                                       **model))
 
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        """Until every service holds its liveliness token (each declares it once ready: the estimator after its
+        kernels are compiled, which takes ~13 s on a fresh checkout with numba's cache still empty)."""
+        from tikf_services.launch import wait_alive
+
+        wait_alive(self.endpoint, self.SESSION, ("network-shaper", "patient-robot", "patient-estimator"), timeout_s,
+                   check=self.kids.check, zenoh_config=self.a.zcfg)
+
     def start_console(self) -> None:
         from tikf_services.surgeon_console import ConsoleConfig
 
@@ -278,7 +286,7 @@ def measure(a: argparse.Namespace) -> Probe:
     try:
         pipeline.start()
         probe = Probe(pipeline)
-        time.sleep(3.0)
+        pipeline.wait_ready()
         pipeline.start_console()
         # until the trial's end is announced (or far too late), then the shaper's last delayed packets and
         # every service's final stats

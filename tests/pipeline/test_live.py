@@ -297,9 +297,8 @@ def test_one_estimator_serves_several_sessions(tmp_path):
         for name, seed in (("m1", "11"), ("m2", "12")):
             p.start(f"console-{name}", "surgeon-console", "--seed", seed, "--duration-s", "6", "--lead-s", "1",
                     session=name, rt=False)
-        for name in ("m1", "m2"):  # each console exits once its trial has been published
-            assert p.wait(f"console-{name}", 30) == 0, p.logs(f"console-{name}")
-        time.sleep(1.0)  # the last samples' estimates
+        # the consoles stay up (their final statistics); the trial is over once both sessions' last step is estimated
+        until(lambda: all(179 in est[name] for name in ("m1", "m2")), 30, "both sessions' last estimate")
     finally:
         p.close()
     for name in ("m1", "m2"):
