@@ -130,6 +130,14 @@ def open_session(cfg: ServiceConfig, stop: Stopper | None = None):
             time.sleep(0.2)
 
 
+def publisher(session, key: str, cls: type, **opts):
+    """``session.declare_publisher(key, **opts)`` whose puts carry :func:`wire.encoding` of ``cls`` (msgpack, the
+    message type and its schema version), so that an outside subscriber knows what it got."""
+    import zenoh
+
+    return session.declare_publisher(key, encoding=zenoh.Encoding(wire.encoding(cls)), **opts)
+
+
 def set_affinity(cpus: list[int]) -> str:
     """Pin the calling thread, and the threads it starts from now on, to ``cpus`` (empty: leave it alone).
     Returns what was done; a CPU this process may not use is a TikfError naming the flag (nothing changed)."""
@@ -185,7 +193,8 @@ class Service:
         self.session = session if session is not None else open_session(cfg, self.stop)
         self._owns_session = session is None
         self._token = self.session.liveliness().declare_token(wire.key(cfg.session, f"{wire.ALIVE}/{name}"))
-        self._stats_pub = self.session.declare_publisher(wire.key(cfg.session, f"{wire.STATS}/{name}"))
+        self._stats_pub = self.publisher(f"{wire.STATS}/{name}")
+        self._stats_seq = 0
         # (one process serving many sessions spreads their stats over the period: no burst once a second)
         self._next_stats = time.monotonic() + stats_offset_s
         self.trial, self.run = "", -1
@@ -199,6 +208,10 @@ class Service:
 
     def key(self, stream: str) -> str:
         return wire.key(self.cfg.session, stream)
+
+    def publisher(self, stream: str, **opts):
+        """A publisher on this session's ``stream`` whose puts carry the encoding of its message type."""
+        return publisher(self.session, self.key(stream), wire.message_of(stream), **opts)
 
     def beat(self) -> None:
         """One more iteration of the real-time loop (the monitor tells a stuck loop by a heartbeat that stands)."""
@@ -259,7 +272,8 @@ class Service:
                                     publish_time_ns=time.time_ns(), counters=self.counters.snapshot(),
                                     gauges={k: float(v) for k, v in dict(self.gauges).items()}, trial=self.trial,
                                     run=self.run, trial_counters=self.counters.trial_snapshot(),
-                                    heartbeat=self.heartbeat)
+                                    heartbeat=self.heartbeat, seq=self._stats_seq)
+            self._stats_seq += 1
             self._stats_pub.put(wire.encode(msg))
 
     def close(self) -> None:

@@ -157,6 +157,9 @@ class TrialControl(_Msg):
     run: int = Field(0, ge=0)  # increases with each trial of a --loop run
     initial_mtm: list[Finite] = Field([], max_length=38)  # sample 0's rows (start only): the known
     initial_psm: list[Finite] = Field([], max_length=38)  # initial condition every filter starts from
+    # (start only) the names of the 38 values of MtmSample.mtm and of PsmSample.psm / Truth.psm, in order
+    mtm_columns: list[Annotated[str, Field(max_length=32)]] = Field([], max_length=38)
+    psm_columns: list[Annotated[str, Field(max_length=32)]] = Field([], max_length=38)
 
     @field_validator("trial", "source")
     @classmethod
@@ -179,6 +182,7 @@ class ServiceStats(_Msg):
     run: int = Field(-1, ge=-1)
     trial_counters: dict[str, int] = {}  # the same counters since that trial started
     heartbeat: int = Field(0, ge=0, lt=2**63)  # iterations of the service's real-time loop (0: not reported)
+    seq: SeqNo = 0  # this service's stats messages since it started (a gap: stats lost on the way)
 
 
 class ShaperSet(_Msg):
@@ -191,6 +195,21 @@ class ShaperSet(_Msg):
 
 
 MESSAGES = (MtmSample, PsmSample, Truth, Estimate, TrialControl, ServiceStats, ShaperSet)
+# the message type of each stream (the shaper forwards samples unchanged: */net carry the */raw types)
+BY_STREAM = {MTM_RAW: MtmSample, MTM_NET: MtmSample, PSM_RAW: PsmSample, PSM_NET: PsmSample, TRUTH: Truth,
+             ESTIMATE: Estimate, CONTROL: TrialControl, SHAPER_SET: ShaperSet}
+MEDIA_TYPE = "application/msgpack"
+
+
+def encoding(cls: type[_Msg]) -> str:
+    """The Zenoh encoding every put of a ``cls`` message carries: the media type, then the message type and the
+    schema version as its schema, e.g. ``application/msgpack;tikf.MtmSample/v2``."""
+    return f"{MEDIA_TYPE};tikf.{cls.__name__}/v{VERSION}"
+
+
+def message_of(stream: str) -> type[_Msg]:
+    """The message type published on ``stream`` (``stats/<service>`` is :class:`ServiceStats`); KeyError otherwise."""
+    return ServiceStats if stream.startswith(STATS + "/") else BY_STREAM[stream]
 
 
 def encode(msg: _Msg) -> bytes:

@@ -80,6 +80,8 @@ def test_synth_sysid_reproduce_round_trip(tmp_path):
     (["sysid", "--data", "/nonexistent/x"], "/nonexistent/x"),
     (["network-shaper", "--cpus", "4095", "--connect-timeout-s", "0"], "--cpus 4095: CPU 4095 is not available"),
     (["patient-estimator", "--cpus", "one"], "--cpus"),
+    (["demo", "--listen", "nowhere"], "--listen nowhere: expected HOST:PORT"),
+    (["demo", "--insecure", "--listen", "tls/127.0.0.1:7447"], "listens on tcp/, not tls/"),
 ])
 def test_bad_input_is_a_clear_error(args, needle):
     """A wrong flag or a missing input exits 2 with one line naming it, never a traceback."""

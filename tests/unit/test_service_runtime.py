@@ -24,7 +24,7 @@ class _Fake:
     def declare_token(self, _key):
         return self
 
-    def declare_publisher(self, _key):
+    def declare_publisher(self, _key, **_opts):
         return self
 
     def put(self, payload):

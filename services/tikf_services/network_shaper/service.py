@@ -125,7 +125,7 @@ class Shaper:
         self.queue = Releases()
         opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
                     express=True)
-        self.out = {d: svc.session.declare_publisher(svc.key(OUT_KEY[d]), **opts) for d in (BACKWARD, FORWARD)}
+        self.out = {d: svc.publisher(OUT_KEY[d], **opts) for d in (BACKWARD, FORWARD)}
 
     def start_trial(self, msg: wire.TrialControl) -> None:
         """The trial's clock and its draws. How far a sequence number may be from the clock is set here, in samples,

@@ -46,7 +46,7 @@ class Estimator:
             core = EstimatorCore(scfg, model, svc.counters)
             # not express: an express put flushes on its own and costs more; on loopback both arrive as soon
             # (put costs: benchmarks/micro.py; throughput and latency: benchmarks/sessions.py, live.py)
-            pub = zs.declare_publisher(svc.key(wire.ESTIMATE), congestion_control=zenoh.CongestionControl.DROP,
+            pub = svc.publisher(wire.ESTIMATE, congestion_control=zenoh.CongestionControl.DROP,
                                        priority=zenoh.Priority.REAL_TIME, express=False)
             self.lanes.append(Lane(scfg, svc, core, pub))
         self.index = {lane.cfg.session: i for i, lane in enumerate(self.lanes)}

@@ -58,8 +58,8 @@ class Robot:
         self.psm_rows = [row.tolist() for row in self.kin[:, 38:]]  # made once: a tick only looks them up
         opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
                     express=True)
-        self.pub_psm = svc.session.declare_publisher(svc.key(wire.PSM_RAW), **opts)
-        self.pub_truth = svc.session.declare_publisher(svc.key(wire.TRUTH), **opts)
+        self.pub_psm = svc.publisher(wire.PSM_RAW, **opts)
+        self.pub_truth = svc.publisher(wire.TRUTH, **opts)
         self.commands = svc.session.declare_subscriber(svc.key(wire.MTM_NET), zenoh.handlers.FifoChannel(1 << 16))
         self.pending: list[wire.TrialControl] = []
         self.wake = threading.Event()

@@ -15,10 +15,13 @@ import numpy as np
 import zenoh
 from pydantic import Field
 
+from tikf.data.columns import column_names
 from tikf.data.source import DEFAULT_SYNTH_SEED, select_trial
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.runtime import Service, Stopper, log, run_fixed_rate, set_realtime
+
+NAMES = column_names()  # the rows' names, sent with the trial's start
 
 
 class ConsoleConfig(ServiceConfig):
@@ -82,8 +85,8 @@ class Console:
         self.period_ns = int(round(1e9 / self.rate))
         opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
                     express=True)
-        self.pub = svc.session.declare_publisher(svc.key(wire.MTM_RAW), **opts)
-        self.pub_ctl = svc.session.declare_publisher(svc.key(wire.CONTROL))
+        self.pub = svc.publisher(wire.MTM_RAW, **opts)
+        self.pub_ctl = svc.publisher(wire.CONTROL)
 
     def publish(self, k: int) -> None:
         """Command k: master sample k, stamped with the publish time."""
@@ -100,7 +103,8 @@ class Console:
     def announce(self, ctl: dict) -> None:
         self.pub_ctl.put(wire.encode(wire.TrialControl(event="start", publish_time_ns=time.time_ns(), **ctl,
                                                        initial_mtm=self.kin[0, :38].tolist(),
-                                                       initial_psm=self.kin[0, 38:].tolist())))
+                                                       initial_psm=self.kin[0, 38:].tolist(),
+                                                       mtm_columns=list(NAMES[:38]), psm_columns=list(NAMES[38:]))))
 
     def play(self, run_no: int, start_wall: int, k0: int) -> bool:
         """Announce and play one trial from sample ``k0``; False when stopped mid-trial."""

@@ -14,6 +14,8 @@ from tikf.errors import ConfigError
 from tikf_services.config import Settings
 
 LOCAL_SANS = ("IP:127.0.0.1", "DNS:localhost")  # what a router on this machine is dialled by
+WILDCARDS = ("0.0.0.0", "::")  # a router listening on every address: this machine's services dial 127.0.0.1
+LOCAL_HOSTS = ("127.0.0.1", "localhost", *WILDCARDS)
 
 
 def output_folder(path) -> Path:
@@ -49,13 +51,46 @@ class SecureTool(Settings):
         return self
 
 
-def local_configs(certs: Path, endpoint: str) -> dict[str, str]:
+def local_configs(certs: Path, endpoint: str, connect: str | None = None) -> dict[str, str]:
     """Certificates for a router on this machine in ``certs`` (made, or reused when valid) and each role's Zenoh
-    file there (mutual TLS to ``endpoint``, the router's with the ACL), by role."""
+    file there (mutual TLS: the router listening on ``endpoint`` with the ACL, the others dialling ``connect``,
+    default ``endpoint``), by role. A router host other than this machine's names joins the SANs."""
     from tikf_services.security import make_certs, write_configs
 
-    make_certs(certs, sans=LOCAL_SANS, remedy=f"remove {certs} to make new certificates")
-    return {k: str(v) for k, v in write_configs(certs, endpoint, endpoint, certs).items()}
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    sans = LOCAL_SANS if host in LOCAL_HOSTS else (*LOCAL_SANS, f"{'IP' if _is_ip(host) else 'DNS'}:{host}")
+    make_certs(certs, sans=sans, remedy=f"remove {certs} to make new certificates")
+    return {k: str(v) for k, v in write_configs(certs, endpoint, connect or endpoint, certs).items()}
+
+
+def _is_ip(host: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
+def router_endpoints(listen: str | None, secure: bool) -> tuple[str, str]:
+    """``(listen, connect)``: where a tool's router listens (``listen`` as ``HOST:PORT`` or ``tcp|tls/HOST:PORT``;
+    default a free port on 127.0.0.1) and where the tool's services on this machine dial it."""
+    from tikf_services.launch import free_port
+
+    proto = "tls" if secure else "tcp"
+    if listen is None:
+        ep = f"{proto}/127.0.0.1:{free_port()}"
+        return ep, ep
+    given, _, hostport = listen.rpartition("/")
+    if given and given != proto:
+        raise ConfigError(f"--listen {listen}: {'a secure' if secure else 'an insecure (--insecure)'} run listens on "
+                          f"{proto}/, not {given}/")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--listen {listen}: expected HOST:PORT (e.g. 127.0.0.1:7447)")
+    local = "127.0.0.1" if host.strip("[]") in WILDCARDS else host
+    return f"{proto}/{host}:{port}", f"{proto}/{local}:{port}"
 
 
 def insecure_warning(tool: str, where: str) -> str:

@@ -17,8 +17,15 @@ from pydantic import Field
 
 from tikf.errors import TikfError
 from tikf_services.config import build
-from tikf_services.launch import Children, free_port, wait_alive
-from tikf_services.tools.common import SecureTool, insecure_warning, local_configs, output_folder, summary_line
+from tikf_services.launch import Children, wait_alive
+from tikf_services.tools.common import (
+    SecureTool,
+    insecure_warning,
+    local_configs,
+    output_folder,
+    router_endpoints,
+    summary_line,
+)
 
 SERVICE_ORDER = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
 
@@ -53,6 +60,9 @@ class DemoConfig(SecureTool):
     agree_pp: float = 0.5
     json_out: bool = Field(False, description="print the final report as one JSON document")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
+    listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
+                               "tls/HOST:PORT), a fixed endpoint for outside Zenoh clients (default: a free port "
+                               "on 127.0.0.1; it is in the log and the summary)")
     startup_timeout_s: float = 30.0
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
@@ -90,10 +100,11 @@ class Demo:
         self.out = output_folder(cfg.out)
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
         self.model = load_model(cfg.model)
-        self.endpoint = f"{'tls' if cfg.secure else 'tcp'}/127.0.0.1:{free_port()}"
+        self.endpoint, self.connect = router_endpoints(cfg.listen, cfg.secure)  # the router's; its dialled one
         self.certs = str(self.out / "certs") if cfg.secure else None
         # each service's Zenoh file (mutual TLS, the router's with the ACL), by service; none when insecure
-        self.zconf: dict[str, str] = local_configs(self.out / "certs", self.endpoint) if cfg.secure else {}
+        self.zconf: dict[str, str] = (local_configs(self.out / "certs", self.endpoint, self.connect) if cfg.secure
+                                      else {})
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
@@ -106,7 +117,7 @@ class Demo:
         """A service's configuration: the session, the router (listen for the router itself, else connect), its
         Zenoh file when secure, the real-time priority, and ``values``."""
         cfg = self.cfg
-        where = {"listen": [self.endpoint]} if service == "router" else {"connect": [self.endpoint]}
+        where = {"listen": [self.endpoint]} if service == "router" else {"connect": [self.connect]}
         return build(model, f"{service} configuration", session=cfg.session, **where, **values,
                      **_given(rt_priority=(cfg.rt_priority or None) if realtime else None,
                               zenoh_config=self.zconf.get(service)))
@@ -152,7 +163,7 @@ class Demo:
         console = configs.pop("surgeon-console")
         for label, config in configs.items():
             kids.start(label, label, config, show=label == "monitor" and not cfg.json_out)
-        wait_alive(self.endpoint, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
+        wait_alive(self.connect, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
                    self.zconf.get("monitor"))
         kids.start("surgeon-console", "surgeon-console", console)
         limit = len(trial) / trial.rate_hz + cfg.startup_timeout_s + 10
@@ -170,8 +181,8 @@ class Demo:
         live_fit = report["accuracy"]["fit_percent"]
         off_fit = off["fit_percent"].get(cfg.filter)
         agree = live_fit is not None and (off_fit is None or abs(live_fit - off_fit) <= cfg.agree_pp)
-        return {"tikf_demo": 1, "endpoint": self.endpoint, "secure": cfg.secure, "certs": self.certs,
-                "warnings": [self.warning] if self.warning else [], "trial": trial.name,
+        return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
+                "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "net_seed": cfg.net_seed, "trial_seed": cfg.seed,
                 "live": report, "offline": off,
@@ -192,6 +203,7 @@ def print_summary(doc: dict, out: Path) -> None:
     print(f"\ntikf demo — {doc['trial']}, {doc['samples']} samples, {off['condition']}, profile {doc['profile']}, "
           f"seed {doc['net_seed']}, filter {filt}; the estimator at the surgeon side")
     print(summary_line(doc["secure"], doc["certs"]))
+    print(f"  router: {doc['endpoint']} (session {doc['session']}; README \"The wire\" for outside clients)")
     cov = acc.get("coverage_2sigma")
     print(f"  live now:       fit {f(acc['fit_percent'], 3)} %   RMSE {f(acc['rmse_mm'], 3)} mm   max "
           f"{f(acc['max_error_mm'], 3)} mm   ±2σ holds {f(None if cov is None else 100 * cov, 1)} %")

@@ -13,9 +13,10 @@ from pydantic import Field
 
 from tikf.errors import DataError
 from tikf.recording import read
+from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.monitor.recorder import replay, split_key
-from tikf_services.runtime import Service, Stopper
+from tikf_services.runtime import Service, Stopper, publisher
 
 log = logging.getLogger("tikf.replay")
 
@@ -54,8 +55,13 @@ def run(cfg: ReplayConfig, stop: Stopper | None = None, session=None) -> int:
     svc = Service(NAME, cfg, stop, session)
     pubs = []
     try:
-        def publisher(key: str):
-            pub = svc.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        def declare(key: str):
+            try:  # the recorded stream's encoding; a key tikf does not know is replayed as it was
+                cls = wire.message_of(key.split("/", 2)[2])
+            except (KeyError, IndexError):
+                pub = svc.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            else:
+                pub = publisher(svc.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
             pubs.append(pub)
             return pub
 
@@ -64,7 +70,7 @@ def run(cfg: ReplayConfig, stop: Stopper | None = None, session=None) -> int:
             return stop.is_set()
 
         stop.wait(cfg.lead_s)  # let the router tell us about the subscribers first
-        res = replay(cfg.file, cfg.session, publisher, speed=cfg.speed, should_stop=should_stop,
+        res = replay(cfg.file, cfg.session, declare, speed=cfg.speed, should_stop=should_stop,
                      sleep=stop.wait, retime=cfg.retime)
         svc.counters.inc("published", res["published"])
         print(f"tikf replay: {res['published']} messages on {len(res['by_topic'])} keys from {cfg.file} to session "

@@ -19,6 +19,22 @@ QUANTITIES = {
     "grip": (18, 1),
 }
 
+# the components of each quantity, in column order (a column's name: <arm>.<quantity>[.<component>])
+COMPONENTS = {
+    "pos": ("x", "y", "z"),
+    "rot": tuple(f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)),
+    "linvel": ("x", "y", "z"),
+    "rotvel": ("x", "y", "z"),
+    "grip": ("",),
+}
+UNITS = {"pos": "m", "rot": "1", "linvel": "m/s", "rotvel": "rad/s", "grip": "rad"}
+
+
+def column_names() -> tuple[str, ...]:
+    """The 76 columns' names in order, e.g. ``mtm_left.pos.x``, ``psm_right.rot.r12``, ``psm_right.grip``."""
+    per_arm = [f"{q}.{c}" if c else q for q in QUANTITIES for c in COMPONENTS[q]]
+    return tuple(f"{arm}.{name}" for arm in ARMS for name in per_arm)
+
 
 def column_slice(name: str) -> slice:
     """The 0-based column slice of ``<arm>.<quantity>``; ValueError names what is unknown."""
