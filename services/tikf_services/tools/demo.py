@@ -97,10 +97,10 @@ class Demo:
         from tikf.model import load_model
 
         self.cfg = cfg
+        self.endpoint, self.connect = router_endpoints(cfg.listen, cfg.secure)  # the router's; its dialled one
         self.out = output_folder(cfg.out)
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
         self.model = load_model(cfg.model)
-        self.endpoint, self.connect = router_endpoints(cfg.listen, cfg.secure)  # the router's; its dialled one
         self.certs = str(self.out / "certs") if cfg.secure else None
         # each service's Zenoh file (mutual TLS, the router's with the ACL), by service; none when insecure
         self.zconf: dict[str, str] = (local_configs(self.out / "certs", self.endpoint, self.connect) if cfg.secure
