@@ -1,7 +1,8 @@
-"""Recording to MCAP and reading back, with nothing of Zenoh: JSON messages on JSON-schema channels.
+"""Recording to MCAP and reading back, with nothing of Zenoh: JSON messages on JSON-schema channels (and, beside
+them, channels of any other encoding, e.g. Foxglove's protobuf schemas, which :func:`read` passes over).
 
-The files open in Foxglove: every channel has a schema of encoding ``jsonschema`` (a JSON Schema object) and
-message encoding ``json``; every message is one UTF-8 JSON object. Chunks (zstd) are closed and flushed to the
+The files open in Foxglove: a JSON channel has a schema of encoding ``jsonschema`` (a JSON Schema object) and
+message encoding ``json``; each of its messages is one UTF-8 JSON object. Chunks (zstd) are closed and flushed to the
 operating system at least every ``flush_interval_s`` — by :meth:`Recorder.write` and by a background thread
 while no messages come — so a process killed with SIGKILL loses at most the chunk in progress (about
 ``flush_interval_s`` of data). The file is only ever appended to; :func:`read` returns every message of the
@@ -57,7 +58,7 @@ class Recorder:
         self.counters: Counter = Counter()
         self._fsync = fsync
         self._lock = threading.Lock()
-        self._schemas: dict[tuple[str, bytes], int] = {}
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, int]] = {}  # topic -> (channel id, schema id)
         self._channel_ids: set[int] = set()
         self._pending = 0  # messages in the open chunk
@@ -84,6 +85,13 @@ class Recorder:
     def channel(self, topic: str, schema_name: str, json_schema: dict) -> int:
         """The id of ``topic``'s channel (JSON messages, ``json_schema`` as its ``jsonschema``), registered on
         first use. A topic keeps the schema it was first registered with."""
+        data = json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode()
+        return self.raw_channel(topic, schema_name, SchemaEncoding.JSONSchema, data, MessageEncoding.JSON)
+
+    def raw_channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                    message_encoding: str) -> int:
+        """:meth:`channel` for any schema and message encoding (e.g. Foxglove's ``protobuf`` schemas): the id of
+        ``topic``'s channel, registered on first use. :func:`read` gives only the JSON channels' messages."""
         with self._lock:
             known = self._channels.get(topic)
             if known is not None:
@@ -92,12 +100,12 @@ class Recorder:
                 raise ValueError(f"{self.path}: the recording is closed")
             if len(self._channels) >= MAX_CHANNELS:
                 raise ValueError(f"{self.path}: more than {MAX_CHANNELS} topics")
-            data = json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode()
-            sid = self._schemas.get((schema_name, data))
+            key = (schema_name, schema_encoding, bytes(schema_data))
+            sid = self._schemas.get(key)
             if sid is None:
-                sid = self._writer.register_schema(name=schema_name, encoding=SchemaEncoding.JSONSchema, data=data)
-                self._schemas[(schema_name, data)] = sid
-            cid = self._writer.register_channel(topic=topic, message_encoding=MessageEncoding.JSON, schema_id=sid)
+                sid = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=key[2])
+                self._schemas[key] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
             self._channels[topic] = (cid, sid)
             self._channel_ids.add(cid)
             return cid
@@ -111,6 +119,11 @@ class Recorder:
     def write_json(self, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int,
                    sequence: int = 0) -> bool:
         """:meth:`write` for a document already encoded: ``data`` must be one UTF-8 JSON object."""
+        return self.write_data(channel_id, data, log_time_ns, publish_time_ns, sequence)
+
+    def write_data(self, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int,
+                   sequence: int = 0) -> bool:
+        """Append a message already encoded in its channel's message encoding; False once closed."""
         with self._lock:
             if self._closed:
                 self.counters["after_close"] += 1

@@ -172,15 +172,15 @@ class Dashboard:
         self.server.server_close()
 
 
-def parse_http(spec: str) -> tuple[str, int]:
-    """``127.0.0.1:8050`` -> (host, port)."""
+def parse_http(spec: str, flag: str = "--http", example_port: int = 8050) -> tuple[str, int]:
+    """``127.0.0.1:8050`` -> (host, port); a missing host is 127.0.0.1."""
     host, _, port = spec.rpartition(":")
     try:
         p = int(port)
         if not 0 <= p < 65536:
             raise ValueError
     except ValueError:
-        raise ConfigError(f"--http {spec!r}: expected HOST:PORT, e.g. 127.0.0.1:8050") from None
+        raise ConfigError(f"{flag} {spec!r}: expected HOST:PORT, e.g. 127.0.0.1:{example_port}") from None
     return host or "127.0.0.1", p
 
 

@@ -2,7 +2,9 @@
 
 Each wire message is recorded as JSON on the topic of its key expression (``tikf/<session>/<stream>``), on a
 channel whose schema is the pydantic model's JSON Schema (``jsonschema`` / ``json``: Foxglove reads it), with
-log time = receive time and publish time = the message's ``publish_time_ns``. Payloads that do not decode are
+log time = receive time and publish time = the message's ``publish_time_ns``. Beside them the monitor writes
+Foxglove's well-known messages (:mod:`foxglove_view`: poses, transforms, logs, errors) on topics that begin with
+``/``, which reading back passes over (they are views of the tikf messages). Payloads that do not decode are
 counted in ``recorder.counters`` (``skipped_<reason>``) and never written. :func:`report_from_recording` feeds a
 recording through :class:`MonitorCore` in log-time order: the figures the live monitor computed.
 """
@@ -76,6 +78,20 @@ def record_message(recorder: Recorder, key: str, msg, recv_ns: int) -> bool:
     return False
 
 
+def record_foxglove(recorder: Recorder, out, recv_ns: int) -> bool:
+    """Write one :class:`foxglove_view.Out` (a Foxglove message, already encoded); False when it cannot be."""
+    try:
+        cid = recorder.raw_channel(out.topic, out.schema.name, out.schema.encoding, out.schema.data,
+                                   out.message_encoding)
+        return recorder.write_data(cid, out.data, recv_ns, out.publish_time_ns)
+    except ValueError as e:  # too many topics
+        recorder.counters["skipped_unwritable"] += 1
+        log.warning("recording %s: skipped a message on %s: %s", recorder.path, out.topic, e)
+    except OSError:  # counted and logged by the recorder, which stops there
+        pass
+    return False
+
+
 def record_sample(recorder: Recorder, key: str, payload_bytes: bytes, recv_ns: int) -> bool:
     """Decode ``payload_bytes`` as the wire message of ``key``'s stream (of ``key``'s session) and record it;
     a bad payload or an unknown key is counted as ``skipped_<reason>`` and skipped (never written, never raised)."""
@@ -102,6 +118,8 @@ def messages(path, skipped: Counter | None = None, reading: list | None = None) 
         reading.append(rd)
     skipped = Counter() if skipped is None else skipped
     for topic, doc, log_ns, _pub_ns in rd:
+        if topic.startswith("/"):
+            continue  # the Foxglove views of the tikf messages (foxglove_view), not messages of the wire
         where = split_key(topic)
         model = model_for(where[1]) if where else None
         if model is None or not isinstance(doc, dict):

@@ -34,6 +34,8 @@ class MonitorConfig(ServiceConfig, MonitorLimits):
     record: str | None = Field(None, description="also record every message of the session into this new MCAP file")
     http: str | None = Field(None, description="serve the live dashboard, /metrics and /api/report on HOST:PORT, "
                              "e.g. 127.0.0.1:8050")
+    foxglove: str | None = Field(None, description="serve Foxglove's WebSocket protocol (poses, transforms, logs, "
+                                 "the tikf messages) on HOST:PORT, e.g. 127.0.0.1:8765; no authentication")
 
 
 def _live_line(s: dict) -> str:
@@ -73,7 +75,7 @@ class Monitor:
                                 limits=limits_of(cfg))
         self.lock = threading.RLock()
         self.subs: list = []
-        self.svc = self.recorder = self.dash = None
+        self.svc = self.recorder = self.dash = self.view = self.live = None
         self.reports = self.failures = 0
         self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject)
         self.core.count = lambda reason: self.svc.counters.inc(f"rejected_{reason}")  # what the core refused
@@ -83,10 +85,21 @@ class Monitor:
 
                 self.dash = Dashboard(self.core, self.lock, *parse_http(cfg.http)).start()
                 log.info("monitor: dashboard on http://%s:%d/", *self.dash.address[:2])
+            if cfg.foxglove:
+                from tikf_services.monitor.dashboard import parse_http
+                from tikf_services.monitor.foxglove_live import LiveServer
+
+                self.live = LiveServer(*parse_http(cfg.foxglove, "--foxglove", 8765))
+                log.info("monitor: Foxglove WebSocket on ws://%s:%d (no authentication)", self.live.host,
+                         self.live.port)
             if cfg.record:  # created once connected: a failed start leaves no file behind
                 from tikf.recording import Recorder
 
                 self.recorder = Recorder(cfg.record)
+            if cfg.record or cfg.foxglove:
+                from tikf_services.monitor.foxglove_view import FoxgloveView
+
+                self.view = FoxgloveView(cfg.session)
         except BaseException:
             self.close()
             raise
@@ -111,8 +124,28 @@ class Monitor:
                     if self.recorder is not None and record_message(self.recorder, str(sample.key_expr), msg,
                                                                     recv_ns):
                         svc.counters.inc("recorded")
+                    if self.view is not None:
+                        self.foxglove(str(sample.key_expr), msg, recv_ns)
 
         self.subs.append(svc.session.declare_subscriber(svc.key(stream), callback))
+
+    def foxglove(self, key: str, msg, recv_ns: int) -> None:
+        """(Under the lock.) ``msg``'s Foxglove messages into the recording and to the live server, and ``msg``
+        itself to the live server (as JSON on its key)."""
+        self.send_views(self.view.on(msg, recv_ns), recv_ns)
+        if self.live is not None:
+            from tikf_services.monitor.recorder import json_schema, schema_name
+
+            self.live.log_wire(key, msg, recv_ns, schema_name(type(msg)), json_schema(type(msg)))
+
+    def send_views(self, outs, recv_ns: int) -> None:
+        from tikf_services.monitor.recorder import record_foxglove
+
+        for o in outs:
+            if self.recorder is not None and record_foxglove(self.recorder, o, recv_ns):
+                self.svc.counters.inc("recorded_foxglove")
+            if self.live is not None:
+                self.live.log(o.topic, o.schema, o.message_encoding, o.data, recv_ns)
 
     def subscribe_all(self) -> None:
         import zenoh
@@ -131,8 +164,11 @@ class Monitor:
 
         def on_alive(sample):
             name = str(sample.key_expr).split(f"/{wire.ALIVE}/", 1)[-1]
+            alive, now = sample.kind != zenoh.SampleKind.DELETE, time.time_ns()
             with self.lock:
-                core.on_alive(name, sample.kind != zenoh.SampleKind.DELETE, time.time_ns())
+                core.on_alive(name, alive, now)
+                if self.view is not None:
+                    self.send_views(self.view.on_alive(name, alive, now), now)
 
         self.subs.append(self.svc.session.liveliness().declare_subscriber(self.svc.key(f"{wire.ALIVE}/**"), on_alive,
                                                                            history=True))
@@ -183,6 +219,10 @@ class Monitor:
     def close(self) -> None:
         if self.dash is not None:
             self.dash.close()
+        if self.live is not None:
+            with self.lock:
+                self.live.close()
+                self.live = None
         for s in self.subs:
             try:
                 s.undeclare()

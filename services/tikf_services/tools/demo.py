@@ -63,6 +63,10 @@ class DemoConfig(SecureTool):
     listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
                                "tls/HOST:PORT), a fixed endpoint for outside Zenoh clients (default: a free port "
                                "on 127.0.0.1; it is in the log and the summary)")
+    record: str | None = Field(None, description="the monitor records the session (the tikf messages and Foxglove's "
+                               "poses, transforms and logs) into this new MCAP file")
+    foxglove: str | None = Field(None, description="the monitor serves Foxglove's WebSocket protocol on HOST:PORT, "
+                                 "e.g. 127.0.0.1:8765 (no authentication)")
     startup_timeout_s: float = 30.0
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
@@ -108,6 +112,15 @@ class Demo:
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
+        self.record = str(Path(cfg.record).resolve()) if cfg.record else None
+        if self.record and Path(self.record).exists():
+            raise TikfError(f"--record {cfg.record}: exists; a recording is never overwritten (choose another path)")
+        if cfg.foxglove:
+            from tikf_services.monitor.dashboard import parse_http
+
+            self.foxglove = "ws://{}:{}".format(*parse_http(cfg.foxglove, "--foxglove", 8765))
+        else:
+            self.foxglove = None
 
     def say(self, msg: str) -> None:
         if not self.cfg.json_out:
@@ -146,7 +159,7 @@ class Demo:
             # the report waits for the trial's last packets: twice the longest delay either link may give them
             "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out), exit_after_trials=1,
                          display=not cfg.json_out, grace_s=1.0 + 2 * (cfg.delay_ms + 4 * cfg.jitter_ms) / 1000,
-                         **_given(http=cfg.http)),
+                         **_given(http=cfg.http, record=self.record, foxglove=cfg.foxglove)),
             "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, **trial),
         }
 
@@ -158,6 +171,9 @@ class Demo:
                  f"{trial.rate_hz:g} Hz, {trial.source}); network delay {cfg.delay_ms:g} ms, jitter "
                  f"{cfg.jitter_ms:g} ms, loss {cfg.loss:g}, profile {cfg.profile}, seed {cfg.net_seed}; filter "
                  f"{cfg.filter}; logs in {self.out}/")
+        if self.foxglove:
+            self.say(f"tikf demo: Foxglove WebSocket on {self.foxglove} (no authentication): in Foxglove, Open "
+                     f"connection → Foxglove WebSocket → {self.foxglove}; layout deploy/foxglove-layout.json")
         configs = self.configs()
         self.phases = (configs["patient-estimator"].tick_phase, configs["patient-robot"].robot_phase)
         console = configs.pop("surgeon-console")
@@ -189,6 +205,7 @@ class Demo:
                 "agreement": {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
                               "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit,
                               "limit_pp": cfg.agree_pp, "ok": bool(agree)},
+                "recording": self.record, "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
 
@@ -225,6 +242,9 @@ def print_summary(doc: dict, out: Path) -> None:
           f"published {fw['published']} = delivered {fw['delivered']} + dropped {fw['dropped_by_shaper']} + rejected "
           f"{fw['rejected']} + unaccounted {fw['unaccounted']}")
     print(f"  report: {doc['report_files'][0]}, {doc['report_files'][1]}; {out / 'demo.json'}")
+    if doc.get("recording"):
+        print(f"  recording: {doc['recording']} (open it in Foxglove with deploy/foxglove-layout.json; `tikf report` "
+              "recomputes the report from it)")
 
 
 def run(cfg: DemoConfig) -> int:
