@@ -1,5 +1,6 @@
-"""Recording to MCAP and reading back, with nothing of Zenoh: JSON messages on JSON-schema channels (and, beside
-them, channels of any other encoding, e.g. Foxglove's protobuf schemas, which :func:`read` passes over).
+"""Recording to MCAP and reading back, with nothing of Zenoh: JSON messages on JSON-schema channels, and beside them
+views of those messages (e.g. Foxglove's protobuf messages) on topics that begin with ``/``, which :func:`read`
+passes over.
 
 The files open in Foxglove: a JSON channel has a schema of encoding ``jsonschema`` (a JSON Schema object) and
 message encoding ``json``; each of its messages is one UTF-8 JSON object. Chunks (zstd) are closed and flushed to the
@@ -91,7 +92,8 @@ class Recorder:
     def raw_channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
                     message_encoding: str) -> int:
         """:meth:`channel` for any schema and message encoding (e.g. Foxglove's ``protobuf`` schemas): the id of
-        ``topic``'s channel, registered on first use. :func:`read` gives only the JSON channels' messages."""
+        ``topic``'s channel, registered on first use. :func:`read` gives only the messages of JSON channels whose
+        topic does not begin with ``/``."""
         with self._lock:
             known = self._channels.get(topic)
             if known is not None:
@@ -304,8 +306,8 @@ class Reading:
                     if ch is None:
                         self._stop(f"a message of unknown channel {rec.channel_id}")
                         break
-                    if ch.message_encoding != MessageEncoding.JSON:
-                        continue  # not one of ours: skipped
+                    if ch.message_encoding != MessageEncoding.JSON or ch.topic.startswith("/"):
+                        continue  # a view of the messages (or not one of ours): skipped
                     try:
                         doc = json.loads(rec.data)
                     except ValueError:
@@ -325,7 +327,8 @@ class Reading:
 
 
 def read(path) -> Reading:
-    """The messages of an MCAP recording as ``(topic, doc, log_time_ns, publish_time_ns)``, in file order.
+    """The messages of an MCAP recording as ``(topic, doc, log_time_ns, publish_time_ns)``, in file order (the JSON
+    channels; topics that begin with ``/`` hold views, passed over).
 
     A truncated file gives the messages of its complete chunks (see :class:`Reading`). A missing file, an empty
     one, or one that is not MCAP raises :class:`DataError` naming it (at once, before any iteration)."""

@@ -118,8 +118,6 @@ def messages(path, skipped: Counter | None = None, reading: list | None = None) 
         reading.append(rd)
     skipped = Counter() if skipped is None else skipped
     for topic, doc, log_ns, _pub_ns in rd:
-        if topic.startswith("/"):
-            continue  # the Foxglove views of the tikf messages (foxglove_view), not messages of the wire
         where = split_key(topic)
         model = model_for(where[1]) if where else None
         if model is None or not isinstance(doc, dict):
