@@ -225,3 +225,20 @@ def test_the_layout_names_topics_and_fields_the_recording_has(run):
     for topic, fields in by_topic.items():
         for f in fields:
             assert isinstance(_field(fox[topic][0], f), float | int), (topic, f)
+
+
+def test_a_busy_foxglove_port_is_a_clear_error(router_ep, tmp_path):
+    """`tikf monitor --foxglove` on a port already taken exits 2 with one line naming the flag and the address,
+    no traceback, and creates no recording."""
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        p = subprocess.run([*TIKF, "monitor", "--session", "busy", "--connect", router_ep, "--foxglove",
+                            f"127.0.0.1:{port}", "--record", str(tmp_path / "r.mcap"), "--report-dir",
+                            str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert f"--foxglove 127.0.0.1:{port}: cannot serve Foxglove's WebSocket there" in p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "r.mcap").exists()

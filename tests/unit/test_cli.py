@@ -82,6 +82,8 @@ def test_synth_sysid_reproduce_round_trip(tmp_path):
     (["patient-estimator", "--cpus", "one"], "--cpus"),
     (["demo", "--listen", "nowhere"], "--listen nowhere: expected HOST:PORT"),
     (["demo", "--insecure", "--listen", "tls/127.0.0.1:7447"], "listens on tcp/, not tls/"),
+    (["demo", "--insecure", "--foxglove", "127.0.0.1:notaport"], "--foxglove '127.0.0.1:notaport': expected HOST:PORT"),
+    (["demo", "--insecure", "--record", __file__], "exists; a recording is never overwritten"),
 ])
 def test_bad_input_is_a_clear_error(args, needle):
     """A wrong flag or a missing input exits 2 with one line naming it, never a traceback."""
