@@ -3,7 +3,9 @@
 - a Zenoh put through a local router, alone (200 µs apart) and in a burst (back to back);
 - one full garbage collection of what a service process holds after start (numba, scipy, Zenoh, pydantic);
 - one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate);
-- how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns).
+- how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns);
+- the monitor's Foxglove views of one tick (a truth and an estimate → eight Foxglove messages, with --record or
+  --foxglove); alone: ``python benchmarks/micro.py foxglove``.
 """
 
 from __future__ import annotations
@@ -129,9 +131,36 @@ def timer_late_us(n: int = 150) -> float:
     return float(np.median(late)) / 1e3
 
 
+def foxglove_tick_us(n: int = 3000) -> float:
+    """CPU time of FoxgloveView.on for one tick's truth and estimate (poses, odometry, transforms, the error)."""
+    from tikf_services import wire
+    from tikf_services.monitor.foxglove_view import FoxgloveView
+
+    t0, ms = 1_700_000_000 * 10**9, 1_000_000
+    view = FoxgloveView("s")
+    view.on(wire.TrialControl(session="s", event="start", trial="T", rate_hz=30.0, n_samples=n, start_time_ns=t0,
+                              publish_time_ns=t0), t0)
+    psm = [0.0] * 38
+    psm[22], psm[26], psm[30] = 1.0, 1.0, 1.0  # an identity rotation
+    msgs = [(wire.Truth(session="s", seq=k, command_seq=k, sample_time_ns=k * ms, publish_time_ns=t0 + k * ms,
+                        psm=psm, psm_commanded=psm),
+             wire.Estimate(session="s", seq=k, step=k, sample_time_ns=k * ms, publish_time_ns=t0 + k * ms,
+                           filter="tikf", pos=[0.1, 0.2, 0.3], var=[1e-8] * 3, commanded_pos=[0.1, 0.2, 0.3],
+                           commanded_var=[1e-8] * 3, zoh_pos=[0.1, 0.2, 0.3], dr_pos=[0.1, 0.2, 0.3], age_ms=10.0))
+            for k in range(n)]
+    t = time.process_time()
+    for a, b in msgs:
+        view.on(a, t0)
+        view.on(b, t0)
+    return (time.process_time() - t) / n * 1e6
+
+
 def main() -> int:
+    if sys.argv[1:] == ["foxglove"]:
+        print(f"foxglove_view_tick_us {foxglove_tick_us():8.2f}")
+        return 0
     res = {**put_costs(), "full_gc_ms": gc_pause_ms(), "estimator_tick_us": tick_us(),
-           "timer_wake_late_us": timer_late_us()}
+           "timer_wake_late_us": timer_late_us(), "foxglove_view_tick_us": foxglove_tick_us()}
     print(f"micro costs — {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     for k, v in res.items():
         print(f"  {k:<20} {v:8.2f}")
