@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -18,6 +20,8 @@ from tikf_services.launch import TIKF, free_port
 # SCHED_FIFO loops as root (see test_live): on a loaded 2-core machine this keeps the ticks on time; the router too,
 # or the loops that preempt it would wait on it
 RT = ["--rt-priority", "10"] if os.geteuid() == 0 else []
+PROMTOOL = shutil.which("promtool")
+NO_PROMTOOL = "Prometheus' promtool is not installed (apt-get install prometheus; .ci/run installs it)"
 
 
 class Pipeline:
@@ -159,3 +163,15 @@ def zenoh_config(mode: str, ep: str):
     zc.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([ep]))
     zc.insert_json5("scouting/multicast/enabled", "false")
     return zc
+
+
+def check_metrics(text: str) -> None:
+    """``text`` (a /metrics page) passes ``promtool check metrics`` with nothing to say, every counter ends
+    ``_total`` and no metric name carries ``ms``, ``mm``, ``counter`` or ``gauge`` as a word."""
+    p = subprocess.run([PROMTOOL, "check", "metrics"], input=text, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0 and not (p.stdout + p.stderr).strip(), p.stdout + p.stderr
+    types = dict(re.findall(r"^# TYPE (\S+) (\S+)$", text, re.M))
+    assert types, "no metric families"
+    for name, kind in types.items():
+        assert kind != "counter" or name.endswith("_total"), name
+        assert not re.search(r"(^|_)(ms|mm|counter|gauge)(_|$)", name), name

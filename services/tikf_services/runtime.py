@@ -25,6 +25,18 @@ def setup_logging(level: str = "info") -> None:
     logging.basicConfig(level=getattr(logging, level.upper()), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+
+def _process() -> dict[str, float]:
+    """This process's CPU seconds (user + system) and resident memory in bytes (Linux' /proc; absent elsewhere),
+    published in each service's stats for the monitor's /metrics."""
+    out = {"process_cpu_seconds": time.process_time()}
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            out["process_resident_memory_bytes"] = float(int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
+
 class Stopper:
     """SIGTERM/SIGINT set an event; loops wait on it (``while not stop.wait(period)``)."""
 
@@ -270,7 +282,8 @@ class Service:
         with self._stats_lock:
             msg = wire.ServiceStats(session=self.cfg.session, service=self.name, pid=os.getpid(),
                                     publish_time_ns=time.time_ns(), counters=self.counters.snapshot(),
-                                    gauges={k: float(v) for k, v in dict(self.gauges).items()}, trial=self.trial,
+                                    gauges={**{k: float(v) for k, v in dict(self.gauges).items()}, **_process()},
+                                    trial=self.trial,
                                     run=self.run, trial_counters=self.counters.trial_snapshot(),
                                     heartbeat=self.heartbeat, seq=self._stats_seq)
             self._stats_seq += 1

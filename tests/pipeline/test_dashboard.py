@@ -12,6 +12,7 @@ import time
 import urllib.request
 
 import pytest
+from procs import NO_PROMTOOL, PROMTOOL, check_metrics
 
 from tikf_services import wire
 from tikf_services.monitor import MonitorCore
@@ -26,7 +27,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 def live_dashboard():
     """A dashboard on a free loopback port over a MonitorCore fed a 30 Hz trial by a thread."""
     core, lock = MonitorCore(), threading.RLock()
-    dash = Dashboard(core, lock, "127.0.0.1", 0).start()
+    dash = Dashboard(core, lock, "127.0.0.1", 0, session="demo").start()
     now = time.time_ns()
     with lock:
         core.on_control(wire.TrialControl(session="demo", event="start", trial="T1", rate_hz=30.0, n_samples=10**5,
@@ -45,12 +46,18 @@ def live_dashboard():
             y = [psm[19] + 1e-4, psm[20], psm[21]]
             e = wire.Estimate(**common, step=k, filter="tikf", pos=y, var=[1e-9] * 3, commanded_pos=y,
                               commanded_var=[1e-9] * 3, zoh_pos=[psm[19] - 2e-3, psm[20], psm[21]], dr_pos=y,
-                              age_ms=0.0, trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
+                              age_ms=7.0 + k % 5, trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
             with lock:
                 core.on_truth(truth, t)
                 if k % 5:
                     core.on_net_psm(m.model_copy(update={"injected_delay_ns": 7_000_000}), t + 7_000_000)
                 core.on_estimate(e, t + 20_000_000)
+                if k % 15 == 0:  # a service's stats: counters, gauges with units, process figures
+                    core.on_stats(wire.ServiceStats(
+                        session="demo", service="patient-estimator", pid=1, publish_time_ns=t, heartbeat=k + 1,
+                        counters={"published": k, "late": 0, "stale_ticks": k // 10},
+                        gauges={"age_ms": 7.0, "compute_us": 80.0, "filter_resets": 1.0,
+                                "process_cpu_seconds": 0.01 * k, "process_resident_memory_bytes": 5e7}), t)
             k += 1
             stop.wait(1 / 30)
 
@@ -90,13 +97,33 @@ def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path)
 
 
 def test_metrics_and_report_endpoints(live_dashboard):
-    """/metrics is Prometheus text with the live figures and /api/report the monitor's report as JSON."""
-    time.sleep(0.5)
+    """/metrics is Prometheus text with the live figures in base units (fit as a ratio, errors as histograms in
+    metres beside zoh's, a service's ``age_ms`` gauge in seconds, its counters ending ``_total``, the monitor's
+    process metrics) and /api/report the monitor's report as JSON."""
+    time.sleep(0.8)
     metrics = urllib.request.urlopen(live_dashboard + "metrics", timeout=5).read().decode()
-    assert "# TYPE tikf_fit_percent gauge" in metrics
-    fit = float(re.search(r"^tikf_fit_percent (\S+)$", metrics, re.M).group(1))
-    assert 90 < fit < 100
-    assert re.search(r"^tikf_stale_alarm [01]\.0$", metrics, re.M)
+    assert "# TYPE tikf_fit_ratio gauge" in metrics
+    fit = float(re.search(r'^tikf_fit_ratio\{estimate="now",session="demo",trial="T1"\} (\S+)$', metrics,
+                          re.M).group(1))
+    zoh = float(re.search(r'^tikf_fit_ratio\{estimate="zoh",session="demo",trial="T1"\} (\S+)$', metrics,
+                          re.M).group(1))
+    assert 0.9 < fit < 1 and zoh < fit
+    assert re.search(r'^tikf_stale_alarm\{session="demo",trial="T1"\} [01]\.0$', metrics, re.M)
+    n = float(re.search(r'^tikf_position_error_metres_count\{estimate="zoh",session="demo",trial="T1"\} (\S+)$',
+                        metrics, re.M).group(1))
+    within = float(re.search(r'^tikf_position_error_metres_bucket\{estimate="zoh",le="0.003",session="demo",'
+                             r'trial="T1"\} (\S+)$', metrics, re.M).group(1))
+    below = float(re.search(r'^tikf_position_error_metres_bucket\{estimate="zoh",le="0.0015",session="demo",'
+                            r'trial="T1"\} (\S+)$', metrics, re.M).group(1))
+    assert n > 0 and within == n and below == 0  # zoh is 2 mm off on every sample
+    assert re.search(r'^tikf_service_age_seconds\{service="patient-estimator",session="demo"\} 0\.007$', metrics,
+                     re.M)
+    assert re.search(r'^tikf_service_compute_seconds\{service="patient-estimator",session="demo"\} 8e-05$',
+                     metrics, re.M)
+    assert re.search(r'^tikf_service_stale_ticks_total\{service="patient-estimator",session="demo"\} \d', metrics,
+                     re.M)
+    assert "# TYPE tikf_service_process_cpu_seconds_total counter" in metrics
+    assert re.search(r"^process_cpu_seconds_total \S+$", metrics, re.M)
     rep = json.loads(urllib.request.urlopen(live_dashboard + "api/report", timeout=5).read())
     assert rep["trial"]["name"] == "T1" and rep["accuracy"]["aligned"] > 0
     live = json.loads(urllib.request.urlopen(live_dashboard + "api/live", timeout=5).read())
@@ -105,13 +132,34 @@ def test_metrics_and_report_endpoints(live_dashboard):
         urllib.request.urlopen(live_dashboard + "nope", timeout=5)
 
 
+@pytest.mark.skipif(PROMTOOL is None, reason=NO_PROMTOOL)
+def test_metrics_pass_the_official_linter(live_dashboard):
+    """``promtool check metrics`` accepts /metrics with a trial and a service's stats in it, every counter ends
+    ``_total`` and no name carries ms, mm, counter or gauge."""
+    time.sleep(0.8)
+    check_metrics(urllib.request.urlopen(live_dashboard + "metrics", timeout=5).read().decode())
+
+
+def test_service_names_become_base_units():
+    """A service's counter and gauge names become Prometheus name parts in base units with the divisor to them, and
+    lose type words."""
+    from tikf_services.monitor.metrics import metric_name
+
+    assert metric_name("age_ms") == ("age_seconds", 1e3)
+    assert metric_name("compute_us") == ("compute_seconds", 1e6)
+    assert metric_name("error_mm") == ("error_metres", 1e3)
+    assert metric_name("Filter-Resets") == ("filter_resets", 1.0)
+    assert metric_name("msg_counter") == ("msg", 1.0)
+    assert metric_name("gauge") == ("unnamed", 1.0)
+
+
 def test_a_stuck_service_shows_in_metrics_the_live_api_and_the_page(tmp_path):
     """A service whose token is there but whose heartbeat stands is 1 in ``tikf_service_stuck``, stuck in
     /api/live and STUCK in the page's services table (headless chromium, when installed); a beating one is not."""
     from tikf_services.monitor.core import MonitorLimits
 
     core, lock = MonitorCore(limits=MonitorLimits(stuck_after_s=0.5)), threading.RLock()
-    dash = Dashboard(core, lock, "127.0.0.1", 0).start()
+    dash = Dashboard(core, lock, "127.0.0.1", 0, session="demo").start()
     try:
         t0 = time.time_ns()
         with lock:
@@ -125,9 +173,10 @@ def test_a_stuck_service_shows_in_metrics_the_live_api_and_the_page(tmp_path):
                 core.poll(t, 10**9)
         url = f"http://127.0.0.1:{dash.address[1]}/"
         metrics = urllib.request.urlopen(url + "metrics", timeout=5).read().decode()
-        assert re.search(r'^tikf_service_stuck\{service="patient-estimator"\} 1\.0$', metrics, re.M)
-        assert re.search(r'^tikf_service_stuck\{service="network-shaper"\} 0\.0$', metrics, re.M)
-        assert re.search(r'^tikf_service_heartbeat\{service="network-shaper"\} 71\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_stuck\{service="patient-estimator",session="demo"\} 1\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_stuck\{service="network-shaper",session="demo"\} 0\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_heartbeats_total\{service="network-shaper",session="demo"\} 71\.0$', metrics,
+                         re.M)
         live = json.loads(urllib.request.urlopen(url + "api/live", timeout=5).read())
         assert live["stuck"] == {**live["stuck"], "patient-estimator": True, "network-shaper": False}
         assert live["services"]["patient-estimator"]["heartbeat"] == 7

@@ -46,9 +46,9 @@ def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
         assert t_stuck - t_stop <= BOUND_S + 0.5, t_stuck - t_stop
         assert snap["alive"]["patient-estimator"], "the token should outlive the bound (a ~10 s lease)"
         metrics = urllib.request.urlopen(url + "metrics", timeout=5).read().decode()
-        assert re.search(r'^tikf_service_stuck\{service="patient-estimator"\} 1\.0$', metrics, re.M)
-        assert re.search(r'^tikf_service_alive\{service="patient-estimator"\} 1\.0$', metrics, re.M)
-        assert re.search(r'^tikf_service_stuck\{service="network-shaper"\} 0\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_stuck\{service="patient-estimator",session="h"\} 1\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_alive\{service="patient-estimator",session="h"\} 1\.0$', metrics, re.M)
+        assert re.search(r'^tikf_service_stuck\{service="network-shaper",session="h"\} 0\.0$', metrics, re.M)
         time.sleep(max(0.0, t_stop + 5 - time.monotonic()))
 
         os.kill(est.pid, signal.SIGCONT)

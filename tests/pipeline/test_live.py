@@ -11,7 +11,7 @@ import time
 
 import msgpack
 import pytest
-from procs import Pipeline, until
+from procs import PROMTOOL, Pipeline, check_metrics, until
 
 from tikf_services import wire
 from tikf_services.launch import TIKF, free_port
@@ -206,17 +206,22 @@ def test_demo_ctrl_c_stops_every_child(tmp_path):
 
 
 def test_monitor_serves_dashboard_and_metrics(pipeline):
-    """The monitor process serves its page, /metrics (Prometheus text) and /api/report while a trial runs."""
+    """The monitor process serves its page, /metrics (Prometheus text that promtool accepts, where installed, with
+    every service's process figures) and /api/report while a trial runs."""
     import urllib.request
 
     base = f"http://{pipeline.http}"
     deadline = time.monotonic() + 20
     metrics = ""
-    sample = re.compile(r"^tikf_fit_percent \S+$", re.M)  # the value line, not the "# HELP" line
+    sample = re.compile(r'^tikf_fit_ratio\{estimate="now",session="h",trial="\S+"\} \S+$', re.M)  # a value line
     while time.monotonic() < deadline and not sample.search(metrics):
         metrics = urllib.request.urlopen(base + "/metrics", timeout=5).read().decode()
         time.sleep(0.5)
-    assert sample.search(metrics) and 'tikf_service_alive{service="patient-estimator"} 1.0' in metrics
+    assert sample.search(metrics) and 'tikf_service_alive{service="patient-estimator",session="h"} 1.0' in metrics
+    assert re.search(r'^tikf_service_process_cpu_seconds_total\{service="patient-estimator",session="h"\} \S+$',
+                     metrics, re.M)
+    if PROMTOOL is not None:  # the official linter on the running services' /metrics (skipped where absent)
+        check_metrics(metrics)
     page = urllib.request.urlopen(base + "/", timeout=5).read().decode()
     assert "<canvas" in page and "https://" not in page and "http://" not in page
     rep = json.loads(urllib.request.urlopen(base + "/api/report", timeout=5).read())

@@ -234,6 +234,7 @@ class MonitorCore:
         self.est_var = np.zeros((0, 3))
         self.est_recv = np.zeros(0, np.int64)
         self.est_has = np.zeros(0, bool)
+        self.est_age_ms = np.zeros(0)  # the age of the estimator's newest measurement at each tick
         self.est_max = -1
         self.other = {b: np.zeros((0, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
         self.scored = {b: _Scored(0) for b in ("now", *BASELINES)}  # running sums (their arrays are the ones above)
@@ -251,7 +252,7 @@ class MonitorCore:
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
 
     _PER_SAMPLE = ("truth_pos", "truth_cmd", "truth_echo", "truth_pub", "truth_recv", "truth_has", "est_pos",
-                   "est_var", "est_recv", "est_has")
+                   "est_var", "est_recv", "est_has", "est_age_ms")
 
     def _ensure(self, seq: int) -> None:
         """Room for sample ``seq`` (< ``limit``): the arrays double, so growing costs O(1) per sample."""
@@ -387,6 +388,7 @@ class MonitorCore:
         for b, v in (("commanded", e.commanded_pos), ("zoh", e.zoh_pos), ("dr", e.dr_pos)):
             self.other[b][e.step] = v
         self.est_recv[e.step] = recv_ns
+        self.est_age_ms[e.step] = e.age_ms
         self.est_has[e.step] = True
         self.est_max = max(self.est_max, e.step)
         if self.truth_has[e.step]:
@@ -622,13 +624,13 @@ class MonitorCore:
             "k": self.truth_max, "n_samples": t.n_samples if t else None, "estimates": self.ticks,
             "fit_percent": acc["fit_percent"], "window_fit_percent": acc["window_fit_percent"],
             "rmse_mm": acc["rmse_mm"], "max_error_mm": acc["max_error_mm"],
-            "coverage_2sigma": acc["coverage_2sigma"], "zoh_rmse_mm": acc["zoh"]["rmse_mm"],
-            "dr_rmse_mm": acc["dr"]["rmse_mm"], "commanded_rmse_mm": acc["commanded"]["rmse_mm"],
-            "commanded_fit_percent": acc["commanded"]["fit_percent"], "zoh_fit_percent": acc["zoh"]["fit_percent"],
+            "coverage_2sigma": acc["coverage_2sigma"],
+            **{f"{b}_{key}": acc[b][key] for b in BASELINES for key in ("fit_percent", "rmse_mm", "max_error_mm")},
             "loss": net["loss"],
             "delay_mean_ms": net["delay_ms"]["mean"], "delay_p50_ms": net["delay_ms"]["p50"],
             "delay_p99_ms": net["delay_ms"]["p99"], "jitter_ms": net["jitter_ms"],
             "latency_p50_ms": acc["latency_ms"]["p50"], "latency_p99_ms": acc["latency_ms"]["p99"],
+            "age_ms": float(self.est_age_ms[self.est_max]) if self.est_max >= 0 else None,
             "late_1ms": self.late, "stale_fraction": self._stale()["fraction"], "stale_alarm": self.alarming,
             "alive": {s: r["alive"] for s, r in self._liveliness().items() if r["expected"]},
             "stuck": {s: r["stuck"] for s, r in self._liveliness().items() if r["expected"] or r["stuck"]},

@@ -2,7 +2,8 @@
 vs estimated PSM position per axis, the error in mm, the network's observed delay and loss, end-to-end
 latency, each service's liveliness, health (stuck: its token is there, its loop's heartbeat stands) and counters and
 the STALE alarm; ``/api/live`` (what the page polls),
-``/api/report`` (the report so far) and ``/metrics`` (Prometheus text format, via prometheus-client)."""
+``/api/report`` (the report so far) and ``/metrics`` (Prometheus text format, via prometheus-client; the families
+are :mod:`tikf_services.monitor.metrics`)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
-from prometheus_client import CollectorRegistry, generate_latest
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client import CollectorRegistry, ProcessCollector, generate_latest
 
 from tikf.errors import ConfigError
+from tikf_services.monitor.metrics import Collector
 
 SERIES_N = 600  # samples of each plotted series (20 s at 30 Hz)
 
@@ -50,66 +51,14 @@ def series(core, n: int = SERIES_N) -> dict:
             "zoh_err": clean(np.where(both, np.linalg.norm(t - z, axis=1), np.nan)), "delay": clean(d)}
 
 
-class _Collector:
-    """Prometheus view of the monitor's live figures and every service's latest counters."""
-
-    def __init__(self, core, lock):
-        self.core, self.lock = core, lock
-
-    def collect(self):
-        with self.lock:
-            snap = self.core.snapshot(time.time_ns())
-            stats = {s: (dict(m.counters), dict(m.gauges)) for s, m in self.core.stats.items()}
-            heartbeats = {s: m.heartbeat for s, m in self.core.stats.items()}
-        g = GaugeMetricFamily
-        figures = {"fit_percent": "running fit % of the estimate", "window_fit_percent": "windowed fit %",
-                   "rmse_mm": "RMSE of the estimate, mm", "max_error_mm": "max error of the estimate, mm",
-                   "loss": "observed loss on the feedback stream (0..1)", "delay_p50_ms": "feedback delay p50, ms",
-                   "delay_p99_ms": "feedback delay p99, ms", "jitter_ms": "feedback jitter (std), ms",
-                   "latency_p50_ms": "sample publish to estimate received p50, ms",
-                   "latency_p99_ms": "sample publish to estimate received p99, ms",
-                   "stale_fraction": "fraction of ticks flagged STALE", "late_1ms": "ticks more than 1 ms late",
-                   "estimates": "estimates received this trial"}
-        for key, help_ in figures.items():
-            m = g(f"tikf_{key}", help_)
-            if snap.get(key) is not None:
-                m.add_metric([], float(snap[key]))
-            yield m
-        alarm = g("tikf_stale_alarm", "1 while the newest estimate is STALE")
-        alarm.add_metric([], 1.0 if snap["stale_alarm"] else 0.0)
-        yield alarm
-        alive = g("tikf_service_alive", "1 while the service's liveliness token is present", labels=["service"])
-        for s, v in snap["alive"].items():
-            alive.add_metric([s], 1.0 if v else 0.0)
-        yield alive
-        stuck = g("tikf_service_stuck", "1 while the service's token is present but its loop's heartbeat stands",
-                  labels=["service"])
-        for s, v in snap["stuck"].items():
-            stuck.add_metric([s], 1.0 if v else 0.0)
-        yield stuck
-        beat = g("tikf_service_heartbeat", "a service's heartbeat (passes of its loop, latest stats)",
-                 labels=["service"])
-        for s, hb in sorted(heartbeats.items()):
-            beat.add_metric([s], float(hb))
-        yield beat
-        counter = g("tikf_service_counter", "a service's counter (latest stats)", labels=["service", "name"])
-        gauge = g("tikf_service_gauge", "a service's gauge (latest stats)", labels=["service", "name"])
-        for s, (cs, gs) in sorted(stats.items()):
-            for k, v in sorted(cs.items()):
-                counter.add_metric([s, k], float(v))
-            for k, v in sorted(gs.items()):
-                gauge.add_metric([s, k], float(v))
-        yield counter
-        yield gauge
-
-
 class Dashboard:
     """An HTTP server in a thread, reading a MonitorCore under its lock."""
 
-    def __init__(self, core, lock, host: str = "127.0.0.1", port: int = 8050):
+    def __init__(self, core, lock, host: str = "127.0.0.1", port: int = 8050, session: str = ""):
         self.core, self.lock = core, lock
         self.registry = CollectorRegistry()
-        self.registry.register(_Collector(core, lock))
+        self.registry.register(Collector(core, lock, session))
+        ProcessCollector(registry=self.registry)  # the monitor's own process_* (CPU, memory, open files)
         dash = self
 
         class Handler(BaseHTTPRequestHandler):

@@ -83,7 +83,7 @@ class Monitor:
             if cfg.http:
                 from tikf_services.monitor.dashboard import Dashboard, parse_http
 
-                self.dash = Dashboard(self.core, self.lock, *parse_http(cfg.http)).start()
+                self.dash = Dashboard(self.core, self.lock, *parse_http(cfg.http), session=cfg.session).start()
                 log.info("monitor: dashboard on http://%s:%d/", *self.dash.address[:2])
             if cfg.foxglove:
                 from tikf_services.monitor.dashboard import parse_http

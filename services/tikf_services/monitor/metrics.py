@@ -1,0 +1,194 @@
+"""The monitor's ``/metrics``: Prometheus' conventions (``promtool check metrics`` passes). Base units in names
+(seconds, metres, ratios 0..1), counters as counters ending ``_total``, latencies and errors as histograms (their
+quantiles are ``histogram_quantile`` away), no type words in names; labels ``session`` and ``trial`` on the trial's
+figures, ``session`` and ``service`` on each service's. Each service's own counters and gauges (its stats) become
+``tikf_service_<name>_total`` and ``tikf_service_<name>`` with their units turned into base units (``age_ms`` →
+``tikf_service_age_seconds``); the process figures the services publish (CPU seconds, resident memory) become
+``tikf_service_process_*``; the monitor's own process metrics are prometheus-client's ``process_*``.
+
+Every family is computed at scrape time from the :class:`~tikf_services.monitor.core.MonitorCore` under its lock;
+the histograms count the trial's samples so far (they restart with each trial, which carries its own label)."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import numpy as np
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+DELAY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
+ERROR_BUCKETS_M = (0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05)
+ESTIMATES = ("now", "commanded", "zoh", "dr")  # the estimator's "now" and what it is compared with
+UNITS = {"ms": ("seconds", 1e3), "us": ("seconds", 1e6), "ns": ("seconds", 1e9), "mm": ("metres", 1e3),
+         "s": ("seconds", 1.0), "m": ("metres", 1.0), "percent": ("ratio", 1e2)}  # a unit: (base unit, divisor)
+PROCESS = {"process_cpu_seconds": "counter", "process_resident_memory_bytes": "gauge"}  # from runtime's stats
+
+
+def histogram(name: str, help_: str, labels: list[str], rows: list[tuple[list[str], np.ndarray]],
+              buckets: tuple[float, ...]) -> HistogramMetricFamily:
+    """A histogram family with one series per ``(label values, observations)`` row (cumulative buckets)."""
+    h = HistogramMetricFamily(name, help_, labels=labels)
+    edges = np.asarray(buckets)
+    for values, obs in rows:
+        obs = np.asarray(obs, np.float64)
+        obs = obs[np.isfinite(obs)]
+        counts = np.searchsorted(np.sort(obs), edges, side="right")
+        pairs = [(repr(float(b)), int(c)) for b, c in zip(edges, counts, strict=True)]
+        h.add_metric(values, pairs + [("+Inf", int(obs.size))], float(obs.sum()))
+    return h
+
+
+def metric_name(raw: str) -> tuple[str, float]:
+    """A service's counter or gauge name as a Prometheus name part in base units, and the divisor to them:
+    ``age_ms`` → (``age_seconds``, 1000); ``Filter-Resets`` → (``filter_resets``, 1); type words dropped."""
+    name = re.sub(r"[^a-z0-9_]+", "_", raw.lower())
+    for word in ("counter", "gauge", "total"):  # the type is the metric's, not its name's
+        name = re.sub(rf"(^|_){word}(?=_|$)", "_", name)
+    name = re.sub(r"_+", "_", name).strip("_") or "unnamed"
+    stem, _, unit = name.rpartition("_")
+    if stem and unit in UNITS:
+        base, factor = UNITS[unit]
+        return f"{stem}_{base}", factor
+    return name, 1.0
+
+
+class Collector:
+    """Prometheus view of a MonitorCore (read under ``lock``) for session ``session``."""
+
+    def __init__(self, core, lock, session: str = ""):
+        self.core, self.lock, self.session = core, lock, session
+
+    def collect(self):
+        with self.lock:
+            snap = self.core.snapshot(time.time_ns())
+            trial = self._trial_families(snap)
+            services = self._service_families(snap)
+        yield from trial
+        yield from services
+
+    # -- the trial's figures ------------------------------------------------------------------------------------
+    def _trial_families(self, snap: dict) -> list:
+        core, lab = self.core, ["session", "trial"]
+        values = [self.session, snap["trial"] or ""]
+        out = []
+
+        def gauge(name, help_, v, scale=1.0):
+            g = GaugeMetricFamily(name, help_, labels=lab)
+            if v is not None:
+                g.add_metric(values, float(v) * scale)
+            out.append(g)
+
+        def counter(name, help_, v):
+            c = CounterMetricFamily(name, help_, labels=lab)
+            c.add_metric(values, float(v or 0))
+            out.append(c)
+
+        info = GaugeMetricFamily("tikf_trial_info", "1 for the trial the monitor follows (its rate and length as "
+                                 "labels)", labels=[*lab, "run", "rate_hz", "samples"])
+        if core.trial is not None:
+            t = core.trial
+            info.add_metric([*values, str(t.run), repr(float(t.rate_hz)), str(t.n_samples)], 1.0)
+        out.append(info)
+        gauge("tikf_trial_progress_ratio", "newest sample received over the samples announced",
+              None if not snap["n_samples"] else (snap["k"] + 1) / snap["n_samples"])
+        counter("tikf_estimates_total", "estimates received this trial", snap["estimates"])
+        counter("tikf_stale_estimates_total", "estimates flagged STALE (the newest measurement too old)",
+                core.stale if core.trial else 0)
+        counter("tikf_late_ticks_total", "estimator ticks that started more than 1 ms after their schedule",
+                snap["late_1ms"])
+        gauge("tikf_stale_alarm", "1 while the newest estimate is STALE", 1.0 if snap["stale_alarm"] else 0.0)
+        gauge("tikf_measurement_age_seconds", "age of the estimator's newest measurement at its newest tick",
+              snap["age_ms"], 1e-3)
+        gauge("tikf_feedback_loss_ratio", "observed loss on the feedback stream (0..1)", snap["loss"])
+        gauge("tikf_feedback_jitter_seconds", "feedback delay standard deviation", snap["jitter_ms"], 1e-3)
+        gauge("tikf_window_fit_ratio", "fit of the estimate over the newest window (1: perfect)",
+              snap["window_fit_percent"], 1e-2)
+        gauge("tikf_coverage_2sigma_ratio", "share of per-axis errors within the estimate's ±2σ",
+              snap["coverage_2sigma"])
+        out += self._accuracy(snap, lab, values)
+        out += self._histograms(lab, values)
+        return out
+
+    def _accuracy(self, snap: dict, lab: list[str], values: list[str]) -> list:
+        """Fit, RMSE and max error of the estimate (``now``) and of each baseline beside it (label ``estimate``)."""
+        fams = {"fit": GaugeMetricFamily("tikf_fit_ratio", "fit of the trial so far (1: perfect)",
+                                         labels=[*lab, "estimate"]),
+                "rmse": GaugeMetricFamily("tikf_rmse_metres", "root mean square position error of the trial so far",
+                                          labels=[*lab, "estimate"]),
+                "max": GaugeMetricFamily("tikf_max_error_metres", "largest position error of the trial so far",
+                                         labels=[*lab, "estimate"])}
+        for est in ESTIMATES:
+            pre = "" if est == "now" else f"{est}_"
+            for fam, key, scale in (("fit", "fit_percent", 1e-2), ("rmse", "rmse_mm", 1e-3),
+                                    ("max", "max_error_mm", 1e-3)):
+                v = snap.get(pre + key)
+                if v is not None:
+                    fams[fam].add_metric([*values, est], float(v) * scale)
+        return list(fams.values())
+
+    def _histograms(self, lab: list[str], values: list[str]) -> list:
+        """Feedback delay, end-to-end latency, measurement age and each estimate's position error, per sample."""
+        core = self.core
+        empty = np.zeros(0)
+        if core.trial is None or core.truth_max < 0:
+            delay = latency = age = empty
+            errors = {e: empty for e in ESTIMATES}
+        else:
+            hi = core.psm_net.max_seq + 1
+            delay = core.psm_net.delay_ms[:hi][core.psm_net.seen[:hi]] * 1e-3
+            idx = core._aligned_idx()
+            latency = (core.est_recv[idx] - core.truth_pub[idx]) * 1e-9
+            e_hi = core.est_max + 1
+            age = core.est_age_ms[:e_hi][core.est_has[:e_hi]] * 1e-3
+            errors = {"now": np.linalg.norm(core.truth_pos[idx] - core.est_pos[idx], axis=1)}
+            for b in ESTIMATES[1:]:
+                truth = core.truth_cmd if b == "commanded" else core.truth_pos
+                errors[b] = np.linalg.norm(truth[idx] - core.other[b][idx], axis=1)
+        return [
+            histogram("tikf_feedback_delay_seconds", "delay of each feedback (PSM) sample, publish to receive", lab,
+                      [(values, delay)], DELAY_BUCKETS_S),
+            histogram("tikf_estimate_latency_seconds", "end to end: sample published by the robot to its estimate "
+                      "received", lab, [(values, latency)], DELAY_BUCKETS_S),
+            histogram("tikf_tick_measurement_age_seconds", "age of the estimator's newest measurement at each tick",
+                      lab, [(values, age)], DELAY_BUCKETS_S),
+            histogram("tikf_position_error_metres", "distance between where the instrument is and each estimate, "
+                      "per sample", [*lab, "estimate"], [([*values, e], errors[e]) for e in ESTIMATES],
+                      ERROR_BUCKETS_M)]
+
+    # -- each service's figures ---------------------------------------------------------------------------------
+    def _service_families(self, snap: dict) -> list:
+        core, lab = self.core, ["session", "service"]
+        alive = GaugeMetricFamily("tikf_service_alive", "1 while the service's liveliness token is present", labels=lab)
+        for s, v in snap["alive"].items():
+            alive.add_metric([self.session, s], 1.0 if v else 0.0)
+        stuck = GaugeMetricFamily("tikf_service_stuck", "1 while the service's token is present but its loop's "
+                                  "heartbeat stands", labels=lab)
+        for s, v in snap["stuck"].items():
+            stuck.add_metric([self.session, s], 1.0 if v else 0.0)
+        beats = CounterMetricFamily("tikf_service_heartbeats_total", "passes of the service's loop (its latest stats)",
+                                    labels=lab)
+        fams: dict[str, object] = {}
+        for s, m in sorted(core.stats.items()):
+            beats.add_metric([self.session, s], float(m.heartbeat))
+            for raw, v in sorted(m.counters.items()):
+                name, factor = metric_name(raw)
+                self._family(fams, f"tikf_service_{name}_total", "counter", raw).add_metric([self.session, s],
+                                                                                           float(v) / factor)
+            for raw, v in sorted(m.gauges.items()):
+                if raw in PROCESS:
+                    full, kind, factor = f"tikf_service_{raw}", PROCESS[raw], 1.0
+                    full += "_total" if kind == "counter" else ""
+                else:
+                    name, factor = metric_name(raw)
+                    full, kind = f"tikf_service_{name}", "gauge"
+                self._family(fams, full, kind, raw).add_metric([self.session, s], float(v) / factor)
+        return [alive, stuck, beats, *fams.values()]
+
+    @staticmethod
+    def _family(fams: dict, name: str, kind: str, raw: str):
+        if name not in fams:
+            cls = CounterMetricFamily if kind == "counter" else GaugeMetricFamily
+            fams[name] = cls(name, f"a service's {raw!r} ({kind} in its stats, base units)",
+                             labels=["session", "service"])
+        return fams[name]
