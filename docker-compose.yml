@@ -106,5 +106,21 @@ services:
       monitor:
         condition: service_started
 
+  # Prometheus beside the demo, only with its profile: `docker compose --profile prometheus up` scrapes the
+  # monitor's /metrics (deploy/prometheus.yml: monitor:8050, the monitor's --http) every 5 s; its page on
+  # http://127.0.0.1:9090/ (e.g. histogram_quantile(0.99, tikf_feedback_delay_seconds_bucket)).
+  prometheus:
+    image: docker.io/prom/prometheus:v2.53.3
+    profiles: ["prometheus"]
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=2d"]
+    volumes:
+      - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on:
+      monitor:
+        condition: service_started
+
 volumes:
   certs:

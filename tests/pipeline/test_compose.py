@@ -18,6 +18,7 @@ from support import ROOT  # noqa: E402
 from tikf_services.launch import TIKF
 
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+PROFILED = {n: COMPOSE["services"].pop(n) for n in [n for n, s in COMPOSE["services"].items() if "profiles" in s]}
 SERVICES = ("router", "surgeon-console", "network-shaper", "patient-robot", "patient-estimator", "monitor")
 CLIENTS = SERVICES[1:]
 
@@ -190,3 +191,15 @@ def test_lowlatency_zenoh_file_loads_and_two_sessions_talk_with_it():
         if client is not None:
             client.close()
         router.close()
+
+
+def test_the_prometheus_profile_scrapes_the_monitor():
+    """Only with its profile, Prometheus runs beside the demo with deploy/prometheus.yml mounted, published on
+    127.0.0.1, and scrapes the monitor's /metrics on the monitor's service name."""
+    prom = PROFILED["prometheus"]
+    assert prom["profiles"] == ["prometheus"] and prom["ports"] == ["127.0.0.1:9090:9090"]
+    src, dst, mode = prom["volumes"][0].split(":")
+    assert (ROOT / src).resolve() == (ROOT / "deploy" / "prometheus.yml").resolve() and mode == "ro"
+    assert f"--config.file={dst}" in prom["command"]
+    job = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())["scrape_configs"][0]
+    assert job["metrics_path"] == "/metrics" and job["static_configs"][0]["targets"][0].startswith("monitor:")

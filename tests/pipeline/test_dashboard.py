@@ -9,16 +9,21 @@ import shutil
 import subprocess
 import threading
 import time
+import urllib.parse
 import urllib.request
 
 import pytest
-from procs import NO_PROMTOOL, PROMTOOL, check_metrics
+import yaml
+from procs import NO_PROMTOOL, PROMTOOL, check_metrics, until
+from support import ROOT
 
 from tikf_services import wire
+from tikf_services.launch import free_port
 from tikf_services.monitor import MonitorCore
 from tikf_services.monitor.dashboard import Dashboard
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+PROMETHEUS = shutil.which("prometheus")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
@@ -80,7 +85,8 @@ def _browser(url, tmp_path, *args):
                     ".ci/run installs it)")
 def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path):
     """Headless chromium loads the page with no external assets, its script polls the monitor and the
-    figures advance between two loads; a screenshot is taken."""
+    figures advance between two loads; each position plot draws truth, estimate, zoh and commanded with a legend on a
+    time axis in seconds, the x error plot its ±2σ band, and the measurement age shows; a screenshot is taken."""
     first = _browser(live_dashboard, tmp_path, "--dump-dom").stdout
     time.sleep(1.0)
     second = _browser(live_dashboard, tmp_path, "--dump-dom").stdout
@@ -91,6 +97,20 @@ def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path)
     fit = float(re.search(r'<b id="fit">([\d.]+)</b>', second).group(1))
     assert 90 < fit < 100
     assert "http://" not in first.replace(live_dashboard, "") and "https://" not in first
+    # truth, the estimate, zoh and commanded drawn on each position plot with a legend, the ±2σ band on the x error
+    # plot, the measurement age, and a time axis in seconds (round ticks, increasing)
+    for axis in ("px", "py", "pz"):
+        canvas = re.search(rf'<canvas id="{axis}"[^>]*>', second).group(0)
+        assert re.search(r'data-series="truth commanded zoh est"', canvas), canvas
+        assert 'data-xlabel="trial time (s)"' in canvas
+        ticks = [float(v) for v in re.search(r'data-xticks="([^"]+)"', canvas).group(1).split()]
+        assert len(ticks) >= 3 and ticks == sorted(ticks) and ticks[-1] - ticks[0] >= 1.0, ticks
+    assert re.search(r'<canvas id="pdev"[^>]*data-band="\d{2,}"', second)
+    assert re.search(r'<canvas id="perr"[^>]*data-series="zoh_err err"', second)
+    assert re.search(r'<canvas id="pdel"[^>]*data-series="delay age"', second)
+    legend = re.findall(r'data-series="(\w+)"><svg', second)
+    assert {"truth", "est", "band", "zoh", "commanded", "err", "zoh_err", "age"} <= set(legend), legend
+    assert 7.0 <= float(re.search(r'<b id="age">([\d.]+)</b>', second).group(1)) <= 11.0
     shot = tmp_path / "dashboard.png"
     p = _browser(live_dashboard, tmp_path, "--window-size=1400,1000", f"--screenshot={shot}")
     assert p.returncode == 0 and shot.stat().st_size > 20_000
@@ -138,6 +158,42 @@ def test_metrics_pass_the_official_linter(live_dashboard):
     ``_total`` and no name carries ms, mm, counter or gauge."""
     time.sleep(0.8)
     check_metrics(urllib.request.urlopen(live_dashboard + "metrics", timeout=5).read().decode())
+
+
+@pytest.mark.skipif(PROMETHEUS is None, reason="Debian's prometheus is not installed (apt-get install prometheus; "
+                    ".ci/run installs it)")
+def test_prometheus_scrapes_the_dashboard_with_the_repos_config(live_dashboard, tmp_path):
+    """Prometheus itself, run with deploy/prometheus.yml (its target pointed at a live dashboard, a 1-s interval),
+    scrapes /metrics: the target is up, the estimate's fit and zoh's are queryable and the median feedback delay
+    from the histogram lies in the 7-ms samples' bucket."""
+    cfg = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    cfg["global"]["scrape_interval"] = "1s"
+    cfg["scrape_configs"][0]["static_configs"][0]["targets"] = [live_dashboard.split("/")[2]]
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg))
+    port = free_port()
+    with open(tmp_path / "prometheus.log", "wb") as log:
+        proc = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+                                 f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}"],
+                                stdout=log, stderr=subprocess.STDOUT)
+
+    def query(expr: str) -> list:
+        url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
+        try:
+            return json.loads(urllib.request.urlopen(url, timeout=5).read())["data"]["result"]
+        except (OSError, ValueError, KeyError):
+            return []
+
+    try:
+        fit = 'tikf_fit_ratio{job="tikf-monitor",session="demo",trial="T1",estimate="%s"}'
+        until(lambda: query(fit % "zoh"), 60, (tmp_path / "prometheus.log").read_text()[-2000:], every_s=0.5)
+        assert query('up{job="tikf-monitor"}')[0]["value"][1] == "1"
+        now, zoh = (float(query(fit % e)[0]["value"][1]) for e in ("now", "zoh"))
+        assert 0.9 < now < 1 and zoh < now
+        median = float(query("histogram_quantile(0.5, tikf_feedback_delay_seconds_bucket)")[0]["value"][1])
+        assert 0.005 < median <= 0.01
+    finally:
+        proc.terminate()
+        proc.wait(10)
 
 
 def test_service_names_become_base_units():

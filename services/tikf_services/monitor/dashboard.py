@@ -24,11 +24,13 @@ SERIES_N = 600  # samples of each plotted series (20 s at 30 Hz)
 
 def series(core, n: int = SERIES_N) -> dict:
     """The newest ``n`` ticks: time (s), truth (where the instrument is), the estimate ``now`` with its ±2σ band,
-    ``commanded`` and zoh (mm), the errors of now and zoh (mm), the feedback delay (ms)."""
+    ``commanded`` and zoh (mm), the errors of now and zoh (mm: distances, and per axis signed, with the estimate's
+    2σ per axis), the feedback delay and the age of the estimator's newest measurement at each tick (ms)."""
     empty = [[], [], []]
     if core.trial is None or core.truth_max < 0:
         return {"step": [], "t_s": [], "truth": empty, "est": empty, "lo": empty, "hi": empty, "commanded": empty,
-                "zoh": empty, "err": [], "zoh_err": [], "delay": []}
+                "zoh": empty, "err": [], "zoh_err": [], "delay": [], "age": [], "dev": empty, "zoh_dev": empty,
+                "two_sigma": empty}
     hi = max(core.truth_max, core.est_max) + 1
     lo = max(0, hi - n)
     idx = np.arange(lo, hi)
@@ -40,6 +42,7 @@ def series(core, n: int = SERIES_N) -> dict:
     z = np.where(est_has, core.other["zoh"][lo:hi] * 1000, np.nan)
     c = np.where(est_has, core.other["commanded"][lo:hi] * 1000, np.nan)
     d = np.where(core.psm_net.seen[lo:hi], core.psm_net.delay_ms[lo:hi], np.nan)
+    age = np.where(core.est_has[lo:hi], core.est_age_ms[lo:hi], np.nan)
 
     def clean(a):
         return [None if not np.isfinite(v) else round(float(v), 4) for v in a]
@@ -48,7 +51,8 @@ def series(core, n: int = SERIES_N) -> dict:
     return {"step": idx.tolist(), "rate_hz": core.trial.rate_hz, "t_s": clean(idx / core.trial.rate_hz),
             "truth": axes(t), "est": axes(e), "lo": axes(e - band), "hi": axes(e + band), "commanded": axes(c),
             "zoh": axes(z), "err": clean(np.where(both, np.linalg.norm(t - e, axis=1), np.nan)),
-            "zoh_err": clean(np.where(both, np.linalg.norm(t - z, axis=1), np.nan)), "delay": clean(d)}
+            "zoh_err": clean(np.where(both, np.linalg.norm(t - z, axis=1), np.nan)), "delay": clean(d),
+            "age": clean(age), "dev": axes(e - t), "zoh_dev": axes(z - t), "two_sigma": axes(band)}
 
 
 class Dashboard:
