@@ -107,7 +107,7 @@ def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path)
         assert len(ticks) >= 3 and ticks == sorted(ticks) and ticks[-1] - ticks[0] >= 1.0, ticks
     assert re.search(r'<canvas id="pdev"[^>]*data-band="\d{2,}"', second)
     assert re.search(r'<canvas id="perr"[^>]*data-series="zoh_err err"', second)
-    assert re.search(r'<canvas id="pdel"[^>]*data-series="delay age"', second)
+    assert re.search(r'<canvas id="pdel"[^>]*data-series="age delay"', second)
     legend = re.findall(r'data-series="(\w+)"><svg', second)
     assert {"truth", "est", "band", "zoh", "commanded", "err", "zoh_err", "age"} <= set(legend), legend
     assert 7.0 <= float(re.search(r'<b id="age">([\d.]+)</b>', second).group(1)) <= 11.0
