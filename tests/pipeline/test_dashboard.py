@@ -196,6 +196,56 @@ def test_prometheus_scrapes_the_dashboard_with_the_repos_config(live_dashboard, 
         proc.wait(10)
 
 
+def test_histograms_count_each_sample_once_as_it_comes():
+    """A Hist counts values into inclusive upper bounds and skips non-finite ones; the monitor's position-error and
+    feedback-delay histograms in /metrics agree with the distances and delays computed from its per-sample arrays."""
+    import numpy as np
+    from prometheus_client import CollectorRegistry, generate_latest
+
+    from tikf_services.monitor.core import Hist
+    from tikf_services.monitor.metrics import Collector
+
+    h = Hist((1.0, 2.0))
+    for v in (0.5, 1.0, 1.5, 3.0, float("nan")):
+        h.add(v)
+    assert h.cumulative() == [(1.0, 2), (2.0, 3)] and h.n == 4 and h.sum == 6.0
+
+    core, lock = MonitorCore(), threading.RLock()
+    t0 = time.time_ns()
+    core.on_control(wire.TrialControl(session="demo", event="start", trial="T", rate_hz=100.0, n_samples=400,
+                                      start_time_ns=t0, publish_time_ns=t0), t0)
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        t = t0 + k * 10_000_000
+        psm = [0.0] * 38
+        psm[19:22] = rng.normal(0, 0.01, 3).tolist()
+        common = dict(session="demo", seq=k, sample_time_ns=k * 10_000_000, publish_time_ns=t)
+        core.on_truth(wire.Truth(**common, command_seq=k, psm=psm, psm_commanded=psm), t)
+        if k % 4:
+            delay = int(rng.uniform(1e6, 60e6))
+            core.on_net_psm(wire.PsmSample(**common, command_seq=k, psm=psm), t + delay)
+        y = (np.array(psm[19:22]) + rng.normal(0, 0.002, 3)).tolist()
+        core.on_estimate(wire.Estimate(**common, step=k, filter="tikf", pos=y, var=[1e-6] * 3, commanded_pos=y,
+                                       commanded_var=[1e-6] * 3, zoh_pos=psm[19:22], dr_pos=y, age_ms=5.0,
+                                       trial="T"), t + 2_000_000)
+    registry = CollectorRegistry()
+    registry.register(Collector(core, lock, "demo"))
+    text = generate_latest(registry).decode()
+
+    def bucket(name, le, extra=""):
+        pat = rf'^{name}_bucket\{{{extra}le="{re.escape(le)}",session="demo",trial="T"\}} (\S+)$'
+        return float(re.search(pat, text, re.M).group(1))
+
+    idx = np.flatnonzero(core.truth_has & core.est_has)
+    err = np.linalg.norm(core.truth_pos[idx] - core.est_pos[idx], axis=1)
+    for le in ("0.001", "0.003", "0.005"):
+        assert bucket("tikf_position_error_metres", le, 'estimate="now",') == int((err <= float(le)).sum())
+    delays = core.psm_net.delay_ms[core.psm_net.seen] / 1e3
+    for le in ("0.01", "0.035"):
+        assert bucket("tikf_feedback_delay_seconds", le) == int((delays <= float(le)).sum())
+    assert bucket("tikf_feedback_delay_seconds", "+Inf") == delays.size == 225
+
+
 def test_service_names_become_base_units():
     """A service's counter and gauge names become Prometheus name parts in base units with the divisor to them, and
     lose type words."""

@@ -13,6 +13,7 @@ heartbeat stands (or whose stats stop) for ``stuck_after_s`` while its livelines
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import time
@@ -36,6 +37,9 @@ LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many
 LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
 ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position in the 38 PSM values
 EXPECT = [s for s in wire.SERVICES if s != "router"]
+# the histograms' bucket bounds (Prometheus ``le``): delays, latencies and measurement ages (s); position errors (m)
+DELAY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
+ERROR_BUCKETS_M = (0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05)
 
 
 class MonitorLimits(Window):
@@ -95,6 +99,30 @@ def _dist(v: np.ndarray) -> dict:
             "std": _num(v.std())}
 
 
+class Hist:
+    """A histogram kept as observations come, O(log buckets) each: counts per bucket (upper bounds ``edges``,
+    inclusive; the last bucket lies above them), their number and sum. Non-finite values are not counted."""
+
+    def __init__(self, edges: tuple[float, ...]):
+        self.edges = tuple(edges)
+        self.counts = [0] * (len(self.edges) + 1)
+        self.n, self.sum = 0, 0.0
+
+    def add(self, v: float) -> None:
+        if math.isfinite(v):
+            self.counts[bisect.bisect_left(self.edges, v)] += 1
+            self.n += 1
+            self.sum += v
+
+    def cumulative(self) -> list[tuple[float, int]]:
+        """(upper bound, observations ≤ it) per bound, as Prometheus' buckets (``+Inf`` is ``n``)."""
+        out, c = [], 0
+        for edge, k in zip(self.edges, self.counts, strict=False):
+            c += k
+            out.append((edge, c))
+        return out
+
+
 class _Stream:
     """What arrived of one impaired stream: which seqs, first-arrival delay, reorders, duplicates."""
 
@@ -104,6 +132,7 @@ class _Stream:
         self.received = self.distinct = self.reordered = self.duplicates = self.out_of_range = 0
         self.max_seq = -1
         self.max_delay_ns = 0
+        self.delay_hist = Hist(DELAY_BUCKETS_S)  # first-arrival delays (s)
 
     def grow(self, n: int) -> None:
         self.seen, self.delay_ms = _grown(self.seen, n), _grown(self.delay_ms, n)
@@ -123,6 +152,7 @@ class _Stream:
         self.seen[seq] = True
         self.distinct += 1
         self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
+        self.delay_hist.add((recv_ns - publish_ns) / 1e9)
         self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
         return True
 
@@ -150,6 +180,7 @@ class _Scored:
         self.n, self.sum, self.sum2, self.sse, self.emax = 0, np.zeros(3), np.zeros(3), np.zeros(3), 0.0
         self.hits = self.axes = 0  # per-axis errors within ±2σ, axes scored (estimates with a variance)
         self.nees_sum = 0.0
+        self.hist = Hist(ERROR_BUCKETS_M)  # distances to the truth (m)
 
     def add(self, y: np.ndarray, yhat: np.ndarray, var=None) -> None:
         d2 = (y - yhat) ** 2
@@ -157,7 +188,9 @@ class _Scored:
         self.sum += y
         self.sum2 += y * y
         self.sse += d2
-        self.emax = max(self.emax, float(np.sqrt(d2.sum())))
+        err = float(np.sqrt(d2.sum()))
+        self.emax = max(self.emax, err)
+        self.hist.add(err)
         if var is not None:
             v = np.asarray(var)
             self.hits += int(np.count_nonzero(d2 <= 4.0 * v))
@@ -235,6 +268,8 @@ class MonitorCore:
         self.est_recv = np.zeros(0, np.int64)
         self.est_has = np.zeros(0, bool)
         self.est_age_ms = np.zeros(0)  # the age of the estimator's newest measurement at each tick
+        self.age_hist = Hist(DELAY_BUCKETS_S)  # those ages (s), per estimate
+        self.latency_hist = Hist(DELAY_BUCKETS_S)  # robot's sample published → its estimate received (s)
         self.est_max = -1
         self.other = {b: np.zeros((0, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
         self.scored = {b: _Scored(0) for b in ("now", *BASELINES)}  # running sums (their arrays are the ones above)
@@ -389,6 +424,7 @@ class MonitorCore:
             self.other[b][e.step] = v
         self.est_recv[e.step] = recv_ns
         self.est_age_ms[e.step] = e.age_ms
+        self.age_hist.add(e.age_ms / 1e3)
         self.est_has[e.step] = True
         self.est_max = max(self.est_max, e.step)
         if self.truth_has[e.step]:
@@ -412,6 +448,7 @@ class MonitorCore:
     def _align(self, k: int) -> None:
         """Tick k has its truth and its estimate: score now (with its variance) and the others."""
         self.al_max = max(self.al_max, k)
+        self.latency_hist.add((int(self.est_recv[k]) - int(self.truth_pub[k])) / 1e9)
         y = self.truth_pos[k]
         self.scored["now"].add(y, self.est_pos[k], self.est_var[k])
         self.scored["commanded"].add(self.truth_cmd[k], self.other["commanded"][k])

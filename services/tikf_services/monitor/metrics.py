@@ -6,36 +6,31 @@ figures, ``session`` and ``service`` on each service's. Each service's own count
 ``tikf_service_age_seconds``); the process figures the services publish (CPU seconds, resident memory) become
 ``tikf_service_process_*``; the monitor's own process metrics are prometheus-client's ``process_*``.
 
-Every family is computed at scrape time from the :class:`~tikf_services.monitor.core.MonitorCore` under its lock;
-the histograms count the trial's samples so far (they restart with each trial, which carries its own label)."""
+Every family is read at scrape time from the :class:`~tikf_services.monitor.core.MonitorCore` under its lock, in
+O(services + buckets); the histograms are the core's, counted as the samples came (they restart with each trial,
+which carries its own label)."""
 
 from __future__ import annotations
 
 import re
 import time
 
-import numpy as np
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-DELAY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
-ERROR_BUCKETS_M = (0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05)
+from tikf_services.monitor.core import Hist
+
 ESTIMATES = ("now", "commanded", "zoh", "dr")  # the estimator's "now" and what it is compared with
 UNITS = {"ms": ("seconds", 1e3), "us": ("seconds", 1e6), "ns": ("seconds", 1e9), "mm": ("metres", 1e3),
          "s": ("seconds", 1.0), "m": ("metres", 1.0), "percent": ("ratio", 1e2)}  # a unit: (base unit, divisor)
 PROCESS = {"process_cpu_seconds": "counter", "process_resident_memory_bytes": "gauge"}  # from runtime's stats
 
 
-def histogram(name: str, help_: str, labels: list[str], rows: list[tuple[list[str], np.ndarray]],
-              buckets: tuple[float, ...]) -> HistogramMetricFamily:
-    """A histogram family with one series per ``(label values, observations)`` row (cumulative buckets)."""
+def histogram(name: str, help_: str, labels: list[str], rows: list[tuple[list[str], Hist]]) -> HistogramMetricFamily:
+    """A histogram family with one series per ``(label values, Hist)`` row."""
     h = HistogramMetricFamily(name, help_, labels=labels)
-    edges = np.asarray(buckets)
-    for values, obs in rows:
-        obs = np.asarray(obs, np.float64)
-        obs = obs[np.isfinite(obs)]
-        counts = np.searchsorted(np.sort(obs), edges, side="right")
-        pairs = [(repr(float(b)), int(c)) for b, c in zip(edges, counts, strict=True)]
-        h.add_metric(values, pairs + [("+Inf", int(obs.size))], float(obs.sum()))
+    for values, hist in rows:
+        pairs = [(repr(float(edge)), c) for edge, c in hist.cumulative()]
+        h.add_metric(values, pairs + [("+Inf", hist.n)], hist.sum)
     return h
 
 
@@ -128,33 +123,18 @@ class Collector:
         return list(fams.values())
 
     def _histograms(self, lab: list[str], values: list[str]) -> list:
-        """Feedback delay, end-to-end latency, measurement age and each estimate's position error, per sample."""
+        """Feedback delay, end-to-end latency, measurement age and each estimate's position error, per sample: the
+        core's histograms, kept as samples come (a scrape costs O(buckets), whatever the trial's length)."""
         core = self.core
-        empty = np.zeros(0)
-        if core.trial is None or core.truth_max < 0:
-            delay = latency = age = empty
-            errors = {e: empty for e in ESTIMATES}
-        else:
-            hi = core.psm_net.max_seq + 1
-            delay = core.psm_net.delay_ms[:hi][core.psm_net.seen[:hi]] * 1e-3
-            idx = core._aligned_idx()
-            latency = (core.est_recv[idx] - core.truth_pub[idx]) * 1e-9
-            e_hi = core.est_max + 1
-            age = core.est_age_ms[:e_hi][core.est_has[:e_hi]] * 1e-3
-            errors = {"now": np.linalg.norm(core.truth_pos[idx] - core.est_pos[idx], axis=1)}
-            for b in ESTIMATES[1:]:
-                truth = core.truth_cmd if b == "commanded" else core.truth_pos
-                errors[b] = np.linalg.norm(truth[idx] - core.other[b][idx], axis=1)
         return [
             histogram("tikf_feedback_delay_seconds", "delay of each feedback (PSM) sample, publish to receive", lab,
-                      [(values, delay)], DELAY_BUCKETS_S),
+                      [(values, core.psm_net.delay_hist)]),
             histogram("tikf_estimate_latency_seconds", "end to end: sample published by the robot to its estimate "
-                      "received", lab, [(values, latency)], DELAY_BUCKETS_S),
+                      "received", lab, [(values, core.latency_hist)]),
             histogram("tikf_tick_measurement_age_seconds", "age of the estimator's newest measurement at each tick",
-                      lab, [(values, age)], DELAY_BUCKETS_S),
+                      lab, [(values, core.age_hist)]),
             histogram("tikf_position_error_metres", "distance between where the instrument is and each estimate, "
-                      "per sample", [*lab, "estimate"], [([*values, e], errors[e]) for e in ESTIMATES],
-                      ERROR_BUCKETS_M)]
+                      "per sample", [*lab, "estimate"], [([*values, e], core.scored[e].hist) for e in ESTIMATES])]
 
     # -- each service's figures ---------------------------------------------------------------------------------
     def _service_families(self, snap: dict) -> list:
