@@ -4,6 +4,8 @@
 - one full garbage collection of what a service process holds after start (numba, scipy, Zenoh, pydantic);
 - one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate);
 - how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns);
+- after a killed router restarts, how soon two services' sessions deliver again (tikf's ``reconnect_max_ms``
+  against Zenoh's default retry); alone: ``python benchmarks/micro.py reconnect``;
 - the monitor's Foxglove views of one tick (a truth and an estimate → eight Foxglove messages, with --record or
   --foxglove); alone: ``python benchmarks/micro.py foxglove``.
 """
@@ -155,9 +157,67 @@ def foxglove_tick_us(n: int = 3000) -> float:
     return (time.process_time() - t) / n * 1e6
 
 
+def reconnect_s(reconnect_max_ms: float | None, outage_s: float = 1.0, timeout_s: float = 20.0) -> float:
+    """Seconds from a killed router's restart (after ``outage_s``) to the first sample delivered between two client
+    sessions of a service's configuration (``reconnect_max_ms``; None: Zenoh's default retry)."""
+    import zenoh
+
+    from tikf_services.config import ServiceConfig, to_zenoh
+    from tikf_services.launch import Children, free_port
+    from tikf_services.router import RouterConfig
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    kids = Children()
+    got: list[float] = []
+
+    def client():
+        zc = to_zenoh(ServiceConfig(connect=[ep], **({} if reconnect_max_ms is None else
+                                                      {"reconnect_max_ms": reconnect_max_ms})))
+        if reconnect_max_ms is None:  # back to Zenoh's own default
+            zc.insert_json5("connect/retry", '{"period_init_ms": 1000, "period_max_ms": 4000, '
+                                             '"period_increase_factor": 2}')
+        return zenoh.open(zc)
+
+    try:
+        kids.start("router", "router", RouterConfig(listen=[ep]))
+        deadline = time.monotonic() + timeout_s
+        a = b = None
+        while a is None and time.monotonic() < deadline:
+            try:
+                a, b = client(), client()
+            except zenoh.ZError:
+                time.sleep(0.1)
+        sub = b.declare_subscriber("bench/reconnect", lambda _s: got.append(time.monotonic()))
+        pub = a.declare_publisher("bench/reconnect")
+        while not got and time.monotonic() < deadline:
+            pub.put(PAYLOAD)
+            time.sleep(0.01)
+        kids.procs["router"].kill()
+        kids.procs["router"].wait()
+        time.sleep(outage_s)
+        got.clear()
+        t0 = time.monotonic()
+        kids.start("router-again", "router", RouterConfig(listen=[ep]))
+        while not got and time.monotonic() < t0 + timeout_s:
+            pub.put(PAYLOAD)
+            time.sleep(0.01)
+        sub.undeclare()
+        a.close()
+        b.close()
+        return got[0] - t0 if got else float("nan")
+    finally:
+        kids.stop_all(3.0)
+
+
 def main() -> int:
     if sys.argv[1:] == ["foxglove"]:
         print(f"foxglove_view_tick_us {foxglove_tick_us():8.2f}")
+        return 0
+    if sys.argv[1:] == ["reconnect"]:  # tikf's reconnect_max_ms default against Zenoh's own retry
+        for label, ms in (("tikf (reconnect_max_ms 500)", 500.0), ("Zenoh default (1 s, doubling to 4 s)", None)):
+            runs = [reconnect_s(ms) for _ in range(3)]
+            print(f"router restarted after a 1-s outage, first delivery: {label}: "
+                  + ", ".join(f"{r:.2f}" for r in runs) + " s")
         return 0
     res = {**put_costs(), "full_gc_ms": gc_pause_ms(), "estimator_tick_us": tick_us(),
            "timer_wake_late_us": timer_late_us(), "foxglove_view_tick_us": foxglove_tick_us()}

@@ -185,6 +185,9 @@ class ServiceConfig(Settings):
     zenoh_config: str | None = Field(None, description="a Zenoh JSON5 config file (applied first)")
     stats_period_s: float = Field(1.0, gt=0, le=60, description="how often counters are published")
     connect_timeout_s: float = Field(10.0, ge=0, le=600, description="how long to wait for the router at start")
+    reconnect_max_ms: float = Field(500.0, ge=10, le=60_000, description="after losing the router, retry at most "
+                                    "this far apart (from 100 ms, doubling); Zenoh's default backs off to 4 s, so "
+                                    "a restarted router was reached about 2 s late")
     log_level: str = Field("info", pattern=r"^(debug|info|warning|error)$")
     rt_priority: int = Field(0, ge=0, le=99, description="run the service's real-time loop under SCHED_FIFO at "
                              "this priority (1–99; 0: normal scheduling). Needs root or CAP_SYS_NICE")
@@ -292,4 +295,7 @@ def to_zenoh(cfg: ServiceConfig):
     if cfg.connect and (not cfg.zenoh_config or "connect" in explicit):
         zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     zc.insert_json5("scouting/multicast/enabled", "false")
+    init_ms = min(100, int(cfg.reconnect_max_ms))
+    zc.insert_json5("connect/retry", json.dumps({"period_init_ms": init_ms, "period_max_ms": int(cfg.reconnect_max_ms),
+                                                 "period_increase_factor": 2}))
     return zc

@@ -290,3 +290,18 @@ def test_wake_lateness_learns_the_mean_lateness_within_its_bounds():
     off = WakeLateness(cap_ns=0)
     off.observe(200_000)
     assert off.ns == 0, "--wake-early-us 0 must keep sleeping until the release"
+
+
+def test_the_zenoh_config_retries_a_lost_router_within_reconnect_max_ms(tmp_path):
+    """A service's Zenoh config retries the router from 100 ms up to ``reconnect_max_ms`` (default 500), also over a
+    Zenoh file, and the flag sets it."""
+    import json
+
+    from tikf_services.config import ServiceConfig, to_zenoh
+
+    retry = json.loads(to_zenoh(ServiceConfig()).get_json("connect/retry"))
+    assert retry == {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
+    f = tmp_path / "z.json5"
+    f.write_text('{connect: {retry: {period_init_ms: 1000, period_max_ms: 4000, period_increase_factor: 2}}}')
+    cfg = resolve(ShaperConfig, _args(ShaperConfig, ["--zenoh-config", str(f), "--reconnect-max-ms", "50"]), env={})
+    assert json.loads(to_zenoh(cfg).get_json("connect/retry"))["period_max_ms"] == 50
