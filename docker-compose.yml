@@ -2,10 +2,18 @@
 # Surgeon side: surgeon-console (the commands) and patient-estimator (the master is local); patient side:
 # patient-robot; network-shaper between them (--profile two-way impairs the commands too).
 #   docker compose up --build      (the monitor's report appears in ./tikf-out/compose/report.md)
+#   podman-compose up -d           (README "docker compose": the image built with podman first)
 # Secured: the one-shot `certs` service makes a CA, one certificate per role (SANs DNS:router, IP:127.0.0.1,
 # DNS:localhost) and each role's Zenoh file (mutual TLS; the router's with the default-deny ACL) into the `certs`
 # volume; every other service starts after it, mounts the volume read-only and dials tls/router:7447. A new volume
 # keeps the CA across runs (`docker compose down -v` removes it).
+# In order: each service's healthcheck is `tikf health <service>` (its liveliness token, which it declares once it
+# takes its input), each waits for what it needs to be healthy (`service_healthy`), and the console announces its
+# trial only once every service is ready (--wait-for; podman-compose 1.0 ignores depends_on conditions, so this is
+# what orders the trial there).
+# Published on 127.0.0.1 only: the router (7447, an outside Zenoh client with a certificate of the CA) and the
+# monitor's dashboard with /metrics and /api/report (8050). TIKF_ROUTER_PORT, TIKF_DASHBOARD_PORT and TIKF_OUT (the
+# report folder on the host) change them.
 x-tikf: &tikf
   image: tikf:latest
   restart: unless-stopped
@@ -15,11 +23,19 @@ x-tikf: &tikf
   volumes:
     - certs:/certs:ro
 
-x-after-certs: &after-certs
+# `tikf health` asks the router within 2 s; a service is given 120 s to become ready (the estimator compiles its
+# kernels first when numba's cache, made in the image, was made on another CPU)
+x-health: &health
+  interval: 3s
+  timeout: 10s
+  retries: 3
+  start_period: 120s
+
+x-after-router: &after-router
   certs:
     condition: service_completed_successfully
   router:
-    condition: service_started
+    condition: service_healthy
 
 services:
   certs:
@@ -46,8 +62,13 @@ services:
       TIKF_SESSION: demo
       TIKF_LISTEN: tls/0.0.0.0:7447
       TIKF_ZENOH_CONFIG: /certs/router.json5
+    # asked as the operator role (a client that may read liveliness) through the router's own listener
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "router", "--zenoh-config", "/certs/operator.json5",
+             "--connect", "tls/127.0.0.1:7447"]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${TIKF_ROUTER_PORT:-7447}:7447"
     depends_on:
       certs:
         condition: service_completed_successfully
@@ -58,7 +79,10 @@ services:
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/network-shaper.json5
-    depends_on: *after-certs
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "network-shaper"]
+    depends_on: *after-router
 
   patient-robot:
     <<: *tikf
@@ -66,7 +90,10 @@ services:
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/patient-robot.json5
-    depends_on: *after-certs
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "patient-robot"]
+    depends_on: *after-router
 
   patient-estimator:
     <<: *tikf
@@ -74,37 +101,53 @@ services:
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/patient-estimator.json5
-    depends_on: *after-certs
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "patient-estimator"]
+    depends_on: *after-router
 
   monitor:
     <<: *tikf
-    command: ["monitor", "--report-dir", "/out", "--no-display"]
+    # the report folder is writable whoever made it on the host (root, say, when compose creates it): started as
+    # root, deploy/tikf-writable gives it to user tikf if tikf cannot write it, then runs the monitor as tikf
+    user: root
+    entrypoint: ["tikf-writable", "/out", "tikf"]
+    command: ["monitor", "--report-dir", "/out", "--no-display", "--http", "0.0.0.0:8050"]
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/monitor.json5
     volumes:
       - certs:/certs:ro
-      - ./tikf-out/compose:/out
-    depends_on: *after-certs
+      - ${TIKF_OUT:-./tikf-out/compose}:/out
+    ports:
+      - "127.0.0.1:${TIKF_DASHBOARD_PORT:-8050}:8050"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "monitor"]
+    depends_on: *after-router
 
   surgeon-console:
     <<: *tikf
-    # waits 5 s after announcing the trial so that every service has subscribed; plays the trial once
-    command: ["surgeon-console", "--lead-s", "5"]
+    # announces the trial once the four services are ready, sample 0 a second later; plays the trial once
+    command: ["surgeon-console", "--wait-for", "network-shaper,patient-robot,patient-estimator,monitor",
+              "--lead-s", "1"]
     restart: "no"
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/surgeon-console.json5
+    healthcheck:
+      <<: *health
+      test: ["CMD", "tikf", "health", "surgeon-console"]
     depends_on:
-      <<: *after-certs
+      <<: *after-router
       network-shaper:
-        condition: service_started
+        condition: service_healthy
       patient-robot:
-        condition: service_started
+        condition: service_healthy
       patient-estimator:
-        condition: service_started
+        condition: service_healthy
       monitor:
-        condition: service_started
+        condition: service_healthy
 
   # Prometheus beside the demo, only with its profile: `docker compose --profile prometheus up` scrapes the
   # monitor's /metrics (deploy/prometheus.yml: monitor:8050, the monitor's --http) every 5 s; its page on

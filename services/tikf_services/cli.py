@@ -71,6 +71,7 @@ DELEGATED = {
     "soak": ("tikf_services.tools.soak", "looped trials through the real pipeline: memory, latency, accounting"),
     "replay": ("tikf_services.tools.replay", "republish an MCAP recording into a live pipeline"),
     "report": ("tikf_services.tools.report", "recompute the monitor's report from an MCAP recording"),
+    "health": ("tikf_services.tools.health", "whether services are ready (their liveliness): a healthcheck"),
     "certs": ("tikf_services.security", "make certificates and secured Zenoh configs (make-certs, write-configs)"),
     "router": ("tikf_services.router", "service: the Zenoh router"),
     "surgeon-console": ("tikf_services.surgeon_console", "service: the master's samples and trial announcements"),

@@ -239,6 +239,8 @@ def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
         help_ = ((f.description or "") + (f" ({'; '.join(notes)})" if notes else "")).replace("%", "%%")
         kw: dict[str, Any] = {"help": help_}
         if name in model.POSITIONAL:
+            if _is_list(f.annotation):
+                kw["nargs"] = "+" if f.is_required() else "*"
             parser.add_argument(name, metavar=flag_names(model, name)[0], **kw)
             continue
         if f.annotation is bool:

@@ -22,9 +22,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from tikf.errors import TikfError
-from tikf_services import wire
 from tikf_services.config import ENV_PREFIX, ServiceConfig, Settings
-from tikf_services.runtime import open_session
+from tikf_services.runtime import open_session, wait_for_services
 
 TIKF = (sys.executable, "-m", "tikf_services.cli")  # the tikf command, run by this interpreter
 
@@ -157,17 +156,7 @@ def wait_alive(endpoint: str, session: str, names, timeout_s: float, check: Call
     cfg = ServiceConfig(session=session, connect=[endpoint], connect_timeout_s=timeout_s, zenoh_config=zenoh_config)
     s = open_session(cfg)
     try:
-        deadline = time.monotonic() + timeout_s
-        prefix = wire.key(session, wire.ALIVE) + "/"
-        while True:
-            alive = {str(r.ok.key_expr)[len(prefix):] for r in s.liveliness().get(prefix + "*", timeout=1.0) if r.ok}
-            if set(names) <= alive:
-                return
-            if check is not None:
-                check()
-            if time.monotonic() > deadline:
-                raise TikfError(f"services not up after {timeout_s:g} s: {sorted(set(names) - alive)}")
-            time.sleep(0.1)
+        wait_for_services(s, session, names, timeout_s, check)
     finally:
         s.close()
 

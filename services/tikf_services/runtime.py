@@ -186,14 +186,47 @@ def set_realtime(priority: int) -> str:
 IDLE_SLICE_NS = 100_000_000  # a loop waiting longer than this wakes every so often to beat and publish its stats
 
 
+def alive_services(session, session_name: str, timeout_s: float = 1.0) -> set[str]:
+    """The names of the services of ``session_name`` whose liveliness token the network holds now (one
+    liveliness query through ``session``, answered within ``timeout_s``)."""
+    prefix = wire.key(session_name, wire.ALIVE) + "/"
+    return {str(r.ok.key_expr)[len(prefix):] for r in session.liveliness().get(prefix + "*", timeout=timeout_s)
+            if r.ok}
+
+
+def wait_for_services(session, session_name: str, names, timeout_s: float, check: Callable[[], None] | None = None,
+                      stop: Stopper | None = None) -> float:
+    """Wait until every service in ``names`` holds its liveliness token (a service declares it once it is ready:
+    its subscriptions made, its kernels compiled); returns the seconds waited. ``check`` runs between polls (to
+    fail fast); still missing after ``timeout_s`` is a TikfError naming them; ``stop`` set: returns at once."""
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
+    want = set(names)
+    while True:
+        alive = alive_services(session, session_name)
+        if want <= alive or (stop is not None and stop.is_set()):
+            return time.monotonic() - t0
+        if check is not None:
+            check()
+        if time.monotonic() > deadline:
+            raise TikfError(f"services not ready after {timeout_s:g} s: {', '.join(sorted(want - alive))} "
+                            f"(no liveliness token in session {session_name})")
+        if stop is not None:
+            stop.wait(0.1)
+        else:
+            time.sleep(0.1)
+
+
 class Service:
     """A service's shared runtime: session, liveliness token, counters, periodic stats, heartbeat.
 
+    The liveliness token says the service is ready: made at once, or with ``ready=False`` by :meth:`ready`, which
+    a service calls once its subscriptions exist (so that whoever waits for the token misses none of its input).
     ``max_clock_offset_ms`` (None or 0: off): a decoded message whose ``publish_time_ns`` is further than this from
     this host's wall clock is counted (``rejected_clock``) and skipped by :meth:`decode`."""
 
     def __init__(self, name: str, cfg: ServiceConfig, stop: Stopper | None = None, session=None,
-                 stats_offset_s: float = 0.0, max_clock_offset_ms: float | None = None):
+                 stats_offset_s: float = 0.0, max_clock_offset_ms: float | None = None, ready: bool = True):
         self.name = name
         self.heartbeat = 0  # advanced by the real-time loop (beat), published with the stats
         self.max_clock_offset_ns = int(max_clock_offset_ms * 1e6) if max_clock_offset_ms else 0
@@ -204,13 +237,20 @@ class Service:
         self.rlog = RateLimitedLog()
         self.session = session if session is not None else open_session(cfg, self.stop)
         self._owns_session = session is None
-        self._token = self.session.liveliness().declare_token(wire.key(cfg.session, f"{wire.ALIVE}/{name}"))
+        self._token = None
+        if ready:
+            self.ready()
         self._stats_pub = self.publisher(f"{wire.STATS}/{name}")
         self._stats_seq = 0
         # (one process serving many sessions spreads their stats over the period: no burst once a second)
         self._next_stats = time.monotonic() + stats_offset_s
         self.trial, self.run = "", -1
         self._stats_lock = threading.Lock()
+
+    def ready(self) -> None:
+        """Declare the liveliness token (once): from now on the service takes its input."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.key(f"{wire.ALIVE}/{self.name}"))
 
     def begin_trial(self, trial: str, run: int) -> None:
         """Count per trial from here (the monitor's accounting uses these counters)."""
@@ -295,6 +335,8 @@ class Service:
         except Exception:  # the session may already be gone
             pass
         for obj in (self._token, self._stats_pub):
+            if obj is None:
+                continue
             try:
                 obj.undeclare()
             except Exception:

@@ -1,7 +1,9 @@
-"""docker-compose.yml cannot be started here (no Docker engine), so it is validated: it parses, every
-service's command is a valid `tikf` invocation under its environment, the endpoints agree and are TLS, every service
-reads its Zenoh file from the certificate volume, and the certs service's own command, run here into a temporary
-folder, makes certificates and configs that a real router and client open a mutual-TLS session with."""
+"""docker-compose.yml, validated here and started for real: it parses, every service's command and healthcheck
+is a valid `tikf` invocation under its environment, the endpoints agree and are TLS, every service reads its Zenoh
+file from the certificate volume, the services start in order of health, the ports are published on 127.0.0.1 only,
+the image installs pinned versions; the certs service's own command, run here into a temporary folder, makes
+certificates and configs that a real router and client open a mutual-TLS session with; and, as root with podman,
+the image is built and the stack brought up with podman-compose until the monitor's report is written."""
 
 from __future__ import annotations
 
@@ -66,8 +68,83 @@ def test_compose_has_the_services_from_one_image():
     assert (ROOT / build["context"] / build["dockerfile"]).is_file()
     assert {s["image"] for s in COMPOSE["services"].values()} == {"tikf:latest"}
     dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
-    assert "pip install ." in dockerfile and 'ENTRYPOINT ["tikf"]' in dockerfile
-    assert "chown tikf /out /certs" in dockerfile
+    assert "pip install -q --no-deps --no-build-isolation -c deploy/constraints.txt ." in dockerfile
+    assert 'ENTRYPOINT ["tikf"]' in dockerfile and "chown tikf /out /certs" in dockerfile
+
+
+def _pins() -> dict[str, str]:
+    from packaging.utils import canonicalize_name
+
+    lines = (ROOT / "deploy" / "constraints.txt").read_text().splitlines()
+    pairs = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
+    assert all(len(p) == 2 for p in pairs), "every line of deploy/constraints.txt is NAME==VERSION"
+    return {canonicalize_name(n): v for n, v in pairs}
+
+
+def test_the_image_installs_pinned_versions_of_every_dependency():
+    """The Dockerfile installs deploy/constraints.txt (exact versions) before tikf, without build isolation; the file
+    pins every runtime dependency and the build backend of pyproject.toml at a version its specifier allows."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
+    assert "RUN pip install -q -r deploy/constraints.txt" in dockerfile
+    assert dockerfile.index("-r deploy/constraints.txt") < dockerfile.index("COPY services")
+    pins = _pins()
+    doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    for r in (*doc["project"]["dependencies"], *doc["build-system"]["requires"]):
+        req = Requirement(r)
+        name = canonicalize_name(req.name)
+        assert name in pins, f"{req.name} is not pinned in deploy/constraints.txt (python deploy/pin.py)"
+        assert pins[name] in req.specifier, f"{req.name}=={pins[name]} does not satisfy {r}"
+    assert not {"pytest", "ruff", "pyyaml"} & set(pins)  # test-only dependencies stay out of the image
+
+
+def _interpolate(value: str) -> str:
+    """Compose's ``${VAR:-default}`` with no variable set: the default."""
+    import re
+
+    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", value)
+
+
+def test_every_service_starts_once_what_it_needs_is_healthy():
+    """Every long-running service's healthcheck is `tikf health <itself>` (parsed here under its environment); the
+    router waits for the certificates; the four services wait for a healthy router; the console waits for all of
+    them to be healthy and, where compose ignores conditions (podman-compose 1.0), announces its trial only once
+    their liveliness says they are ready (--wait-for), a second ahead rather than after a fixed lead."""
+    for name in SERVICES:
+        svc = COMPOSE["services"][name]
+        test = svc["healthcheck"]["test"]
+        assert test[:4] == ["CMD", "tikf", "health", name], name
+        env = {"PATH": "/usr/bin:/bin", **{k: str(v) for k, v in svc.get("environment", {}).items()}}
+        p = subprocess.run([*TIKF, *test[2:], "--print-config"], capture_output=True, text=True, env=env,
+                           timeout=60)
+        assert p.returncode == 0, f"{name}: {p.stderr}"
+        cfg = json.loads(p.stdout)
+        assert cfg["services"] == [name] and cfg["session"] == "demo", name
+        if name != "router":
+            assert cfg["zenoh_config"] == f"/certs/{name}.json5" and cfg["connect"] == ["tls/router:7447"], name
+        else:  # the router's own file is a router's: it is asked as the operator, through its own listener
+            assert cfg["zenoh_config"] == "/certs/operator.json5" and cfg["connect"] == ["tls/127.0.0.1:7447"]
+        deps = svc["depends_on"]
+        if name != "router":
+            assert deps["router"] == {"condition": "service_healthy"}, name
+    others = [n for n in CLIENTS if n != "surgeon-console"]
+    deps = COMPOSE["services"]["surgeon-console"]["depends_on"]
+    assert all(deps[n] == {"condition": "service_healthy"} for n in others)
+    console = _resolved("surgeon-console")
+    assert sorted(console["wait_for"]) == sorted(others) and console["lead_s"] <= 1.0
+
+
+def test_published_ports_are_on_loopback_only():
+    """Only the router and the monitor's dashboard (with /metrics) are published, both on 127.0.0.1; the dashboard
+    listens inside its container on the published port."""
+    ports = {n: [_interpolate(p) for p in s.get("ports", [])] for n, s in COMPOSE["services"].items()}
+    assert {n: p for n, p in ports.items() if p} == {"router": ["127.0.0.1:7447:7447"],
+                                                      "monitor": ["127.0.0.1:8050:8050"]}
+    assert _resolved("monitor")["http"] == "0.0.0.0:8050"
 
 
 @pytest.mark.parametrize("name", SERVICES)
@@ -84,7 +161,7 @@ def test_endpoints_agree_and_are_tls():
     for name in CLIENTS:
         cfg = _resolved(name)
         assert cfg["mode"] == "client" and cfg["connect"] == ["tls/router:7447"], name
-    assert "127.0.0.1:7447:7447" in COMPOSE["services"]["router"]["ports"]
+    assert "127.0.0.1:7447:7447" in [_interpolate(p) for p in COMPOSE["services"]["router"]["ports"]]
 
 
 def test_every_service_waits_for_the_certificates_and_reads_them_from_the_volume():
@@ -153,11 +230,18 @@ def _open_with(certs) -> None:
         router.close()
 
 
-def test_monitor_report_is_reachable_from_the_host():
-    """The monitor writes its report into a folder the host mounts."""
+def test_monitor_report_is_reachable_from_the_host(tmp_path):
+    """The monitor writes its report into a folder the host mounts; it starts as root through deploy/tikf-writable,
+    which runs the monitor as tikf (here: a user who runs it as is, not root)."""
     cfg = _resolved("monitor")
-    vols = COMPOSE["services"]["monitor"]["volumes"]
-    assert any(v.endswith(":" + cfg["report_dir"]) for v in vols)
+    mon = COMPOSE["services"]["monitor"]
+    assert any(_interpolate(v).endswith(":" + cfg["report_dir"]) for v in mon["volumes"])
+    assert mon["user"] == "root" and mon["entrypoint"] == ["tikf-writable", cfg["report_dir"], "tikf"]
+    assert "COPY deploy/tikf-writable /usr/local/bin/tikf-writable" in (ROOT / "deploy" / "Dockerfile").read_text()
+    if os.geteuid() != 0:
+        p = subprocess.run([str(ROOT / "deploy" / "tikf-writable"), str(tmp_path), "sh", "-c", "id -u; echo $0", "x"],
+                           capture_output=True, text=True, timeout=10)
+        assert p.returncode == 0 and p.stdout.split() == [str(os.geteuid()), "x"], p
 
 
 def test_lowlatency_zenoh_file_loads_and_two_sessions_talk_with_it():

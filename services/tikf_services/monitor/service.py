@@ -5,6 +5,7 @@ scoring; this is the wiring around it."""
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -77,7 +78,7 @@ class Monitor:
         self.subs: list = []
         self.svc = self.recorder = self.dash = self.view = self.live = None
         self.reports = self.failures = 0
-        self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject)
+        self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject, ready=False)
         self.core.count = lambda reason: self.svc.counters.inc(f"rejected_{reason}")  # what the core refused
         try:
             if cfg.http:
@@ -245,10 +246,13 @@ def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
         Path(cfg.report_dir).mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise TikfError(f"--report-dir {cfg.report_dir}: cannot create it ({e.strerror or e})") from None
+    if not os.access(cfg.report_dir, os.W_OK | os.X_OK):  # said now, not after the first trial
+        raise TikfError(f"--report-dir {cfg.report_dir}: not writable by this user (uid {os.getuid()})")
     mon = None
     try:
         mon = Monitor(cfg, stop, session)
         mon.subscribe_all()
+        mon.svc.ready()  # subscribed: the liveliness token says so
         return mon.loop(stop)
     finally:
         if mon is not None:

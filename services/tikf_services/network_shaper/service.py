@@ -262,7 +262,8 @@ def _loop(svc: Service, shaper: Shaper, inbox: Inbox, handlers: list, wake: Wake
 def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
     """One thread does the work (:func:`_loop`); the subscriptions' callbacks only queue (:class:`Inbox`)."""
     cfg.forward_condition()  # a bad combination of flags is refused before anything starts
-    svc = Service("network-shaper", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms)
+    svc = Service("network-shaper", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms,
+                  ready=False)
     subs = []
     try:
         shaper = Shaper(cfg, svc)
@@ -273,6 +274,7 @@ def run(cfg: ShaperConfig, stop: Stopper | None = None, session=None) -> int:
                     (wire.ShaperSet, wire.SHAPER_SET, shaper.on_set)]
         subs = [svc.session.declare_subscriber(svc.key(where), inbox.callback(i))
                 for i, (_, where, _) in enumerate(handlers)]
+        svc.ready()  # subscribed: the liveliness token says so
         sched = set_realtime(cfg.rt_priority)  # this thread only: the Zenoh threads exist already
         gc.freeze()  # what exists now lives on: a full collection would not walk it (pauses of ms at 1 kHz)
         log.info("network-shaper: profile %s, backward %s, forward %s, seed %d, %s", cfg.profile,

@@ -42,7 +42,7 @@ class Estimator:
         for j, name in enumerate(names):
             scfg = cfg.model_copy(update={"session": name, "sessions": []})
             svc = Service("patient-estimator", scfg, stop, session=zs, max_clock_offset_ms=cfg.max_clock_offset_ms,
-                          stats_offset_s=cfg.stats_period_s * j / len(names))
+                          stats_offset_s=cfg.stats_period_s * j / len(names), ready=False)
             core = EstimatorCore(scfg, model, svc.counters)
             # not express: an express put flushes on its own and costs more; on loopback both arrive as soon
             # (put costs: benchmarks/micro.py; throughput and latency: benchmarks/sessions.py, live.py)
@@ -54,6 +54,8 @@ class Estimator:
         self.subs = [(zs.declare_subscriber(wire.key(names[0] if self.single else "*", stream),
                                             zenoh.handlers.FifoChannel(1 << 16)), cls, kind, stream)
                      for stream, cls, kind in STREAMS]
+        for lane in self.lanes:  # subscribed (and the kernels compiled, in run): the liveliness tokens say so
+            lane.svc.ready()
         self.starts: deque[int] = deque()  # lanes with a trial to begin
         self.heap: list[tuple[int, int]] = []
         self.scheduled: set[int] = set()

@@ -184,12 +184,13 @@ class Robot:
 
 
 def run(cfg: RobotConfig, stop: Stopper | None = None, session=None) -> int:
-    # the trial first: the liveliness token (made with the Service) then means the robot is about to subscribe
     trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
-    svc = Service("patient-robot", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms)
+    svc = Service("patient-robot", cfg, stop, session=session, max_clock_offset_ms=cfg.max_clock_offset_ms,
+                  ready=False)
     robot = None
     try:
         robot = Robot(cfg, svc, trial)
+        svc.ready()  # subscribed: the liveliness token says so
         log.info("patient-robot: %s, trial %s (%d ticks)", set_realtime(cfg.rt_priority), robot.trial.name, robot.n)
         gc.freeze()
         robot.run()

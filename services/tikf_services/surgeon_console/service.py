@@ -10,6 +10,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import zenoh
@@ -19,7 +20,7 @@ from tikf.data.columns import column_names
 from tikf.data.source import DEFAULT_SYNTH_SEED, select_trial
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
-from tikf_services.runtime import Service, Stopper, log, run_fixed_rate, set_realtime
+from tikf_services.runtime import Service, Stopper, log, run_fixed_rate, set_realtime, wait_for_services
 
 NAMES = column_names()  # the rows' names, sent with the trial's start
 
@@ -35,6 +36,11 @@ class ConsoleConfig(ServiceConfig):
     loop: bool = Field(False, description="replay again and again (soak runs)")
     loops: int = Field(0, ge=0, description="with --loop: stop after N trials (0: until stopped)")
     lead_s: float = Field(1.0, ge=0, le=60, description="time between the start announcement and sample 0")
+    wait_for: list[Literal[wire.SERVICES]] = Field(
+        [], description="announce the first trial only once these services are ready (hold their liveliness tokens), "
+        "e.g. network-shaper,patient-robot,patient-estimator,monitor; --lead-s then counts from there")
+    wait_timeout_s: float = Field(300.0, gt=0, le=3600, description="with --wait-for: give up (exit 2, naming the "
+                                  "services missing) after this long")
     catch_up_ms: float = Field(20.0, ge=0, le=10_000, description="after a stall up to this long, publish the "
                                "samples that fell due at once (late, each with its own sample time); after a longer "
                                "one, skip them (counted as skipped)")
@@ -173,6 +179,9 @@ def run(cfg: ConsoleConfig, stop: Stopper | None = None, session=None) -> int:
     svc = Service("surgeon-console", cfg, stop, session=session)
     try:
         console = Console(cfg, svc)
+        if cfg.wait_for:  # beating and publishing its stats meanwhile: waiting is not being stuck
+            waited = wait_for_services(svc.session, cfg.session, cfg.wait_for, cfg.wait_timeout_s, svc.idle, svc.stop)
+            log.info("surgeon-console: %s ready after %.1f s", ", ".join(cfg.wait_for), waited)
         log.info("surgeon-console: %s", set_realtime(cfg.rt_priority))  # this thread: the Zenoh ones exist
         gc.freeze()  # what exists now lives on: a full collection would not walk it (pauses of ms at 1 kHz)
         console.run()
