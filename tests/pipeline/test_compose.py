@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -287,3 +288,162 @@ def test_the_prometheus_profile_scrapes_the_monitor():
     assert f"--config.file={dst}" in prom["command"]
     job = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())["scrape_configs"][0]
     assert job["metrics_path"] == "/metrics" and job["static_configs"][0]["targets"][0].startswith("monitor:")
+
+
+# ------------------------------------------------------------------------------------------ really started (podman)
+
+BASE_TAG = "localhost/tikf-base:bookworm"  # Python 3.11 from Debian packages: no registry needed for FROM
+IMAGE_TAG = "localhost/tikf:latest"  # what the compose file's `image: tikf:latest` finds in local storage
+TRIAL_S = 60  # the services' default trial, which the compose file plays
+CONSOLE_WAITS = ("network-shaper", "patient-robot", "patient-estimator", "monitor")
+
+
+def _podman_missing() -> str | None:
+    """Why the stack cannot be started here, or None."""
+    if os.geteuid() != 0:
+        return "starting the compose stack needs root (rootful podman; mmdebstrap for the base image)"
+    missing = [t for t in ("podman", "podman-compose", "mmdebstrap") if shutil.which(t) is None]
+    if missing:
+        return f"{', '.join(missing)} not installed (Debian packages; .ci/run installs them)"
+    return None
+
+
+def _run(argv, env, timeout_s: float, what: str) -> subprocess.CompletedProcess:
+    p = subprocess.run(list(argv), capture_output=True, text=True, env=env, timeout=timeout_s)
+    assert p.returncode == 0, f"{what} failed ({p.returncode}): {p.stderr[-3000:]}"
+    return p
+
+
+def _podman_env(tmp_path) -> dict:
+    """The environment for podman: a containers.conf without default ulimits (setting them fails inside this
+    sandbox: "error setting rlimit type 7") and with runc where it is installed (crun refuses hybrid cgroups)."""
+    conf = tmp_path / "containers.conf"
+    conf.write_text("[containers]\ndefault_ulimits = []\n" + (
+        '[engine]\nruntime = "runc"\n' if shutil.which("runc") else ""))
+    return {**os.environ, "CONTAINERS_CONF": str(conf)}
+
+
+def _base_image(env, tmp_path) -> float:
+    """Debian bookworm's python3 with a venv giving `pip` and `python` on PATH, tagged BASE_TAG (kept: made once per
+    machine); the seconds it took (0 when it was there)."""
+    import time
+
+    if subprocess.run(["podman", "image", "exists", BASE_TAG], env=env).returncode == 0:
+        return 0.0
+    t0 = time.monotonic()
+    tar = tmp_path / "rootfs.tar"
+    _run(["mmdebstrap", "--variant=minbase", "--include=python3,python3-venv,ca-certificates,passwd",
+          "--customize-hook=chroot \"$1\" python3 -m venv /opt/venv", "bookworm", str(tar),
+          "http://deb.debian.org/debian"], env, 900, "mmdebstrap")
+    _run(["podman", "import", "--change", "ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:"
+          "/sbin:/bin", "--change", "ENV LANG=C.UTF-8", str(tar), BASE_TAG], env, 300, "podman import")
+    tar.unlink()
+    return time.monotonic() - t0
+
+
+def _build_image(env) -> float:
+    """deploy/Dockerfile on BASE_TAG, tagged IMAGE_TAG; pip reaches the package registry through the host's network,
+    configuration and certificates (build time only: the containers get no such access). Seconds taken."""
+    import time
+
+    t0 = time.monotonic()
+    mounts = [a for f in ("/etc/pip.conf", "/etc/ssl/certs") if os.path.exists(f) for a in ("-v", f"{f}:{f}:ro")]
+    _run(["podman", "build", "--network", "host", *mounts, "--build-arg", f"BASE={BASE_TAG}", "-t", IMAGE_TAG,
+          "-f", str(ROOT / "deploy" / "Dockerfile"), str(ROOT)], env, 900, "podman build")
+    return time.monotonic() - t0
+
+
+def _healthy(env, container: str) -> bool:
+    """The container's compose healthcheck, run now (podman schedules healthchecks with systemd timers, which this
+    machine does not have, so the test runs each one itself)."""
+    return subprocess.run(["podman", "healthcheck", "run", container], env=env, capture_output=True,
+                          timeout=30).returncode == 0
+
+
+def _stack_logs(env, project: str) -> str:
+    out = []
+    for name in ("certs", *SERVICES):
+        p = subprocess.run(["podman", "logs", "--tail", "5", f"{project}_{name}_1"], env=env, capture_output=True,
+                           text=True, timeout=30)
+        out.append(f"--- {name}\n{p.stdout[-1500:]}{p.stderr[-1500:]}")
+    return "\n".join(out)
+
+
+def _offline_fit() -> float:
+    """tikf's fit % offline for the compose stack's trial: the services' default trial, its shaper's condition and
+    seed, the services' tick phases."""
+    from tikf.data.source import select_trial
+    from tikf.evaluate import evaluate
+    from tikf.model import load_model
+    from tikf.network import Condition
+    from tikf_services.patient_estimator import EstimatorConfig
+    from tikf_services.patient_robot import RobotConfig
+
+    robot = RobotConfig()
+    trial = select_trial(None, robot.task, None, robot.seed, None, None)
+    ev = evaluate(load_model(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
+                  profile="paper", tick_phase=EstimatorConfig().tick_phase, robot_phase=robot.robot_phase)
+    return ev.runs[0].fit["tikf"]
+
+
+def test_the_stack_really_starts_in_order_and_reports(tmp_path):
+    """As root with podman: the image built from a Debian base, `podman-compose up` on the real docker-compose.yml
+    brings up the stack; every healthcheck passes; the console announces its trial only once the four services are
+    ready; the dashboard's /metrics answers on its 127.0.0.1 port; the monitor, running as tikf, writes its report
+    into a host folder that root made; the report shows every sample estimated from sample 0 (or a tick skipped and
+    counted), nothing unaccounted, no liveliness gap, and live accuracy within 0.5 points of the offline evaluation."""
+    import time
+    import urllib.request
+
+    from procs import until
+
+    from tikf_services.launch import free_port
+
+    why = _podman_missing()
+    if why:
+        pytest.skip(why)
+    env = _podman_env(tmp_path)
+    t_base = _base_image(env, tmp_path)
+    t_build = _build_image(env)
+    out = tmp_path / "out"
+    out.mkdir(mode=0o755)  # root's, as compose would make it: tikf cannot write it as it is
+    router_port, dash_port = free_port(), free_port()
+    project = f"tikft{os.getpid()}"
+    compose = ["podman-compose", "-p", project, "-f", str(ROOT / "docker-compose.yml")]
+    env = {**env, "TIKF_OUT": str(out), "TIKF_ROUTER_PORT": str(router_port), "TIKF_DASHBOARD_PORT": str(dash_port)}
+    t0 = time.monotonic()
+    try:
+        # the services by name: podman-compose 1.0 knows no profiles (it would start Prometheus, from a registry)
+        _run([*compose, "up", "-d", "certs", *SERVICES], env, 300, "podman-compose up")
+        t_up = time.monotonic() - t0
+        for name in SERVICES:
+            until(lambda n=name: _healthy(env, f"{project}_{n}_1"), 180, f"{name} never healthy", every_s=1.0)
+        t_healthy = time.monotonic() - t0
+        metrics = urllib.request.urlopen(f"http://127.0.0.1:{dash_port}/metrics", timeout=10).read().decode()
+        assert "tikf_" in metrics
+        ports = _run(["podman", "port", f"{project}_router_1"], env, 30, "podman port").stdout
+        assert ports.split() == ["7447/tcp", "->", f"127.0.0.1:{router_port}"], ports
+        until(lambda: (out / "report.md").is_file(), TRIAL_S + 120, "no report", every_s=1.0)
+        t_report = time.monotonic() - t0
+        console = _run(["podman", "logs", f"{project}_surgeon-console_1"], env, 30, "podman logs")
+        logs = console.stdout + console.stderr
+        report = json.loads((out / "report.json").read_text())
+    except BaseException:
+        print(_stack_logs(env, project))
+        raise
+    finally:
+        subprocess.run([*compose, "down", "-v"], env=env, capture_output=True, timeout=180)
+    print(f"compose: base image {t_base:.0f} s, build {t_build:.0f} s, up {t_up:.0f} s, all healthy at "
+          f"{t_healthy:.0f} s, report at {t_report:.0f} s")
+    assert f"surgeon-console: {', '.join(CONSOLE_WAITS)} ready after" in logs, logs[-2000:]
+    assert (out / "report.md").stat().st_uid != 0  # written by tikf, not root
+    t, samples = report["trial"], report["samples"]
+    assert t["ended"] and t["n_samples"] == TRIAL_S * 30 and t["end_step"] == t["n_samples"] - 1, t
+    est = report["services"]["patient-estimator"]["counters"]
+    skipped = est.get("skipped", 0)
+    assert samples["estimates"] + skipped == t["n_samples"] and skipped <= 0.02 * t["n_samples"], (samples, est)
+    assert samples["truth"] == t["n_samples"] and samples["rejected"] == {}
+    acct = report["accounting"]
+    assert acct["unaccounted"] == 0 and acct["forward"]["unaccounted"] == 0, acct
+    assert all(v["n_gaps"] == 0 and v["n_stuck"] == 0 for v in report["liveliness"].values()), report["liveliness"]
+    assert abs(report["accuracy"]["fit_percent"] - _offline_fit()) <= 0.5, report["accuracy"]

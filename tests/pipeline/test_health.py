@@ -67,3 +67,47 @@ def test_a_frozen_estimator_is_stuck_within_the_bound_and_recovers(tmp_path):
     assert iv["to_ns"] - iv["since_ns"] >= 4.5e9  # the freeze lasted 5 s
     assert {s: v["n_stuck"] for s, v in lv.items() if s != "patient-estimator"} == {
         s: 0 for s in lv if s != "patient-estimator"}
+
+
+def test_tikf_health_and_the_console_waiting_for_readiness(tmp_path):
+    """`tikf health` answers 0 for a service holding its liveliness token and 1 naming the one that does not; a
+    console with --wait-for announces nothing while the service it waits for is absent (beating meanwhile, so it is
+    not stuck), announces once that service is ready, and gives up with a one-line error naming a service that never
+    comes."""
+    import subprocess
+
+    from tikf_services import wire
+    from tikf_services.launch import TIKF
+
+    p = Pipeline(tmp_path, SESSION)
+    health = [*TIKF, "health", "--session", SESSION, "--connect", p.ep]
+    try:
+        p.start("router", "router")
+        ok = subprocess.run([*health, "router"], capture_output=True, text=True, timeout=30)
+        assert ok.returncode == 0 and "router ready" in ok.stdout, ok
+        no = subprocess.run([*health, "router", "monitor", "--timeout-s", "0.5"], capture_output=True, text=True,
+                            timeout=30)
+        assert no.returncode == 1 and no.stderr.strip().endswith(f"monitor (no liveliness token in session {SESSION})")
+        p.open()
+        starts = []
+        p.subscribe(wire.CONTROL, lambda s: starts.append(time.monotonic()))
+        p.start("surgeon-console", "surgeon-console", "--wait-for", "monitor", "--lead-s", "0.2", "--duration-s", "2",
+                rt=False)
+        p.wait_stats(["surgeon-console"])
+        beat0 = p.stats["surgeon-console"].heartbeat
+        until(lambda: p.stats["surgeon-console"].heartbeat >= beat0 + 20, 10, "the waiting console does not beat")
+        assert starts == []  # two seconds of waiting, and no announcement
+        t_mon = time.monotonic()
+        p.start("monitor", "monitor", "--no-display", "--report-dir", str(tmp_path), rt=False)
+        until(lambda: starts, 30, "no announcement once the monitor was ready")
+        assert starts[0] > t_mon
+        assert subprocess.run([*health, "monitor"], capture_output=True, timeout=30).returncode == 0
+        assert "surgeon-console: monitor ready after" in (tmp_path / "surgeon-console.log").read_text()
+        gone = subprocess.run([*TIKF, "surgeon-console", *p.common, "--wait-for", "patient-robot", "--wait-timeout-s",
+                               "1"], capture_output=True, text=True, timeout=60)
+        assert gone.returncode == 2, gone
+        assert gone.stderr.strip().splitlines()[-1] == (
+            f"tikf surgeon-console: error: services not ready after 1 s: patient-robot (no liveliness token in "
+            f"session {SESSION})")
+    finally:
+        p.close()
