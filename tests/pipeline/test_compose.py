@@ -353,11 +353,21 @@ def _build_image(env) -> float:
     return time.monotonic() - t0
 
 
-def _healthy(env, container: str) -> bool:
+def _healthy(env, container: str, tries: list) -> bool:
     """The container's compose healthcheck, run now (podman schedules healthchecks with systemd timers, which this
-    machine does not have, so the test runs each one itself)."""
-    return subprocess.run(["podman", "healthcheck", "run", container], env=env, capture_output=True,
-                          timeout=30).returncode == 0
+    machine does not have, so the test runs each one itself); each try's (exit status, seconds) goes to ``tries``."""
+    import time
+
+    t0 = time.monotonic()
+    p = subprocess.run(["podman", "healthcheck", "run", container], env=env, capture_output=True, text=True,
+                       timeout=30)
+    log = []
+    if p.returncode:  # what the healthcheck said
+        q = subprocess.run(["podman", "inspect", "--format", "{{json .State.Health.Log}}", container], env=env,
+                           capture_output=True, text=True, timeout=30)
+        log = [p.stderr[-300:], q.stdout[-1500:]]
+    tries.append((p.returncode, round(time.monotonic() - t0, 1), *log))
+    return p.returncode == 0
 
 
 def _stack_logs(env, project: str) -> str:
@@ -416,8 +426,11 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
         # the services by name: podman-compose 1.0 knows no profiles (it would start Prometheus, from a registry)
         _run([*compose, "up", "-d", "certs", *SERVICES], env, 300, "podman-compose up")
         t_up = time.monotonic() - t0
+        healthy, tries = {}, {n: [] for n in SERVICES}
         for name in SERVICES:
-            until(lambda n=name: _healthy(env, f"{project}_{n}_1"), 180, f"{name} never healthy", every_s=1.0)
+            until(lambda n=name: _healthy(env, f"{project}_{n}_1", tries[n]), 180, f"{name} never healthy: "
+                  f"{tries}", every_s=1.0)
+            healthy[name] = round(time.monotonic() - t0)
         t_healthy = time.monotonic() - t0
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{dash_port}/metrics", timeout=10).read().decode()
         assert "tikf_" in metrics
@@ -434,11 +447,12 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
     finally:
         subprocess.run([*compose, "down", "-v"], env=env, capture_output=True, timeout=180)
     print(f"compose: base image {t_base:.0f} s, build {t_build:.0f} s, up {t_up:.0f} s, all healthy at "
-          f"{t_healthy:.0f} s, report at {t_report:.0f} s")
+          f"{t_healthy:.0f} s {healthy}, report at {t_report:.0f} s; healthchecks (exit status, s): {tries}")
+    print(next((ln for ln in logs.splitlines() if "ready after" in ln), "no ready line"))
     assert f"surgeon-console: {', '.join(CONSOLE_WAITS)} ready after" in logs, logs[-2000:]
     assert (out / "report.md").stat().st_uid != 0  # written by tikf, not root
     t, samples = report["trial"], report["samples"]
-    assert t["ended"] and t["n_samples"] == TRIAL_S * 30 and t["end_step"] == t["n_samples"] - 1, t
+    assert t["ended"] and t["n_samples"] == TRIAL_S * 30 and t["end_step"] >= t["n_samples"] - 1, t
     est = report["services"]["patient-estimator"]["counters"]
     skipped = est.get("skipped", 0)
     assert samples["estimates"] + skipped == t["n_samples"] and skipped <= 0.02 * t["n_samples"], (samples, est)

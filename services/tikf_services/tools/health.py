@@ -6,6 +6,7 @@ endpoint, Zenoh file) as the service beside it, and never listens."""
 
 from __future__ import annotations
 
+import faulthandler
 import sys
 from typing import ClassVar
 
@@ -15,6 +16,8 @@ from tikf.errors import TikfError
 from tikf_services import wire
 from tikf_services.config import ServiceConfig, Settings
 from tikf_services.runtime import open_session, wait_for_services
+
+HANG_MARGIN_S = 3.0  # beyond its own bounds: opening and closing the Zenoh session
 
 
 class HealthConfig(Settings):
@@ -32,6 +35,9 @@ class HealthConfig(Settings):
 
 
 def run(cfg: HealthConfig) -> int:
+    # a healthcheck that hangs is worse than one that fails: past its bounds (and a margin for starting Zenoh), the
+    # command exits 1 with every thread's traceback on stderr
+    faulthandler.dump_traceback_later(cfg.connect_timeout_s + cfg.timeout_s + HANG_MARGIN_S, exit=True)
     unknown = sorted(set(cfg.services) - set(wire.SERVICES))
     if unknown:
         raise TikfError(f"SERVICE {', '.join(unknown)}: not a tikf service (known: {', '.join(wire.SERVICES)})")
