@@ -11,9 +11,9 @@
 # takes its input), each waits for what it needs to be healthy (`service_healthy`), and the console announces its
 # trial only once every service is ready (--wait-for; podman-compose 1.0 ignores depends_on conditions, so this is
 # what orders the trial there).
-# Published on 127.0.0.1 only: the router (7447, an outside Zenoh client with a certificate of the CA) and the
-# monitor's dashboard with /metrics and /api/report (8050). TIKF_ROUTER_PORT, TIKF_DASHBOARD_PORT and TIKF_OUT (the
-# report folder on the host) change them.
+# Published on 127.0.0.1 only: the router (7447, an outside Zenoh client with a certificate of the CA), the
+# monitor's dashboard with /metrics and /api/report (8050) and its live Foxglove WebSocket server (8765).
+# TIKF_ROUTER_PORT, TIKF_DASHBOARD_PORT, TIKF_FOXGLOVE_PORT and TIKF_OUT (the report folder on the host) change them.
 x-tikf: &tikf
   image: tikf:latest
   restart: unless-stopped
@@ -112,7 +112,7 @@ services:
     # root, deploy/tikf-writable gives it to user tikf if tikf cannot write it, then runs the monitor as tikf
     user: root
     entrypoint: ["tikf-writable", "/out", "tikf"]
-    command: ["monitor", "--report-dir", "/out", "--no-display", "--http", "0.0.0.0:8050"]
+    command: ["monitor", "--report-dir", "/out", "--no-display", "--http", "0.0.0.0:8050", "--foxglove", "0.0.0.0:8765"]
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/monitor.json5
@@ -121,6 +121,7 @@ services:
       - ${TIKF_OUT:-./tikf-out/compose}:/out
     ports:
       - "127.0.0.1:${TIKF_DASHBOARD_PORT:-8050}:8050"
+      - "127.0.0.1:${TIKF_FOXGLOVE_PORT:-8765}:8765"
     healthcheck:
       <<: *health
       test: ["CMD", "tikf", "health", "monitor"]
@@ -163,7 +164,7 @@ services:
       - "127.0.0.1:9090:9090"
     depends_on:
       monitor:
-        condition: service_started
+        condition: service_healthy
 
 volumes:
   certs:

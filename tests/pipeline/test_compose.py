@@ -140,12 +140,13 @@ def test_every_service_starts_once_what_it_needs_is_healthy():
 
 
 def test_published_ports_are_on_loopback_only():
-    """Only the router and the monitor's dashboard (with /metrics) are published, both on 127.0.0.1; the dashboard
-    listens inside its container on the published port."""
+    """Only the router, the monitor's dashboard (with /metrics) and its Foxglove server are published, all on
+    127.0.0.1; the monitor listens inside its container on the published ports."""
     ports = {n: [_interpolate(p) for p in s.get("ports", [])] for n, s in COMPOSE["services"].items()}
     assert {n: p for n, p in ports.items() if p} == {"router": ["127.0.0.1:7447:7447"],
-                                                      "monitor": ["127.0.0.1:8050:8050"]}
-    assert _resolved("monitor")["http"] == "0.0.0.0:8050"
+                                                      "monitor": ["127.0.0.1:8050:8050", "127.0.0.1:8765:8765"]}
+    mon = _resolved("monitor")
+    assert mon["http"] == "0.0.0.0:8050" and mon["foxglove"] == "0.0.0.0:8765"
 
 
 @pytest.mark.parametrize("name", SERVICES)
@@ -402,6 +403,7 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
     ready; the dashboard's /metrics answers on its 127.0.0.1 port; the monitor, running as tikf, writes its report
     into a host folder that root made; the report shows every sample estimated from sample 0 (or a tick skipped and
     counted), nothing unaccounted, no liveliness gap, and live accuracy within 0.5 points of the offline evaluation."""
+    import socket
     import time
     import urllib.request
 
@@ -417,10 +419,11 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
     t_build = _build_image(env)
     out = tmp_path / "out"
     out.mkdir(mode=0o755)  # root's, as compose would make it: tikf cannot write it as it is
-    router_port, dash_port = free_port(), free_port()
+    router_port, dash_port, fox_port = free_port(), free_port(), free_port()
     project = f"tikft{os.getpid()}"
     compose = ["podman-compose", "-p", project, "-f", str(ROOT / "docker-compose.yml")]
-    env = {**env, "TIKF_OUT": str(out), "TIKF_ROUTER_PORT": str(router_port), "TIKF_DASHBOARD_PORT": str(dash_port)}
+    env = {**env, "TIKF_OUT": str(out), "TIKF_ROUTER_PORT": str(router_port), "TIKF_DASHBOARD_PORT": str(dash_port),
+           "TIKF_FOXGLOVE_PORT": str(fox_port)}
     t0 = time.monotonic()
     try:
         # the services by name: podman-compose 1.0 knows no profiles (it would start Prometheus, from a registry)
@@ -434,6 +437,8 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
         t_healthy = time.monotonic() - t0
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{dash_port}/metrics", timeout=10).read().decode()
         assert "tikf_" in metrics
+        with socket.create_connection(("127.0.0.1", fox_port), timeout=10):  # the Foxglove server's port answers
+            pass
         ports = _run(["podman", "port", f"{project}_router_1"], env, 30, "podman port").stdout
         assert ports.split() == ["7447/tcp", "->", f"127.0.0.1:{router_port}"], ports
         until(lambda: (out / "report.md").is_file(), TRIAL_S + 120, "no report", every_s=1.0)
