@@ -4,13 +4,13 @@
 
 Measured by an extra subscriber on the same host (one wall clock):
 - feedback path overhead: PSM sample received after the shaper − its publish time − the injected delay
-  (console → router → shaper → router → subscriber);
+  (patient-robot → router → shaper → router → subscriber);
 - estimate transport: estimate received − its publish time; estimator compute per tick;
 - added latency = overhead + compute + estimate transport, per sample: what the pipeline adds to the
   network's own delay (the wait for the next tick, at most one period by design, is reported apart);
 - tick lateness (estimate ``late_ns``) p50 / p99;
 - the floors at the same rate: a plain loopback TCP socket's one-way latency (the added latency crosses six:
-  console → router → shaper → router → subscriber, estimator → router → subscriber), and one bare Zenoh
+  patient-robot → router → shaper → router → subscriber, estimator → router → subscriber), and one bare Zenoh
   hop, client → router → client with Python at both ends (it crosses three).
 
 The estimator runs on a CPU of its own, the other services on the rest (``--pin``, default with ≥ 2 CPUs);

@@ -346,7 +346,8 @@ def _live_lines(res: dict, w: int) -> list[str]:
                 continue
             lines.append(f"{title + ': added latency p50':<{w}} {a['p50']:11.3f} ms {f['p50']:16.3f} ms raw TCP "
                          f"{a['p50'] / f['p50']:6.1f}×  p99 {a['p99']:.2f} ms; under 1 ms: {_yes(a['p50'] < 1.0)}")
-            lines.append("  (console → router → shaper → router → estimator → router → subscriber; raw TCP: one hop)")
+            lines.append("  (patient-robot → router → shaper → router → estimator → router → subscriber; raw TCP: "
+                         "one hop)")
             h = r.get("zenoh_hop_one_way_ms") or {}
             if h.get("p50"):
                 lines.append(f"{'  one bare Zenoh hop (client → router → client)':<{w}} {h['p50']:11.3f} ms"

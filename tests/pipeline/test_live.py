@@ -185,6 +185,40 @@ def test_condition_changes_at_run_time_and_sessions_are_isolated(pipeline):
     assert got["other"] == 0
 
 
+def test_demo_stay_keeps_the_dashboard_and_metrics_after_the_report_until_ctrl_c(tmp_path):
+    """`tikf demo --stay --http` prints its summary once the report is written, keeps serving /metrics with the
+    trial's figures, and on Ctrl-C stops every child and exits 0 (live and offline agreeing)."""
+    import urllib.request
+
+    out, port = tmp_path / "demo", free_port()
+    p = subprocess.Popen([*TIKF, "demo", "--insecure", "--stay", "--duration-s", "4", "--http", f"127.0.0.1:{port}",
+                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:  # the line that says the trial is over and the services stay
+            line = p.stderr.readline()
+            assert line or p.poll() is None, "the demo ended before staying"
+            if "until Ctrl-C" in line:
+                break
+        assert (out / "report.json").is_file()
+        time.sleep(1.5)  # past the monitor's grace: it would have exited by now without --stay
+        metrics = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+        assert re.search(r"^tikf_fit_ratio\{.*\} 0\.9\d+", metrics, re.M), metrics[:2000]
+        p.send_signal(signal.SIGINT)
+        stdout, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0 and "Traceback" not in err, err
+    assert "live now:" in stdout and "agreement:" in stdout
+    doc = json.loads((out / "demo.json").read_text())
+    assert doc["agreement"]["ok"] and not doc["children_left"]
+    pids = json.loads((out / "children.json").read_text())
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
 def test_demo_ctrl_c_stops_every_child(tmp_path):
     """Ctrl-C (SIGINT) on `tikf demo` stops every child process and exits without a traceback."""
     out = tmp_path / "demo"

@@ -67,6 +67,8 @@ class DemoConfig(SecureTool):
                                "poses, transforms and logs) into this new MCAP file")
     foxglove: str | None = Field(None, description="the monitor serves Foxglove's WebSocket protocol on HOST:PORT, "
                                  "e.g. 127.0.0.1:8765 (no authentication)")
+    stay: bool = Field(False, description="after the report, keep every service up — the dashboard, /metrics and the "
+                       "Foxglove server with them — until Ctrl-C (which then ends the demo normally)")
     startup_timeout_s: float = 30.0
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
@@ -157,7 +159,8 @@ class Demo:
             "patient-estimator": c("patient-estimator", EstimatorConfig, filter=cfg.filter,
                                    watchdog_ms=cfg.watchdog_ms, **_given(model=cfg.model)),
             # the report waits for the trial's last packets: twice the longest delay either link may give them
-            "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out), exit_after_trials=1,
+            "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out),
+                         exit_after_trials=0 if cfg.stay else 1,
                          display=not cfg.json_out, grace_s=1.0 + 2 * (cfg.delay_ms + 4 * cfg.jitter_ms) / 1000,
                          **_given(http=cfg.http, record=self.record, foxglove=cfg.foxglove)),
             "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, **trial),
@@ -183,11 +186,24 @@ class Demo:
                    self.zconf.get("monitor"))
         kids.start("surgeon-console", "surgeon-console", console)
         limit = len(trial) / trial.rate_hz + cfg.startup_timeout_s + 10
-        code = kids.wait("monitor", limit)
+        code = self.wait_report(kids, limit) if cfg.stay else kids.wait("monitor", limit)
         if code is None:
             raise TikfError(f"no report from the monitor within {limit:.0f} s (see {self.out}/monitor.log)")
         if code != 0 or not self.report_path.is_file():
             raise TikfError(f"the monitor ended with {code} and no report (see {self.out}/monitor.log)")
+
+    def wait_report(self, kids: Children, limit_s: float) -> int | None:
+        """With ``--stay``: until the monitor has written its report (0), it ended (its code) or ``limit_s`` (None)."""
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline:
+            if self.report_path.is_file():
+                return 0
+            code = kids.procs["monitor"].poll()
+            if code is not None:
+                return code
+            kids.check()
+            time.sleep(0.2)
+        return None
 
     def result(self, codes: dict, left: list[str], wall_s: float) -> dict:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
@@ -247,6 +263,21 @@ def print_summary(doc: dict, out: Path) -> None:
               "recomputes the report from it)")
 
 
+def stay(demo: Demo, wall_s: float) -> None:
+    """``--stay``: the summary now, then every service stays up until Ctrl-C (the normal end of such a demo)."""
+    if not demo.cfg.json_out:
+        print_summary(demo.result({}, [], wall_s), demo.out)
+        sys.stdout.flush()
+    where = ", ".join(x for x in (demo.cfg.http and f"dashboard and /metrics on http://{demo.cfg.http}/",
+                                  demo.foxglove and f"Foxglove on {demo.foxglove}") if x)
+    demo.say(f"tikf demo: the trial is over; every service stays up{f' ({where})' if where else ''} until Ctrl-C")
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+
+
 def run(cfg: DemoConfig) -> int:
     """Run the demo; 0 when live and offline agree and no child is left running."""
     demo = Demo(cfg)
@@ -254,13 +285,15 @@ def run(cfg: DemoConfig) -> int:
     t_start = time.monotonic()
     try:
         demo.run_pipeline(kids)
+        if cfg.stay:
+            stay(demo, time.monotonic() - t_start)
     finally:
         codes = kids.stop_all()
     doc = demo.result(codes, kids.left(), time.monotonic() - t_start)
     (demo.out / "demo.json").write_text(json.dumps(doc, indent=1) + "\n")
     if cfg.json_out:
         print(json.dumps(doc, indent=1))
-    else:
+    elif not cfg.stay:  # (with --stay the summary came before the wait)
         print_summary(doc, demo.out)
     return 0 if doc["agreement"]["ok"] and not doc["children_left"] else 1
 
