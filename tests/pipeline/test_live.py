@@ -224,10 +224,9 @@ def test_demo_ctrl_c_stops_every_child(tmp_path):
     out = tmp_path / "demo"
     p = subprocess.Popen([*TIKF, "demo", "--duration", "30", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out / "surgeon-console.log").exists():
-        time.sleep(0.2)
-    time.sleep(2.0)
+    # mid-trial: the console has announced it (its log says so)
+    until(lambda: (out / "surgeon-console.log").exists() and "commands at" in (out / "surgeon-console.log").read_text(),
+          60, "the console never announced its trial")
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 130 and "Traceback" not in err

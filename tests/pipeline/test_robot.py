@@ -8,7 +8,7 @@ import threading
 import time
 
 import numpy as np
-from procs import Pipeline
+from procs import Pipeline, until
 
 from tikf.data.source import select_trial
 from tikf_services import wire
@@ -82,7 +82,13 @@ def test_robot_executes_the_newest_command_and_echoes_it(tmp_path):
         send(10**9)  # implausible: far ahead of the robot's tick
         send(2)  # far behind the one in force
         send(50)  # 10 ticks ahead of the robot: within its window, executed at once
-        time.sleep(1.0)
+
+        def settled() -> bool:  # ticks 0–44 reported, and the robot's counters show what it refused
+            with lock:
+                have = all(k in got and None not in got[k][1:] for k in range(45))
+            return have and stats.get("rejected_future", 0) >= 1 and stats.get("superseded_mtm", 0) >= 3
+
+        until(settled, 10, "the robot's ticks 0-44 and its counters")
     finally:
         for x in subs:
             x.undeclare()
