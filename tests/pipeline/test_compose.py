@@ -461,7 +461,8 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
     est = report["services"]["patient-estimator"]["counters"]
     skipped = est.get("skipped", 0)
     assert samples["estimates"] + skipped == t["n_samples"] and skipped <= 0.02 * t["n_samples"], (samples, est)
-    assert samples["truth"] == t["n_samples"] and samples["rejected"] == {}
+    # (the robot's last tick may fall after the trial's end)
+    assert samples["truth"] >= t["n_samples"] - 1 and samples["rejected"] == {}
     acct = report["accounting"]
     assert acct["unaccounted"] == 0 and acct["forward"]["unaccounted"] == 0, acct
     assert all(v["n_gaps"] == 0 and v["n_stuck"] == 0 for v in report["liveliness"].values()), report["liveliness"]
