@@ -267,11 +267,11 @@ def resolve(model: type[Settings], args: argparse.Namespace | None = None, env: 
         _PLAN.reset(token)
 
 
-def build(model: type[Settings], what: str, **values):
-    """``model(**values)`` — a child's configuration made by a tool — with a wrong value as a ConfigError
-    naming ``what`` and the field."""
+def build(config_cls: type[Settings], what: str, /, **values):
+    """``config_cls(**values)`` — a child's configuration made by a tool — with a wrong value as a ConfigError
+    naming ``what`` and the field (``values`` may hold any field name, ``model`` among them)."""
     try:
-        return model(**values)
+        return config_cls(**values)
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(map(str, err["loc"]))

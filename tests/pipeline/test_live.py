@@ -12,6 +12,7 @@ import time
 import msgpack
 import pytest
 from procs import PROMTOOL, Pipeline, check_metrics, until
+from support import jigsaws_task
 
 from tikf_services import wire
 from tikf_services.launch import TIKF, free_port
@@ -90,6 +91,23 @@ def test_demo_two_way(tmp_path):
     assert doc["live"]["accounting"]["forward"]["dropped_by_shaper"] > 0
     assert acc["rmse_mm"] <= 0.5 * acc["zoh"]["rmse_mm"] and acc["rmse_mm"] <= 0.8 * acc["dr"]["rmse_mm"], acc
     assert 0.90 <= acc["coverage_2sigma"] <= 0.99
+
+
+def test_demo_with_a_sysid_model_on_a_real_trial(tmp_path):
+    """`tikf demo --data DIR --trial NAME --model FILE --profile two-way`, the model made by `tikf sysid` on the other
+    users, runs (no collision of the `model` setting) and agrees with its offline evaluation within 0.5 points."""
+    data = jigsaws_task("Suturing").parent
+    model = tmp_path / "m.json"
+    p = subprocess.run([*TIKF, "sysid", "--data", str(data), "--task", "Suturing", "--test-users", "F",
+                        "--families", "arx,ss", "--out", str(model)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = tmp_path / "demo"
+    doc = _demo(out, "--data", str(data), "--trial", "Suturing_F001", "--model", str(model), "--profile", "two-way",
+                "--duration-s", "15")
+    _check_demo(doc, out)
+    est = json.loads((out / "patient-estimator.config.json").read_text())
+    assert est["model"] == str(model)
+    assert doc["trial"] == "Suturing_F001" and doc["offline"]["fit_percent"]["tikf"] > 90
 
 
 SERVICES = ("network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console")

@@ -128,12 +128,12 @@ class Demo:
         if not self.cfg.json_out:
             print(msg, file=sys.stderr, flush=True)
 
-    def child_config(self, service: str, model, realtime: bool = True, **values):
+    def child_config(self, service: str, config_cls, /, realtime: bool = True, **values):
         """A service's configuration: the session, the router (listen for the router itself, else connect), its
         Zenoh file when secure, the real-time priority, and ``values``."""
         cfg = self.cfg
         where = {"listen": [self.endpoint]} if service == "router" else {"connect": [self.connect]}
-        return build(model, f"{service} configuration", session=cfg.session, **where, **values,
+        return build(config_cls, f"{service} configuration", session=cfg.session, **where, **values,
                      **_given(rt_priority=(cfg.rt_priority or None) if realtime else None,
                               zenoh_config=self.zconf.get(service)))
 

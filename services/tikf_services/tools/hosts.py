@@ -207,7 +207,7 @@ class Topology:
             return self.hosts.connect_for(host).replace("tcp/", "tls/")
         return self.hosts.connect_for(host, udp)
 
-    def _start(self, kids: Children, host: str, label: str, model, **values) -> None:
+    def _start(self, kids: Children, host: str, label: str, config_cls, /, **values) -> None:
         """Start the child ``label`` on ``host``: its session, the router (listen for the router itself, else
         connect; the robot over UDP), its Zenoh file when secure, and ``values``."""
         service = label
@@ -216,7 +216,7 @@ class Topology:
         else:
             where = {"connect": [self.connect(host, udp=label == "patient-robot")]}
         zc = {"zenoh_config": self.zconf[label]} if label in self.zconf else {}
-        cfg = build(model, f"{label} configuration", session=self.session, **where, **zc, **values)
+        cfg = build(config_cls, f"{label} configuration", session=self.session, **where, **zc, **values)
         kids.start(label, service, cfg, spawn=functools.partial(self.hosts.spawn, host))
 
     def start(self, kids: Children) -> None:

@@ -91,10 +91,10 @@ class Soak:
         self.memory: list[dict] = []
         self.t0 = time.monotonic()
 
-    def child(self, model, service: str, **values):
+    def child(self, config_cls, service: str, /, **values):
         """A child's configuration: ``values`` and, when secure, its role's Zenoh file."""
         zc = {"zenoh_config": self.zconf[service]} if service in self.zconf else {}
-        return build(model, f"{service} configuration", **values, **zc)
+        return build(config_cls, f"{service} configuration", **values, **zc)
 
     def start(self, kids: Children) -> None:
         """The router, each session's services, and once they are up each session's looping console."""
