@@ -20,11 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tikf import pose
 from tikf.data.trial import Trial
 from tikf.errors import ModelError
-from tikf.filters import Arrays, run_loop
+from tikf.filters import Arrays, PoseArrays, run_loop, run_pose
+from tikf.filters import pose_kernels as PK
 from tikf.loop import PROFILES, run_seeds, simulate
-from tikf.metrics import calibration, scores, summarize
+from tikf.metrics import calibration, orientation_calibration, orientation_scores, scalar_scores, scores, summarize
 from tikf.model import StateSpaceModel, output_column
 from tikf.network import Condition, history_for
 
@@ -35,22 +37,46 @@ ESTIMATES = (("tikf", "tikf", "y", False), ("tikf_commanded", "tikf", "y_command
              ("dr_commanded", "dr", "y_commanded", True))
 NAMES = tuple(e[0] for e in ESTIMATES)
 WITH_SPREAD = {"tikf": "var", "tikf_commanded": "var_commanded", "paper": "var"}  # estimates with a variance
+COMPONENTS = ("position", "orientation", "jaw")
+# orientation and jaw (no `paper`: Algorithm 1 is a position filter): (name, output offset, covariance offset or
+# None, judged against the commanded truth?) in :mod:`tikf.filters.pose_kernels`' layout
+POSE_ESTIMATES = {
+    "orientation": (("tikf", PK.O_NOW_Q, PK.O_NOW_COV, False), ("tikf_commanded", PK.O_CMD_Q, PK.O_CMD_COV, True),
+                    ("zoh", PK.O_ZOH_Q, None, False), ("dr", PK.O_DR_Q, None, False)),
+    "jaw": (("tikf", PK.O_JAW, PK.O_JAW_VAR, False), ("tikf_commanded", PK.O_JAW_CMD, PK.O_JAW_CMD_VAR, True),
+            ("zoh", PK.O_JAW_ZOH, None, False), ("dr", PK.O_JAW_DR, None, False)),
+}
+SIDES = ("right", "left")  # the order instruments are reported in; the first one present leads the tables
 
 
 @dataclass
 class RunResult:
+    """One trial under one condition and seed pair: ``scores[side][component][estimate][metric]`` — position
+    ``fit_pct``, ``rmse_mm``, ``max_mm``; orientation and jaw ``rmse_deg``, ``max_deg``; and for estimates with a
+    spread ``coverage_2sigma`` (share of per-axis errors within ±2σ; orientation: per tangent axis) and ``nees``.
+    ``fit``, ``rmse_mm``, … are the leading instrument's position figures by estimate."""
+
     trial: str
     condition: str
     seed: int
-    fit: dict[str, float]
-    rmse_mm: dict[str, float]
-    max_mm: dict[str, float]
-    coverage: dict[str, float]  # share of per-axis errors within ±2σ (estimates with a variance)
-    nees: dict[str, float]  # mean over ticks of Σ_axes e²/σ²
+    scores: dict
     observed_loss: float  # backward (feedback) link, distinct samples
     forward_loss: float
     mean_age_steps: float
     replayed_steps: int
+
+    @property
+    def primary(self) -> str:
+        return next(s for s in SIDES if s in self.scores)
+
+    def _position(self, metric: str) -> dict[str, float]:
+        return {f: v[metric] for f, v in self.scores[self.primary]["position"].items() if metric in v}
+
+    fit = property(lambda self: self._position("fit_pct"))
+    rmse_mm = property(lambda self: self._position("rmse_mm"))
+    max_mm = property(lambda self: self._position("max_mm"))
+    coverage = property(lambda self: self._position("coverage_2sigma"))
+    nees = property(lambda self: self._position("nees"))
 
 
 @dataclass
@@ -65,32 +91,52 @@ class Evaluation:
     robot_phase: float = 0.0
     seconds: float = 0.0
     history: int = 0
+    sides: tuple[str, ...] = ()  # the instruments evaluated, leading one first
     examples: dict = field(default_factory=dict)  # condition -> {"truth", "truth_commanded", name -> y} for figures
 
     def summary(self) -> list[dict]:
-        """Per condition: the paper's figure, the observed losses and, per estimate, fit % (mean, 95 % CI), RMSE
-        and max error, and for those with a variance the 2σ coverage and mean NEES; ``ratios``: tikf's RMSE over
-        zoh's and dr's."""
+        """Per condition: the paper's figure, the observed losses, per estimate of the leading instrument's position
+        fit % (mean, 95 % CI), RMSE and max error, and for those with a variance the 2σ coverage and mean NEES;
+        ``ratios``: tikf's RMSE over zoh's and dr's; and ``instruments``: the same for every instrument and
+        component (:func:`_component`)."""
         return [self._row(c, [r for r in self.runs if r.condition == c.name]) for c in self.conditions]
 
-    @staticmethod
-    def _row(c: Condition, rs: list[RunResult]) -> dict:
+    def _row(self, c: Condition, rs: list[RunResult]) -> dict:
         mean = lambda xs: float(np.mean(xs)) if rs else None  # noqa: E731
         row = {"condition": c.name, "jitter_ms": c.jitter_ms, "delay_ms": c.delay_ms, "loss": c.mean_loss,
                "paper_table_pct": c.paper_fit_pct, "runs": len(rs),
                "observed_loss": mean([r.observed_loss for r in rs]),
                "forward_loss": mean([r.forward_loss for r in rs]),
                "mean_age_steps": mean([r.mean_age_steps for r in rs])}
-        for f in NAMES:
-            row[f] = {"fit_pct": summarize(r.fit[f] for r in rs), "rmse_mm": mean([r.rmse_mm[f] for r in rs]),
-                      "max_mm": float(np.max([r.max_mm[f] for r in rs])) if rs else None}
-            if f in WITH_SPREAD:
-                row[f]["coverage_2sigma"] = mean([r.coverage[f] for r in rs])
-                row[f]["nees"] = mean([r.nees[f] for r in rs])
-        ratio = lambda a, b: row[a]["rmse_mm"] / row[b]["rmse_mm"] if rs and row[b]["rmse_mm"] else None  # noqa
-        row["ratios"] = {"tikf_rmse_over_zoh": ratio("tikf", "zoh"), "tikf_rmse_over_dr": ratio("tikf", "dr"),
-                         "tikf_commanded_rmse_over_dr_commanded": ratio("tikf_commanded", "dr_commanded")}
+        sides = [s for s in self.sides if rs and s in rs[0].scores]
+        inst = {s: {comp: _component(comp, [r.scores[s][comp] for r in rs]) for comp in COMPONENTS
+                    if rs[0].scores[s].get(comp)} for s in sides}
+        if sides:
+            row.update(inst[sides[0]]["position"])
+        row["instruments"] = inst
         return row
+
+
+def _component(comp: str, per_run: list[dict]) -> dict:
+    """One component's figures over runs: per estimate the mean of each metric (fit % with its 95 % interval, the
+    maximum of the max errors), and ``ratios`` of tikf's RMSE over zoh's and dr's (and, for the position, tikf
+    commanded's over dr commanded's)."""
+    unit = "mm" if comp == "position" else "deg"
+    out = {}
+    for f in per_run[0]:
+        vals = [r[f] for r in per_run]
+        e = {"fit_pct": summarize(v["fit_pct"] for v in vals)} if comp == "position" else {}
+        e[f"rmse_{unit}"] = float(np.mean([v[f"rmse_{unit}"] for v in vals]))
+        e[f"max_{unit}"] = float(np.max([v[f"max_{unit}"] for v in vals]))
+        for m in ("coverage_2sigma", "nees"):
+            if m in vals[0]:
+                e[m] = float(np.mean([v[m] for v in vals]))
+        out[f] = e
+    ratio = lambda a, b: out[a][f"rmse_{unit}"] / out[b][f"rmse_{unit}"] if out[b][f"rmse_{unit}"] else None  # noqa
+    out["ratios"] = {"tikf_rmse_over_zoh": ratio("tikf", "zoh"), "tikf_rmse_over_dr": ratio("tikf", "dr")}
+    if comp == "position":
+        out["ratios"]["tikf_commanded_rmse_over_dr_commanded"] = ratio("tikf_commanded", "dr_commanded")
+    return out
 
 
 def default_workers() -> int:
@@ -98,15 +144,45 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-@dataclass(frozen=True)
-class _Prepared:
-    """One trial ready to run: its model's arrays, raw master columns, truth and per-trial constants."""
+def instruments_of(model, arm: str | None = None) -> list[tuple]:
+    """(side, position model, its master arm, orientation map, jaw map) of each instrument of ``model`` to evaluate:
+    ``arm`` ``left``/``right``, or ``both``/None for every instrument the model has (right first). A position model
+    alone (a :class:`tikf.model.StateSpaceModel`, e.g. a ``tikf.model/1`` file) is one instrument without maps."""
+    if hasattr(model, "instruments"):
+        items = [(s, model.instruments[s].position, model.instruments[s].mtm, model.instruments[s].orientation,
+                  model.instruments[s].jaw) for s in SIDES if s in model.instruments]
+    else:
+        side = output_column(model).split(".")[0].split("_")[1]
+        items = [(side, model, model.inputs[0].split(".")[0], None, None)]
+    if arm in (None, "both"):
+        return items
+    pick = [it for it in items if it[0] == arm]
+    if not pick:
+        raise ModelError(f"the model has no {arm} instrument (it has {', '.join(it[0] for it in items)})")
+    return pick
 
-    trial: Trial
+
+@dataclass(frozen=True)
+class _Instrument:
+    """One instrument of a trial ready to run: its position model's arrays, its master's raw columns, its recorded
+    position, orientation and jaw."""
+
+    side: str
     ar: Arrays
     raw: np.ndarray
     Z: np.ndarray
     den: np.ndarray  # ‖y − mean(y)‖ per axis of the commanded truth (the paper profile's only truth)
+    R: np.ndarray | None  # (N, 3, 3), projected; None without an orientation map
+    jaw: np.ndarray | None  # (N,) radians; None without a jaw map
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """One trial ready to run: its instruments, the maps of their orientation and jaw, and per-trial constants."""
+
+    trial: Trial
+    instruments: tuple[_Instrument, ...]
+    pose: PoseArrays | None
     H: int
     dt_ns: int
 
@@ -124,44 +200,99 @@ class _Setup:
     keep_example: str | None
 
 
-def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup) -> tuple[RunResult, dict]:
-    """One trial under one condition and seed pair: the loop, every estimator on its draws, every score."""
-    N = len(pr.Z)
-    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase)
-    out = run_loop(pr.ar, pr.raw, pr.Z, run, history=pr.H, rate_hz=pr.trial.rate_hz)
-    now = run.truth_now(pr.Z)
-    den_now = pr.den if su.profile == "paper" else np.linalg.norm(now - now.mean(axis=0), axis=0)
-    res = RunResult(pr.trial.name, cond.name, seeds[0], {}, {}, {}, {}, {}, run.backward_lost, run.forward_lost,
-                    float(out["tikf"]["age"].mean()), out["tikf"]["counters"]["replayed"])
-    ys = {}
+def _position_scores(ins: _Instrument, out: dict, now: np.ndarray, den_now: np.ndarray) -> tuple[dict, dict]:
+    """Every position estimate's fit %, RMSE and max (mm), and the spread's calibration; the estimates by name."""
+    sc, ys = {}, {}
     for name, est, key, commanded in ESTIMATES:
-        truth, den = (pr.Z, pr.den) if commanded else (now, den_now)
+        truth, den = (ins.Z, ins.den) if commanded else (now, den_now)
         ys[name] = y = out[est][key]
-        res.fit[name], res.rmse_mm[name], res.max_mm[name] = scores(truth, den, y)
+        fit, rmse, mx = scores(truth, den, y)
+        sc[name] = {"fit_pct": fit, "rmse_mm": rmse, "max_mm": mx}
         if name in WITH_SPREAD:
-            res.coverage[name], res.nees[name] = calibration(truth[1:], y[1:], out[est][WITH_SPREAD[name]][1:])
-    return res, {"truth": now, "truth_commanded": pr.Z, "rate_hz": pr.trial.rate_hz,
-                 "tikf_sigma": np.sqrt(out["tikf"]["var"]), **ys}
+            sc[name]["coverage_2sigma"], sc[name]["nees"] = calibration(truth[1:], y[1:],
+                                                                         out[est][WITH_SPREAD[name]][1:])
+    return sc, ys
 
 
-def _prepare(get_model, trials, conditions, history, profile) -> tuple[list[_Prepared], int]:
+def _pose_scores(comp: str, truth: np.ndarray, truth_cmd: np.ndarray, o: np.ndarray) -> dict:
+    """Orientation (geodesic error, degrees; coverage per tangent axis, NEES with the 3×3 covariance) or jaw (degrees)
+    scores of every estimate in one instrument's pose outputs ``o`` (N × OUT)."""
+    sc = {}
+    for name, off, cov, commanded in POSE_ESTIMATES[comp]:
+        t = truth_cmd if commanded else truth
+        if comp == "orientation":
+            q = o[:, off:off + 4]
+            rmse, mx = orientation_scores(t, q)
+            sc[name] = {"rmse_deg": rmse, "max_deg": mx}
+            if cov is not None:
+                C = o[1:, cov:cov + 9].reshape(-1, 3, 3)
+                sc[name]["coverage_2sigma"], sc[name]["nees"] = orientation_calibration(t[1:], q[1:], C)
+        else:
+            rmse, mx = scalar_scores(t, o[:, off], 180.0 / np.pi)
+            sc[name] = {"rmse_deg": rmse, "max_deg": mx}
+            if cov is not None:
+                sc[name]["coverage_2sigma"], sc[name]["nees"] = calibration(t[1:, None], o[1:, off, None],
+                                                                            o[1:, cov, None])
+    return sc
+
+
+def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup) -> tuple[RunResult, dict]:
+    """One trial under one condition and seed pair: the loop once, every estimator of every instrument on its draws
+    (positions one instrument at a time, orientations and jaws together), every score."""
+    N = len(pr.trial)
+    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase)
+    pose_out = run_pose(pr.pose, pr.trial.kin, run)["out"] if pr.pose is not None else None
+    sc, example, lead = {}, {}, None
+    for i, ins in enumerate(pr.instruments):
+        out = run_loop(ins.ar, ins.raw, ins.Z, run, history=pr.H, rate_hz=pr.trial.rate_hz)
+        now = run.truth_now(ins.Z)
+        den_now = ins.den if su.profile == "paper" else np.linalg.norm(now - now.mean(axis=0), axis=0)
+        sc[ins.side] = {"position": None}
+        sc[ins.side]["position"], ys = _position_scores(ins, out, now, den_now)
+        if ins.R is not None:
+            sc[ins.side]["orientation"] = _pose_scores("orientation", ins.R[run.in_force], ins.R, pose_out[:, i])
+        if ins.jaw is not None:
+            sc[ins.side]["jaw"] = _pose_scores("jaw", ins.jaw[run.in_force], ins.jaw, pose_out[:, i])
+        if lead is None:
+            lead = out
+            example = {"truth": now, "truth_commanded": ins.Z, "rate_hz": pr.trial.rate_hz,
+                       "tikf_sigma": np.sqrt(out["tikf"]["var"]), **ys}
+    res = RunResult(pr.trial.name, cond.name, seeds[0], sc, run.backward_lost, run.forward_lost,
+                    float(lead["tikf"]["age"].mean()), lead["tikf"]["counters"]["replayed"])
+    return res, example
+
+
+def _prepare(get_model, trials, conditions, history, profile, arm) -> tuple[list[_Prepared], int]:
     """Models, arrays and per-trial constants, in this thread (``get_model`` may be any callable)."""
     cache: dict[int, Arrays] = {}
     prepared, H = [], 0
     for trial in trials:
         model = get_model(trial)
-        if id(model) not in cache:
-            cache[id(model)] = Arrays.of(model)
-        ar = cache[id(model)]
-        if abs(trial.rate_hz - model.rate_hz) > 1e-9:
-            raise ModelError(f"trial {trial.name} is at {trial.rate_hz:g} Hz but the model at {model.rate_hz:g} Hz: "
-                             f"pass --rate-hz {model.rate_hz:g} or identify a model at {trial.rate_hz:g} Hz")
-        dt_s = 1.0 / model.rate_hz
+        items = instruments_of(model, arm)
+        rate = items[0][1].rate_hz
+        if abs(trial.rate_hz - rate) > 1e-9:
+            raise ModelError(f"trial {trial.name} is at {trial.rate_hz:g} Hz but the model at {rate:g} Hz: "
+                             f"pass --rate-hz {rate:g} or identify a model at {trial.rate_hz:g} Hz")
+        dt_s = 1.0 / rate
         # the history spans the feedback delay, and in two-way the forward one as well
         H = history or history_for(conditions, dt_s) * (2 if profile == "two-way" else 1)
-        Z = np.ascontiguousarray(trial.get(output_column(model)))
-        den = np.linalg.norm(Z - Z.mean(axis=0), axis=0)
-        prepared.append(_Prepared(trial, ar, ar.raw(trial.kin), Z, den, H, int(round(1e9 * dt_s))))
+        instruments = []
+        for side, pos, _mtm, rot, jaw in items:
+            if id(pos) not in cache:
+                cache[id(pos)] = Arrays.of(pos)
+            ar = cache[id(pos)]
+            Z = np.ascontiguousarray(trial.get(output_column(pos)))
+            psm = f"psm_{side}"
+            R = pose.rotations(trial.kin, psm, trial.name) if rot is not None else None
+            J = np.ascontiguousarray(trial.get(f"{psm}.grip")[:, 0]) if jaw is not None else None
+            instruments.append(_Instrument(side, ar, ar.raw(trial.kin), Z, np.linalg.norm(Z - Z.mean(axis=0), axis=0),
+                                           R, J))
+        maps = [(mtm, f"psm_{side}", rot, jaw) for side, _p, mtm, rot, jaw in items]
+        pa = PoseArrays(maps, history=H)
+        for mtm, _psm, rot, _jaw in maps:  # the master's rotation blocks must be rotations too
+            if rot is not None:
+                pose.rotations(trial.kin, mtm, trial.name)
+        prepared.append(_Prepared(trial, tuple(instruments), pa if pa.any else None, H, int(round(1e9 * dt_s))))
     return prepared, H
 
 
@@ -180,10 +311,12 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
              conditions: Sequence[Condition], n_seeds: int = 20, base_seed: int = 0,
              schedule: str = "packet", profile: str = "paper", history: int | None = None,
              progress: bool = False, keep_example: str | None = None, workers: int | None = None,
-             tick_phase: float = 0.0, robot_phase: float = 0.0) -> Evaluation:
+             tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None) -> Evaluation:
     """Run every trial under every condition with ``n_seeds`` seeds.
 
-    ``models`` is one model, or a function giving the model to use for a trial (leave-one-user-out).
+    ``models`` is one model, or a function giving the model to use for a trial (leave-one-user-out): a
+    :class:`tikf.model.Model` (position, orientation and jaw of each instrument) or a position model alone.
+    ``arm``: ``left``, ``right``, or ``both``/None — every instrument the model has.
     ``schedule`` ``packet``: each sample is delayed/lost as a packet (as in the live pipeline); ``paper``: the
     paper's per-tick index draw on the feedback link. ``profile``: ``paper`` or ``two-way`` (module docstring).
     ``tick_phase`` / ``robot_phase``: when in each period the estimator and the robot tick (0: at the sample
@@ -200,7 +333,8 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example)
     ev = Evaluation(conditions, base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,
                     tick_phase=tick_phase, robot_phase=robot_phase)
-    prepared, ev.history = _prepare(get_model, trials, conditions, history, profile)
+    prepared, ev.history = _prepare(get_model, trials, conditions, history, profile, arm)
+    ev.sides = tuple(ins.side for ins in prepared[0].instruments) if prepared else ()
 
     def block(ti: int, ci: int, tick=None) -> list[tuple[RunResult, dict | None]]:
         """Every seed of one trial under one condition."""

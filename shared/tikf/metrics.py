@@ -71,3 +71,33 @@ def summarize(values, confidence: float = 0.95) -> dict:
         return {"mean": mean, "lo": mean, "hi": mean, "n": int(n)}
     half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * v.std(ddof=1) / np.sqrt(n))
     return {"mean": mean, "lo": mean - half, "hi": mean + half, "n": int(n)}
+
+
+def orientation_scores(R: np.ndarray, q: np.ndarray) -> tuple[float, float]:
+    """(RMSE, max) in degrees of the geodesic error of estimates given as unit quaternions ``q`` (N, 4; w, x, y, z)
+    against the true rotations ``R`` (N, 3, 3)."""
+    from tikf import pose
+
+    e = pose.geodesic_deg(pose.quat_to_rot(q), R)
+    return float(np.sqrt(np.mean(e**2))), float(np.max(e))
+
+
+def orientation_calibration(R: np.ndarray, q: np.ndarray, cov: np.ndarray) -> tuple[float, float]:
+    """(share of per-tangent-axis errors within ±2σ, mean NEES eᵀ Σ⁻¹ e) of orientation estimates ``q`` (N, 4) with
+    a covariance ``cov`` (N, 3, 3) on the estimate's tangent space, e = log(R̂ᵀ R)."""
+    from tikf import pose
+
+    e = pose.error(pose.quat_to_rot(q), R)
+    var = np.diagonal(cov, axis1=1, axis2=2)
+    inside = float(np.mean(e**2 <= 4.0 * var))
+    try:
+        nees = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[..., None])[..., 0])
+    except np.linalg.LinAlgError:
+        return inside, float("inf")
+    return inside, float(np.mean(nees))
+
+
+def scalar_scores(y: np.ndarray, yhat: np.ndarray, scale: float = 1.0) -> tuple[float, float]:
+    """(RMSE, max) of |y − ŷ| × ``scale`` (e.g. radians → degrees)."""
+    e = np.abs(np.asarray(y, float) - np.asarray(yhat, float)) * scale
+    return float(np.sqrt(np.mean(e**2))), float(np.max(e))

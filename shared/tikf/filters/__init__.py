@@ -12,8 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tikf import pose
 from tikf.features import parse_feature
 from tikf.filters import kernels as K
+from tikf.filters import pose_kernels as PS
 from tikf.filters import twoway as TW
 from tikf.model import StateSpaceModel
 
@@ -476,3 +478,131 @@ def warm_up(name: str, model: StateSpaceModel) -> None:
     b = Baselines(model, history=8)
     b.start(0, np.zeros(m), np.zeros(p))
     b.advance(5, arr)
+
+
+class PoseArrays:
+    """The instruments' orientation and jaw maps as the pose kernels read them (:mod:`tikf.filters.pose_kernels`),
+    and where each instrument's master and PSM values sit in a 76-column trial row and in a 38-value wire row."""
+
+    def __init__(self, instruments, history: int = 64):
+        """``instruments``: (master arm e.g. ``mtm_left``, PSM arm e.g. ``psm_right``, orientation map or None, jaw map
+        or None) per instrument; a map reads as :class:`tikf.model.OrientationMap` / :class:`tikf.model.JawMap`."""
+        from tikf.data.columns import column_slice
+
+        I = len(instruments)
+        K = max([len(j.grip_rad) for *_, j in instruments if j is not None] or [2])
+        L = max([len(_lag_maps(j)) for *_, j in instruments if j is not None] or [1])
+        self.par, self.qfe = np.zeros((I, PS.NPAR)), np.zeros((I, 8))
+        self.knots, self.vals = np.zeros((I, K)), np.zeros((I, 1 + L, K))
+        self.qfe[:, 0] = self.qfe[:, 4] = 1.0
+        self.sides = []
+        cols76 = {0: [], 1: []}
+        for i, (mtm, psm, rot, jaw) in enumerate(instruments):
+            self.sides.append(psm.split("_")[1])
+            for kind, arm in ((0, mtm), (1, psm)):
+                r = column_slice(f"{arm}.rot")
+                cols76[kind] += [*range(r.start, r.stop), column_slice(f"{arm}.grip").start]
+            if rot is not None:
+                self.par[i, PS.P_ROT] = 1.0
+                self.par[i, PS.P_FIXED] = 1.0 if rot.family == "fixed" else 0.0
+                self.par[i, PS.P_QR], self.par[i, PS.P_RR] = rot.q_rad2_per_tick, rot.r_rad2
+                self.qfe[i, :4] = pose.quat(np.asarray(rot.F, dtype=np.float64))
+                self.qfe[i, 4:] = pose.quat(np.asarray(rot.E, dtype=np.float64))
+            if jaw is not None:
+                n, lags = len(jaw.grip_rad), _lag_maps(jaw)
+                self.par[i, [PS.P_JAW, PS.P_KNOTS, PS.P_FLAT, PS.P_QJ, PS.P_RJ, PS.P_LAGS, PS.P_RHO]] = \
+                    1.0, n, 0.0 if jaw.family == "affine" else 1.0, jaw.q_rad2_per_tick, jaw.r_rad2, len(lags), \
+                    getattr(jaw, "offset_ar", 0.0)
+                self.knots[i, :n] = jaw.grip_rad
+                self.knots[i, n:] = self.knots[i, n - 1]
+                for r, v in enumerate([jaw.jaw_rad, *lags]):
+                    self.vals[i, r, :n] = v
+                    self.vals[i, r, n:] = v[-1]
+        self.I, self.H = I, int(history)
+        self.mtm76 = np.array(cols76[0], np.int64)  # I × ROW columns of the master in a trial row
+        self.psm76 = np.array(cols76[1], np.int64)
+        self.mtm38, self.psm38 = self.mtm76, self.psm76 - 38  # in the wire's 38-value rows
+
+    @property
+    def any(self) -> bool:
+        """Whether any instrument has an orientation or a jaw map."""
+        return bool(np.any(self.par[:, [PS.P_ROT, PS.P_JAW]] != 0.0))
+
+    def rows(self, kin: np.ndarray, kind: int) -> np.ndarray:
+        """(N, I, ROW) of the master (kind 0) or the PSM (1) from 76-column kinematics."""
+        cols = self.psm76 if kind else self.mtm76
+        return np.ascontiguousarray(kin[:, cols].reshape(len(kin), self.I, PS.ROW), dtype=np.float64)
+
+
+def _lag_maps(jaw) -> list:
+    """A jaw map's per-lag maps f_l (values at its knots); a static map is its own single lag."""
+    return list(getattr(jaw, "lag_jaw_rad", None) or [jaw.jaw_rad])
+
+
+def run_pose(pa: PoseArrays, kin: np.ndarray, run, memory: int = LAW_MEMORY) -> dict:
+    """Orientation and jaw of every instrument of ``pa`` over one trial through the loop (``run``, a
+    :class:`tikf.loop.LoopRun`): ``out`` (N × I × OUT, :mod:`tikf.filters.pose_kernels`'s layout), the final
+    calibration and the rows refused."""
+    zs, ze, zt = (np.ascontiguousarray(a, dtype=np.int64) for a in (run.z_seq, run.z_echo, run.z_tick))
+    out, cal, bad = PS.run_pose(pa.par, pa.qfe, pa.knots, pa.vals, pa.H, pa.H, int(memory), pa.rows(kin, 0),
+                                pa.rows(kin, 1), zs, ze, zt)
+    return {"out": out, "variance_scale": np.exp(cal[:, [0, 2]]), "refused": int(bad)}
+
+
+class PoseEstimator:
+    """The orientation and jaw of every instrument, one tick at a time (live use): the same compiled tick as
+    :func:`run_pose`, on the whole wire rows an :class:`Arrivals` holds (it reads its own columns of them, so the
+    position filters and this share one), so live and offline give the same numbers. :meth:`advance` returns the
+    outputs (I × OUT, :mod:`tikf.filters.pose_kernels`' layout; this object's buffer, overwritten by the next call)."""
+
+    def __init__(self, pa: PoseArrays, memory: int = LAW_MEMORY):
+        self.pa = pa
+        self.memory = int(memory)
+        (self.mr, self.fl, self.ps, self.an, self.am, self.aj, self.law, self.ls, self.cal, self.pub, self.w, self.qs,
+         self.out, self.t) = PS.pose_state(pa.I, pa.H, pa.H)
+        self._scratch(16)
+
+    def _scratch(self, cap: int) -> None:
+        w = self.pa.I * PS.ROW
+        self._in_steps, self._in_tmp = np.zeros(cap, np.int64), np.zeros((cap, w))
+        self._z_seq, self._z_echo, self._z_tmp = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, w))
+
+    def start(self, step: int, mtm_row, psm_row) -> None:
+        """Begin at sample ``step`` from its 38-value master and PSM rows; a rotation in them that is not one is a
+        ValueError."""
+        pa = self.pa
+        m0 = np.asarray(mtm_row, dtype=np.float64)[pa.mtm38].reshape(pa.I, PS.ROW)
+        z0 = np.asarray(psm_row, dtype=np.float64)[pa.psm38].reshape(pa.I, PS.ROW)
+        q = np.zeros(4)
+        for i in range(pa.I):
+            for row, what in ((m0[i], "master"), (z0[i], "instrument")):
+                if pa.par[i, PS.P_ROT] and not PS.rot_quat(np.ascontiguousarray(row[:9]), q):
+                    raise ValueError(f"the {pa.sides[i]} {what}'s rotation at step {step} is not a rotation")
+        PS.pose_init(pa.par, pa.qfe, pa.knots, pa.vals, self.mr, self.fl, self.ps, self.an, self.am, self.aj, self.law,
+                     self.ls, self.cal, self.pub, int(step), m0, z0, self.t)
+        PS.pose_out(pa.par, pa.qfe, pa.knots, pa.vals, self.mr, self.fl, self.ps, self.an, self.am, self.aj, self.law,
+                    self.ls, self.cal, self.pub, self.w, self.qs, self.out, self.t)
+
+    def advance(self, step: int, arr: Arrivals) -> np.ndarray:
+        """Apply the rows ``arr`` holds (packed here, not cleared) and advance to ``step``."""
+        arr.pack()
+        if arr.buf.shape[0] > self._in_steps.shape[0]:
+            self._scratch(arr.buf.shape[0])
+        pa = self.pa
+        PS.pose_advance_rows(pa.par, pa.qfe, pa.knots, pa.vals, self.mr, self.fl, self.ps, self.an, self.am, self.aj,
+                             self.law, self.ls, self.cal, self.pub, self.w, self.qs, self.out, self.t, int(step),
+                             arr.buf, arr.n, pa.mtm38, pa.psm38, self._in_steps, self._in_tmp, self._z_seq,
+                             self._z_echo, self._z_tmp, self.memory)
+        return self.out
+
+    @property
+    def k(self) -> int:
+        return int(self.ps[PS.PS_K])
+
+    def counters(self) -> dict[str, int]:
+        """Rows refused (a rotation that is not one) and the calibrated scales (×1000) per instrument."""
+        out = {"rejected_rotation": int(self.ps[PS.PS_BAD])}
+        for i, side in enumerate(self.pa.sides):
+            out[f"orientation_scale_milli_{side}"] = int(round(1000 * np.exp(self.cal[i, 0])))
+            out[f"jaw_scale_milli_{side}"] = int(round(1000 * np.exp(self.cal[i, 2])))
+        return out
