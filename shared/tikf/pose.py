@@ -77,6 +77,19 @@ def exp(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * S + b * (S @ S)
 
 
+def left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """J_l(φ) = I + (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×² (…, 3, 3): d/dt exp(φ) · exp(φ)ᵀ = [J_l(φ) φ̇]×, i.e.
+    the world-frame angular velocity of exp(φ(t)) is J_l(φ) φ̇ (series near 0)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    S = hat(phi)
+    small = th < 1e-5
+    t = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th)) / t**2)
+    b = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (th - np.sin(th)) / t**3)
+    return np.eye(3) + a * S + b * (S @ S)
+
+
 def quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z), w ≥ 0, of rotations (…, 3, 3) (Shepperd's method: the largest of the four
     candidates, so it is accurate at every angle)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 
 import numpy as np
@@ -11,7 +12,15 @@ from scipy.spatial.transform import Rotation
 
 from tikf.data.columns import ARMS
 from tikf.data.jigsaws import load_dataset
-from tikf.data.synthetic import SynthParams, clutch_mask, generate_dataset, generate_trial, write_dataset
+from tikf.data.synthetic import (
+    SynthParams,
+    clutch_mask,
+    generate_dataset,
+    generate_trial,
+    jaw_of_grip,
+    write_dataset,
+)
+from tikf.pose import geodesic_deg, rotations
 
 EXACT = SynthParams(lag_time_constant_s=0.0, sensor_noise_m=0.0)
 PAIRS = (("mtm_left", "psm_left"), ("mtm_right", "psm_right"))
@@ -144,6 +153,61 @@ def test_cross_pairing():
     dm = np.diff(trial.get("mtm_left.pos"), axis=0)
     ds = np.diff(trial.get("psm_right.pos"), axis=0)
     np.testing.assert_allclose(ds[follow], 0.4 * dm[follow] @ _frame().T, atol=1e-12)
+
+
+# both masters, and each PSM's position and linear velocity: what orientation and jaw modelling must not change
+POSITION_COLUMNS = np.r_[0:38, 38:41, 50:53, 57:60, 69:72]
+
+
+def _digest(trials) -> str:
+    h = hashlib.sha256()
+    for t in trials:
+        h.update(np.ascontiguousarray(t.kin[:, POSITION_COLUMNS]).tobytes())
+    return h.hexdigest()[:16]
+
+
+def test_positions_and_masters_are_those_of_the_generator_before_pose():
+    """Master columns and PSM positions/velocities are bit for bit those of the generator before orientation and
+    jaw were modelled (commit b2a7666). The digests (sha256 of the float64 bytes of POSITION_COLUMNS, first 16 hex
+    digits) were computed by these same calls on that commit's generator (``git checkout b2a7666``, then
+    ``_digest([generate_trial(s) for s in (0, 1, 7)])`` … with ``_digest`` as here)."""
+    assert _digest([generate_trial(s) for s in (0, 1, 7)]) == "1fbad34c253589ca"
+    cross = SynthParams(cross_pairing=True)
+    assert _digest([generate_trial(3, rate_hz=200.0, duration_s=10.0, params=cross)]) == "73625f25fce67036"
+    assert _digest(generate_dataset(seed=0)) == "642f87368b98e804"
+
+
+def test_psm_orientation_is_frame_times_master_times_a_drifting_tool_offset():
+    """R_mtmᵀ Fᵀ R_psm stays within a few degrees of the trial's recorded tool offset (a slow drift), which lies
+    3–20° from the default offset and differs between trials and instruments."""
+    p = SynthParams()
+    E0 = Rotation.from_euler("xyz", p.tool_offset_xyz_deg, degrees=True).as_matrix()
+    offsets = []
+    for seed in (0, 1, 2):
+        trial = generate_trial(seed)
+        for mtm, psm in PAIRS:
+            E = np.swapaxes(rotations(trial.kin, mtm), 1, 2) @ _frame().T @ rotations(trial.kin, psm)
+            E_trial = np.asarray(trial.meta["tool_offset"][psm])
+            drift = geodesic_deg(E, E_trial)
+            assert drift[0] < 1e-4 and 0.2 < drift.max() < 6.0, (seed, psm, drift.max())
+            assert 3.0 - 1e-9 <= geodesic_deg(E_trial, E0) <= 20.0 + 1e-9
+            offsets.append(E_trial)
+    assert min(geodesic_deg(a, b) for i, a in enumerate(offsets) for b in offsets[i + 1:]) > 0.5
+
+
+def test_jaw_is_a_saturating_map_of_the_lagged_grip():
+    """The PSM jaw is jaw_of_grip of its master's grip plus the trial's offset (exactly, without lag); it stays at
+    jaw_closed_rad wherever the grip is closed beyond the knee, and rises with slope jaw_gain above it."""
+    trial = generate_trial(12, params=EXACT)
+    for mtm, psm in PAIRS:
+        g, jaw = trial.get(f"{mtm}.grip")[:, 0], trial.get(f"{psm}.grip")[:, 0]
+        c = trial.meta["jaw_offset_rad"][psm]
+        np.testing.assert_allclose(jaw, jaw_of_grip(g, EXACT) + c, atol=1e-12)
+        closed = g < EXACT.jaw_knee_rad - 5 * EXACT.jaw_knee_width_rad
+        assert closed.sum() > 30 and np.ptp(g[closed]) > 0.1
+        np.testing.assert_allclose(jaw[closed], EXACT.jaw_closed_rad + c, atol=1e-3)
+    slope = np.diff(jaw_of_grip(np.array([0.2, 0.4]), EXACT)) / 0.2
+    np.testing.assert_allclose(slope, EXACT.jaw_gain, rtol=1e-6)
 
 
 def test_params_validated():

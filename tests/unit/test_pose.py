@@ -62,3 +62,14 @@ def test_rotations_refuse_blocks_that_are_not_rotations():
     kin[2, 60] = np.nan
     with pytest.raises(DataError, match=r"trial X: psm_right.rot of row 2 is not finite"):
         pose.rotations(kin, "psm_right", "trial X")
+
+
+def test_left_jacobian_maps_rotation_vector_rates_to_angular_velocity():
+    """The world-frame angular velocity of exp(φ(t)), from central differences, equals J_l(φ) φ̇ (to 1e-8), at large
+    and tiny angles."""
+    rng = np.random.default_rng(5)
+    for scale in (1.0, 1e-7):
+        phi, dphi = scale * rng.normal(size=(30, 3)), rng.normal(size=(30, 3))
+        dt = 1e-6
+        W = pose.log(pose.exp(phi + dt * dphi) @ np.swapaxes(pose.exp(phi - dt * dphi), -1, -2)) / (2 * dt)
+        np.testing.assert_allclose(W, (pose.left_jacobian(phi) @ dphi[..., None])[..., 0], atol=1e-8)

@@ -5,7 +5,17 @@ pauses, gripper open/close) and occasionally clutches: the MTM repositions while
 holds still. Outside clutch each PSM follows its master's *increments*, scaled by ``motion_scale`` and
 rotated by a fixed master->patient frame rotation, through a first-order lag, and its recorded position
 carries Gaussian sensor noise. Velocities are analytic derivatives, so they match the positions.
-Everything is drawn from ``numpy.random.default_rng(seed)``: the same seed gives the same trial.
+
+Orientation and jaw behave as in JIGSAWS (see ``../shared/notes/pose.md``): the PSM's rotation is
+``R_psm(t) = F · R_mtm(t) · E(t)`` with F the frame rotation and ``E(t) = E_trial · exp(δ(t))`` a tool offset —
+``E_trial`` the default ``tool_offset_xyz_deg`` turned by a random angle in [``tool_offset_min_deg``,
+``tool_offset_max_deg``] about a random axis, so that it differs between trials — drifting slowly within the trial
+(δ a smooth random walk, ``tool_drift_deg`` RMS over 60 s). The jaw is a static, saturating map of the lagged grip
+(:func:`jaw_of_grip`: it closes at ``jaw_closed_rad`` however far the grip closes) plus a small per-trial offset.
+
+Master motion and PSM positions are drawn from ``numpy.random.default_rng(seed)``, the tool offsets and jaw offsets
+from ``numpy.random.default_rng([seed, 2])``, so positions are what they were before orientation and jaw were
+modelled, bit for bit. The same seed gives the same trial.
 """
 
 from __future__ import annotations
@@ -17,14 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from tikf.data.columns import ARM_OFFSET, N_COLUMNS, column_slice
 from tikf.data.trial import Trial
+from tikf.pose import exp, left_jacobian
 
 Vec3 = tuple[float, float, float]
 _ROW_FORMAT = " %14.8f" * N_COLUMNS + "\n"
+_DRIFT_KNOT_S = 5.0  # the tool-offset drift is a cubic spline through random-walk knots this far apart
 
 
 @dataclass(frozen=True)
@@ -50,6 +63,15 @@ class SynthParams:
     grip_open_rad: float = 0.5  # gripper angle when open (MTM and PSM)
     grip_closed_rad: float = -1.0  # gripper angle when closed
     grip_toggle_prob: float = 0.3  # probability that a reach opens or closes the gripper
+    tool_offset_xyz_deg: Vec3 = (0.0, 90.0, 0.0)  # default tool offset E (R_psm = F R_mtm E), Euler xyz
+    tool_offset_min_deg: float = 3.0  # each trial's E: the default turned by a random angle in [min, max]
+    tool_offset_max_deg: float = 20.0
+    tool_drift_deg: float = 2.0  # RMS angle E drifts by within 60 s (a smooth random walk)
+    jaw_closed_rad: float = -1.0  # the PSM jaw closes here (≈ −57°) however far the grip closes
+    jaw_gain: float = 1.2  # d jaw / d grip above the knee
+    jaw_knee_rad: float = -0.5  # the grip angle below which the jaw stays closed …
+    jaw_knee_width_rad: float = 0.05  # … softened over this width
+    jaw_offset_std_rad: float = 0.02  # std of a per-trial offset of the jaw
     cross_pairing: bool = False  # False: mtm_left drives psm_left; True: mtm_left drives psm_right
     mtm_left_center_m: Vec3 = (0.11, 0.0, 0.44)  # workspace centres (typical JIGSAWS values)
     mtm_right_center_m: Vec3 = (-0.10, 0.0, 0.41)
@@ -68,6 +90,13 @@ class SynthParams:
             raise ValueError("SynthParams: speed_factor and motion_scale must be positive")
         if self.lag_time_constant_s < 0 or self.sensor_noise_m < 0 or self.workspace_radius_m <= 0:
             raise ValueError("SynthParams: lag, noise must be >= 0 and workspace_radius_m > 0")
+        if not 0.0 <= self.tool_offset_min_deg <= self.tool_offset_max_deg <= 180.0:
+            raise ValueError("SynthParams: need 0 <= tool_offset_min_deg <= tool_offset_max_deg <= 180, got "
+                             f"{self.tool_offset_min_deg}, {self.tool_offset_max_deg}")
+        if self.tool_drift_deg < 0 or self.jaw_offset_std_rad < 0:
+            raise ValueError("SynthParams: tool_drift_deg and jaw_offset_std_rad must be >= 0")
+        if self.jaw_gain <= 0 or self.jaw_knee_width_rad <= 0:
+            raise ValueError("SynthParams: jaw_gain and jaw_knee_width_rad must be positive")
 
     def pairing(self) -> dict[str, str]:
         """MTM arm -> the PSM arm it drives."""
@@ -132,6 +161,29 @@ def _master_arm(rng: np.random.Generator, p: SynthParams, home: np.ndarray, t: n
     return out
 
 
+def jaw_of_grip(grip: np.ndarray, p: SynthParams) -> np.ndarray:
+    """The PSM jaw (rad) for a grip angle: closed + gain · w · softplus((grip − knee) / w) — flat at
+    ``jaw_closed_rad`` below the knee, slope ``jaw_gain`` above it."""
+    w = p.jaw_knee_width_rad
+    return p.jaw_closed_rad + p.jaw_gain * w * np.logaddexp(0.0, (np.asarray(grip) - p.jaw_knee_rad) / w)
+
+
+def _tool_offset(rng: np.random.Generator, p: SynthParams, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(E_trial, E(t) (n, 3, 3), ω_E(t) (n, 3)): this trial's tool offset, drifting as E_trial · exp(δ(t)), and its
+    world-frame angular velocity E_trial J_l(δ) δ̇."""
+    axis = rng.normal(size=3)
+    angle = np.radians(rng.uniform(p.tool_offset_min_deg, p.tool_offset_max_deg))
+    E0 = Rotation.from_euler("xyz", p.tool_offset_xyz_deg, degrees=True).as_matrix()
+    E_trial = E0 @ exp(axis / np.linalg.norm(axis) * angle)
+    knots = np.arange(0.0, t[-1] + 2 * _DRIFT_KNOT_S, _DRIFT_KNOT_S)
+    step = np.radians(p.tool_drift_deg) / np.sqrt(3.0) * np.sqrt(_DRIFT_KNOT_S / 60.0)
+    walk = np.vstack([np.zeros((1, 3)), np.cumsum(rng.normal(0.0, step, (len(knots) - 1, 3)), axis=0)])
+    spline = CubicSpline(knots, walk, axis=0)
+    delta, ddelta = spline(t), spline(t, 1)
+    omega = E_trial @ (left_jacobian(delta) @ ddelta[..., None])[..., 0].T
+    return E_trial, E_trial @ exp(delta), omega.T
+
+
 def _lag(x: np.ndarray, a: float) -> np.ndarray:
     """First-order lag y[k] = a y[k-1] + (1-a) x[k], starting at rest at x[0]."""
     if a == 0.0:
@@ -153,12 +205,13 @@ def generate_trial(
     if duration_s <= 0 or rate_hz <= 0:
         raise ValueError(f"duration_s and rate_hz must be positive, got {duration_s}, {rate_hz}")
     rng = np.random.default_rng(seed)
+    rng_pose = np.random.default_rng([seed, 2])  # orientation and jaw: positions stay as they were
     n = max(2, round(duration_s * rate_hz))
     t = np.arange(n) / rate_hz
     frame = Rotation.from_euler("xyz", params.frame_rotation_xyz_deg, degrees=True).as_matrix()
     a = np.exp(-1.0 / (rate_hz * params.lag_time_constant_s)) if params.lag_time_constant_s > 0 else 0.0
     kin = np.empty((n, N_COLUMNS))
-    clutch_s = {}
+    clutch_s, tool, jaw_offset = {}, {}, {}
     for mtm, psm in params.pairing().items():
         m = _master_arm(rng, params, np.asarray(getattr(params, f"{mtm}_center_m"), float), t)
         clutch_s[mtm] = m["clutch"]
@@ -175,10 +228,14 @@ def generate_trial(
         pos = _lag(cmd, a) + rng.normal(0.0, params.sensor_noise_m, (n, 3))
         kin[:, column_slice(f"{psm}.pos")] = pos
         kin[:, column_slice(f"{psm}.linvel")] = _lag(cmd_vel, a)
-        # orientation follows unlagged: R_psm = F R_mtm, so its increments are F dR F^T (none in clutch)
-        kin[:, column_slice(f"{psm}.rot")] = (frame @ m["rot"]).reshape(n, 9)
-        kin[:, column_slice(f"{psm}.rotvel")] = m["rotvel"] @ frame.T
-        kin[:, column_slice(f"{psm}.grip")] = _lag(m["grip"][:, None], a)
+        # orientation follows unlagged: R_psm = F R_mtm E(t), so ω_psm = F ω_mtm + F R_mtm ω_E (none in clutch
+        # but the drift); the jaw is a saturating map of the lagged grip, plus this trial's offset
+        E_trial, E, omega_E = _tool_offset(rng_pose, params, t)
+        c = rng_pose.normal(0.0, params.jaw_offset_std_rad)
+        tool[psm], jaw_offset[psm] = E_trial.tolist(), float(c)
+        kin[:, column_slice(f"{psm}.rot")] = (frame @ m["rot"] @ E).reshape(n, 9)
+        kin[:, column_slice(f"{psm}.rotvel")] = m["rotvel"] @ frame.T + (frame @ m["rot"] @ omega_E[..., None])[..., 0]
+        kin[:, column_slice(f"{psm}.grip")] = jaw_of_grip(_lag(m["grip"][:, None], a), params) + c
     return Trial(
         name=f"{task}_{user}{trial_no:03d}",
         task=task,
@@ -191,6 +248,8 @@ def generate_trial(
             "params": dataclasses.asdict(params),
             "pairing": params.pairing(),
             "clutch_intervals_s": clutch_s,
+            "tool_offset": tool,  # E_trial per PSM (3×3), before its drift
+            "jaw_offset_rad": jaw_offset,
         },
     )
 
