@@ -1,5 +1,5 @@
-"""The figures (matplotlib, written as PNG): the paper's PSM-vs-estimate plot, error by condition, and the
-identification comparison."""
+"""The figures (matplotlib, written as PNG): the paper's PSM-vs-estimate plot, error by condition, the
+identification comparison, and the orientation and jaw identification."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import numpy as np
 
 from tikf.errors import ConfigError
 from tikf.evaluate import Evaluation
+from tikf.model import JawMap
 from tikf.sysid import EXPORTABLE
 
 STYLES = {"zoh": ("tab:gray", "zoh (newest sample)"), "paper": ("tab:orange", "paper (Alg. 1)"),
@@ -88,11 +89,8 @@ def plot_conditions(ev: Evaluation, path) -> None:
     plt.close(fig)
 
 
-def plot_comparison(report: dict, path_png) -> None:
-    """Bar chart of the families' fit % (one-step and free-run; LOUO and the split when present) to a PNG."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+def _comparison_row(fig, row: int, n_rows: int, report: dict) -> None:
+    """One instrument's two panels (one-step and free-run fit % per family) in row ``row`` of ``fig``."""
     fams = report["families"]
     schemes = []
     lo = report.get("louo")
@@ -103,14 +101,12 @@ def plot_comparison(report: dict, path_png) -> None:
         schemes.append((f"test users {','.join(sp['test_users'])}", sp["families"], False))
     if not schemes:
         raise ConfigError("the report holds no validation results to plot")
-    fig = Figure(figsize=(10, 4.2))
-    FigureCanvasAgg(fig)
     x = np.arange(len(fams))
     width = 0.8 / len(schemes)
     colours = ["#4c72b0", "#dd8452", "#55a868"]
     panels = (("one_step", "one-step-ahead"), ("free_run", "free-run simulation"))
     for ax_i, (key, title) in enumerate(panels):
-        ax = fig.add_subplot(1, 2, ax_i + 1)
+        ax = fig.add_subplot(n_rows, 2, 2 * row + ax_i + 1)
         lows, tops = [], []
         for s_i, (label, res, has_range) in enumerate(schemes):
             vals = np.array([res[f][f"{key}_pct"] for f in fams], dtype=float)
@@ -135,11 +131,82 @@ def plot_comparison(report: dict, path_png) -> None:
         span = hi_v - lo_v
         ax.set_ylim(max(lo_v - 0.3 * span, -100.0), hi_v + 0.15 * span)
         ax.set_xticks(x, [f + ("" if f in EXPORTABLE else "*") for f in fams])
-        ax.set_title(f"{title} fit %")
+        ax.set_title(f"{report['output']}: {title} fit %" if n_rows > 1 else f"{title} fit %", fontsize=9)
         ax.set_ylabel("best fit %")
         ax.grid(axis="y", alpha=0.3)
         if ax_i == 0:
             ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle(f"{report['output']} from {', '.join(report['inputs'])}  (* = comparison only)", fontsize=10)
+
+
+def plot_comparison(report: dict, path_png) -> None:
+    """Bar chart of the families' fit % (one-step and free-run; LOUO and the split when present) to a PNG: one row
+    of a :func:`~tikf.sysid.compare` report, or one row per instrument of a :func:`~tikf.sysid.run_sysid` one."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    reports = ([report["instruments"][s]["position"] for s in report["sides"]] if "instruments" in report
+               else [report])
+    fig = Figure(figsize=(10, 4.2 * len(reports)))
+    FigureCanvasAgg(fig)
+    for row, rep in enumerate(reports):
+        _comparison_row(fig, row, len(reports), rep)
+    title = "; ".join(f"{r['output']} from {', '.join(r['inputs'])}" for r in reports)
+    fig.suptitle(f"{title}  (* = comparison only)", fontsize=10)
     fig.tight_layout()
     fig.savefig(str(path_png), dpi=120)
+
+
+POSE_STYLES = {"frame": "tab:blue", "world": "tab:cyan", "fixed": "tab:red", "hold": "tab:gray",
+               "affine": "tab:orange", "monotone": "tab:blue"}
+
+
+def _residual_panel(ax, rep: dict, title: str) -> None:
+    h = rep["horizons"]
+    for f in rep["families"]:
+        ax.plot(h, rep["summary"][f], "o-", ms=3, color=POSE_STYLES[f], label=f)
+    ax.axvline(rep["horizon_ticks"], color="k", lw=0.6, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("h (ticks after the anchor)")
+    ax.set_ylabel("RMS residual (°, log)")
+    ax.set_title(f"{title} ({rep['scheme']})", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+
+
+def plot_pose(report: dict, path_png) -> bool:
+    """Per instrument of a :func:`~tikf.sysid.run_sysid` report: the orientation and jaw families' held-out residual
+    vs horizon, and the jaw map (binned medians of the data, the fitted affine and monotone maps). False (nothing
+    written) when no instrument has a validated orientation or jaw map."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    rows = [(s, report["instruments"][s]) for s in report.get("sides", [])]
+    rows = [(s, r) for s, r in rows if any(r[c].get("exported") and r[c]["folds"] for c in ("orientation", "jaw"))]
+    if not rows:
+        return False
+    fig = Figure(figsize=(14, 4.0 * len(rows)))
+    FigureCanvasAgg(fig)
+    for i, (side, rep) in enumerate(rows):
+        psm = f"psm_{side}"
+        ori, jaw = rep["orientation"], rep["jaw"]
+        if ori.get("exported") and ori["folds"]:
+            _residual_panel(fig.add_subplot(len(rows), 3, 3 * i + 1), ori, f"{psm} orientation from {rep['mtm']}")
+        if jaw.get("exported") and jaw["folds"]:
+            _residual_panel(fig.add_subplot(len(rows), 3, 3 * i + 2), jaw, f"{psm} jaw from {rep['mtm']}.grip")
+            ax = fig.add_subplot(len(rows), 3, 3 * i + 3)
+            b = jaw["binned"]
+            ax.plot(np.degrees(b["grip_rad"]), np.degrees(b["jaw_rad"]), "ks", ms=4, label="data (binned medians)")
+            lo, hi = min(b["grip_rad"]), max(b["grip_rad"])
+            g = np.linspace(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), 200)
+            for f, m in jaw["maps"].items():
+                jm = JawMap(family=f, q_rad2_per_tick=0.0, r_rad2=1.0, horizon_ticks=1, **m)
+                ax.plot(np.degrees(g), np.degrees(jm.f(g)), color=POSE_STYLES[f],
+                        label=f + (" (exported)" if f == jaw["export"]["family"] else ""))
+            ax.set_xlabel(f"{rep['mtm']} grip (°)")
+            ax.set_ylabel(f"{psm} jaw (°)")
+            ax.set_title(f"{psm} jaw map (fitted on every trial)", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(str(path_png), dpi=110)
+    return True

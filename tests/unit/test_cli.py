@@ -71,6 +71,58 @@ def test_synth_sysid_reproduce_round_trip(tmp_path):
     assert "tikf (now) fit" in out and "j5/d7" not in err
 
 
+def test_sysid_says_which_trials_lack_rotations(tmp_path):
+    """`tikf sysid` on files of which one lacks rotation columns names that trial in one stderr line and still
+    identifies the orientation from the others; where no trial has them the instrument is written position-only
+    (said in one line), and `--pose require` refuses with one line naming the trial."""
+    import dataclasses
+
+    from tikf.data.columns import column_slice
+    from tikf.data.synthetic import generate_dataset, write_dataset
+    from tikf.model import Model
+
+    trials = generate_dataset(seed=4, users="BC", trials_per_user=2, duration_s=8.0)
+
+    def zeroed(t):
+        kin = t.kin.copy()
+        kin[:, column_slice("psm_right.rot")] = 0.0
+        return dataclasses.replace(t, kin=kin)
+
+    run = ["sysid", "--task", "Synthetic", "--families", "arx", "--arm", "right"]
+    write_dataset(tmp_path / "one", [zeroed(trials[0]), *trials[1:]])
+    code, out, err = tikf(*run, "--data", tmp_path / "one", "--out", tmp_path / "one.json")
+    assert code == 0, err
+    lines = [ln for ln in err.splitlines() if "rot" in ln]
+    assert len(lines) == 1 and trials[0].name in lines[0] and "left out of psm_right's orientation" in lines[0]
+    assert Model.load(tmp_path / "one.json").instrument("right").orientation is not None
+    write_dataset(tmp_path / "none", [zeroed(t) for t in trials])
+    code, out, err = tikf(*run, "--data", tmp_path / "none", "--out", tmp_path / "none.json")
+    assert code == 0 and "psm_right: no trial with usable psm_right.rot" in err
+    ins = Model.load(tmp_path / "none.json").instrument("right")
+    assert ins.orientation is None and ins.jaw is not None
+    code, out, err = tikf(*run, "--data", tmp_path / "none", "--pose", "require", "--out", tmp_path / "x.json")
+    assert code == 2 and trials[0].name in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_sysid_both_instruments_on_the_real_data(tmp_path):
+    """`tikf sysid --arm both --out m.json` on real JIGSAWS Suturing writes a tikf.model/2 file with both
+    instruments, each driven by the crossed master and carrying orientation and jaw maps, and both figures."""
+    from support import jigsaws_task
+
+    from tikf.model import Model
+
+    data = jigsaws_task("Suturing").parent
+    code, out, err = tikf("sysid", "--data", data, "--users", "BCD", "--families", "arx", "--arm", "both",
+                          "--out", tmp_path / "m.json")
+    assert code == 0, err
+    m = Model.load(tmp_path / "m.json")
+    assert m.schema_ == "tikf.model/2" and m.sides == ("right", "left") and not m.position_only
+    assert {s: m.instrument(s).mtm for s in m.sides} == {"right": "mtm_left", "left": "mtm_right"}
+    assert all(m.instrument(s).orientation and m.instrument(s).jaw for s in m.sides)
+    assert (tmp_path / "m.png").is_file() and (tmp_path / "m-pose.png").is_file()
+    assert "orientation of psm_left from mtm_right" in out and "jaw of psm_right from mtm_left" in out
+
+
 @pytest.mark.parametrize("args, needle", [
     (["reproduce", "--data", "/nonexistent/jigsaws"], "/nonexistent/jigsaws"),
     (["reproduce", "--conditions", "nope.json"], "nope.json"),

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 
 import numpy as np
 import pytest
 from scipy.signal import lfilter
+from scipy.spatial.transform import Rotation
 from support import JIGSAWS  # noqa: E402
 
 from tikf import sysid
+from tikf.data.columns import column_slice
 from tikf.data.trial import Trial
-from tikf.errors import ConfigError, ModelError
+from tikf.errors import ConfigError, DataError, ModelError
 from tikf.metrics import fit_percent
 from tikf.model import StateSpaceModel
 from tikf.plots import plot_comparison
@@ -37,6 +40,13 @@ def _trial(name, user, mtm_left, mtm_right, psm_left, psm_right):
     kin = np.zeros((len(mtm_left), 76))
     kin[:, 0:3], kin[:, 19:22], kin[:, 38:41], kin[:, 57:60] = mtm_left, mtm_right, psm_left, psm_right
     return Trial(name=name, task="Synthetic", user=user, kin=kin, source=f"test:{name}")
+
+
+def _with(kin, name, value):
+    """A copy of ``kin`` with the columns ``name`` set to ``value``."""
+    kin = kin.copy()
+    kin[:, column_slice(name)] = value
+    return kin
 
 
 def _rot(deg):
@@ -240,33 +250,54 @@ def test_compare_report_table_and_plot(tmp_path):
 def test_run_sysid_exports_best_exportable_model():
     """run_sysid detects the pairing and exports the exportable family with the best LOUO one-step fit."""
     trials, _, _ = _lagged_trials(n=4, N=600, noise=5e-6, users="AB")
-    rep, ssm = sysid.run_sysid(trials, arm="right", families=("narx", "arx", "ss"), export_family=None)
-    best = max(("arx", "ss"), key=lambda f: rep["louo"]["summary"][f]["one_step_pct"])
-    assert ssm.family == best and ssm.inputs == ["mtm_right.pos.delta"]
+    rep, model = sysid.run_sysid(trials, arm="right", families=("narx", "arx", "ss"), export_family=None)
+    pos, ssm = rep["instruments"]["right"]["position"], model.position("right")
+    best = max(("arx", "ss"), key=lambda f: pos["louo"]["summary"][f]["one_step_pct"])
+    assert model.sides == ("right",) and ssm.family == best and ssm.inputs == ["mtm_right.pos.delta"]
     assert ssm.fit["scheme"] == "leave-one-user-out" and ssm.fit["one_step_pct"] > 99.0
-    assert rep["export"]["family"] == ssm.family and ssm.extra["pairing"]["mtm"] == "mtm_right"
+    assert pos["export"]["family"] == ssm.family and ssm.extra["pairing"]["mtm"] == "mtm_right"
     assert "exported: " in sysid.report_table(rep)
     _, forced = sysid.run_sysid(trials, families=("arx",), export_family="tf")
-    assert forced.family == "tf"
+    assert forced.position().family == "tf"
     with pytest.raises(ConfigError):
         sysid.run_sysid(trials, arm="middle")
 
 
-def test_run_sysid_both_arms_is_one_joint_model():
-    """arm='both' identifies one 6-output model of both instruments from both cross-paired masters."""
-    rng = np.random.default_rng(5)
+def _both_trials(n=4, N=600, seed=5):
+    """Cross-paired like JIGSAWS: PSM left follows MTM right (scaled, rotated), PSM right follows MTM left."""
+    rng = np.random.default_rng(seed)
     trials = []
-    for k in range(4):
-        N = 600
+    for k in range(n):
         ml, mr = _walk(rng, N), _walk(rng, N)
         trials.append(_trial(f"Both_{'AB'[k % 2]}{k:03d}", "AB"[k % 2], ml, mr,
                              0.4 * (mr - mr[0]) @ _rot(15).T, 0.02 + 0.5 * (ml - ml[0])))
-    rep, ssm = sysid.run_sysid(trials, arm="both", families=("arx",))
-    assert ssm.outputs[:1] == ["psm_left.pos.x"] and len(ssm.outputs) == 6
-    assert ssm.inputs == ["mtm_right.pos.delta", "mtm_left.pos.delta"]
-    assert rep["pairing"]["pairs"] == {"psm_left": "mtm_right", "psm_right": "mtm_left"}
-    assert rep["louo"]["summary"]["arx"]["free_run_pct"] > 99.0
-    assert "psm_left" in sysid.report_table(rep)
+    return trials
+
+
+def test_run_sysid_both_is_one_model_per_instrument():
+    """arm='both' identifies each instrument from its own cross-paired master, the right one exactly as arm='right';
+    without rotation or grip columns each instrument is position-only, each trial named once in the warnings."""
+    trials = _both_trials()
+    rep, model = sysid.run_sysid(trials, arm="both", families=("arx",))
+    assert model.schema_ == "tikf.model/2" and model.sides == ("right", "left") and model.position_only
+    assert {s: model.instrument(s).mtm for s in model.sides} == {"right": "mtm_left", "left": "mtm_right"}
+    assert model.position("left").inputs == ["mtm_right.pos.delta"]
+    assert rep["instruments"]["left"]["position"]["louo"]["summary"]["arx"]["free_run_pct"] > 99.0
+    _, right = sysid.run_sysid(trials, arm="right", families=("arx",))
+    assert model.position("right") == right.position("right")
+    rot = [w for w in rep["warnings"] if "orientation identification" in w]
+    assert len(rot) == 2 * len(trials) and all(any(t.name in w for w in rot) for t in trials)
+    assert "psm_left" in sysid.report_table(rep) and "orientation of psm_left: none exported" in sysid.report_table(rep)
+
+
+def test_run_sysid_both_leaves_out_an_instrument_no_master_drives():
+    """With arm='both', an instrument that never moves or that no master explains is left out, saying so."""
+    trials, _, _ = _lagged_trials(n=4, N=400, users="AB")  # psm_left: a random walk of its own
+    rep, model = sysid.run_sysid(trials, families=("arx",), pose="off")
+    assert model.sides == ("right",) and any(w.startswith("psm_left: no master explains") for w in rep["warnings"])
+    still = [dataclasses.replace(t, kin=_with(t.kin, "psm_left.pos", 0.0)) for t in trials]
+    rep, model = sysid.run_sysid(still, families=("arx",), pose="off")
+    assert model.sides == ("right",) and any("never moves" in w for w in rep["warnings"])
 
 
 def test_loo_models_never_see_the_held_out_user():
@@ -280,6 +311,8 @@ def test_loo_models_never_see_the_held_out_user():
         assert ssm.extra["orders"]["horizon"] == 5 and ssm.inputs == ["mtm_right.pos.delta"]
     with pytest.raises(ConfigError):
         sysid.loo_models([t for t in trials if t.user == "A"])
+    with pytest.raises(ConfigError, match="loo_full_models"):
+        sysid.loo_models(trials, arm="both")
 
 
 def test_single_user_falls_back_to_leave_one_trial_out():
@@ -346,7 +379,127 @@ def test_on_the_synthetic_generator():
     from tikf.data import synthetic
     trials = synthetic.generate_dataset(seed=0, users="BCD", trials_per_user=1, duration_s=40.0)
     noise = trials[0].meta["params"]["sensor_noise_m"]
-    rep, ssm = sysid.run_sysid(trials, arm="right", families=("arx", "ss"))
-    assert rep["pairing"]["mtm"] == "mtm_right" and ssm.inputs == ["mtm_right.pos.delta"]
+    rep, model = sysid.run_sysid(trials, arm="right", families=("arx", "ss"), pose="off")
+    ssm = model.position("right")
+    assert rep["instruments"]["right"]["position"]["pairing"]["mtm"] == "mtm_right"
+    assert ssm.inputs == ["mtm_right.pos.delta"] and model.position_only
     np.testing.assert_allclose(np.sqrt(np.diag(np.asarray(ssm.R))), noise, rtol=0.15)
-    assert rep["louo"]["summary"]["arx"]["one_step_pct"] > 99.0
+    assert rep["instruments"]["right"]["position"]["louo"]["summary"]["arx"]["one_step_pct"] > 99.0
+
+
+# ----------------------------------------------------------------------------------------------------
+# orientation and jaw
+# ----------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def synthetic_pose():
+    """Six short synthetic trials of three users (frame rotation 30° about z, tool offsets 3–20° about
+    the default), and the identification of psm_right's orientation and jaw from them."""
+    from tikf.data import synthetic
+    trials = synthetic.generate_dataset(seed=1, users="BCD", trials_per_user=2, duration_s=30.0)
+    return trials, sysid.identify_pose(trials, "psm_right", "mtm_right")
+
+
+def test_orientation_recovers_the_frame_and_picks_an_anchored_family(synthetic_pose):
+    """On synthetic data with a known frame F and per-trial tool offsets the frame family recovers F within 1°, is
+    exported, and beats hold and the fixed offset (which varies between trials) by a wide margin."""
+    from tikf.data.synthetic import SynthParams
+    from tikf.pose import geodesic_deg
+    trials, (rep, omap, _, warnings) = synthetic_pose
+    F_true = Rotation.from_euler("xyz", SynthParams().frame_rotation_xyz_deg, degrees=True).as_matrix()
+    assert warnings == [] and omap.family == "frame" and geodesic_deg(np.asarray(omap.F), F_true) < 1.0
+    s = rep["orientation"]["summary"]
+    i = sysid.pose.CURVE_HORIZONS.index(5)
+    assert s["frame"][i] < 0.1 * min(s["hold"][i], s["fixed"][i]) and s["frame"][i] < 0.5 * s["world"][i]
+    assert rep["orientation"]["scheme"] == "leave-one-user-out" and len(rep["orientation"]["folds"]) == 3
+    assert omap.residual_deg["h_ticks"] == [1, 5, 10] and omap.residual_deg["frame"][1] == s["frame"][i]
+    assert omap.q_rad2_per_tick > 0 and omap.r_rad2 >= sysid.pose.ROT_R_FLOOR
+
+
+def test_jaw_map_recovers_the_saturating_shape(synthetic_pose):
+    """On synthetic data the monotone jaw map follows the generator's saturating map (up to a constant) within 2°
+    over the grip's range, is flat where the jaw is closed, and beats the affine map and hold at h = 5."""
+    from tikf.data.synthetic import SynthParams, jaw_of_grip
+    trials, (rep, _, jmap, _) = synthetic_pose
+    p = SynthParams()
+    assert jmap.family == "monotone"
+    g = np.linspace(p.grip_closed_rad, p.grip_open_rad, 61)
+    err = np.degrees((jmap.f(g) - jmap.f(0.0)) - (jaw_of_grip(g, p) - jaw_of_grip(0.0, p)))
+    assert np.max(np.abs(err)) < 2.0, np.round(err, 2)
+    closed = g < p.jaw_knee_rad - 0.15
+    assert np.degrees(np.ptp(jmap.f(g[closed]))) < 1.0
+    s, i = rep["jaw"]["summary"], sysid.pose.CURVE_HORIZONS.index(5)
+    assert s["monotone"][i] < 0.8 * s["affine"][i] and s["monotone"][i] < 0.2 * s["hold"][i]
+
+
+def test_variance_line_fits_the_training_residuals(synthetic_pose):
+    """The exported q, r are the least-squares line r + q·h with r, q ≥ 0 (solved here by scipy's bounded least
+    squares) through the training mean squared errors at h = 1 … 30, which grow with h; r floored."""
+    from scipy.optimize import lsq_linear
+    _, (rep, omap, jmap, _) = synthetic_pose
+    for comp, m, floor in (("orientation", omap, sysid.pose.ROT_R_FLOOR), ("jaw", jmap, sysid.pose.JAW_R_FLOOR)):
+        v = rep[comp]["export"]["variance_fit"]
+        h, msq = np.asarray(v["h_ticks"], float), np.asarray(v["msq_rad2"])
+        assert h.tolist() == list(range(1, 31)) and np.all(np.diff(msq[:10]) > 0)
+        r, q = lsq_linear(np.column_stack([np.ones_like(h), h]), msq, bounds=(0.0, np.inf), tol=1e-14).x
+        assert q > 0 and m.q_rad2_per_tick == pytest.approx(q, rel=1e-4)
+        assert m.r_rad2 == pytest.approx(max(r, floor), rel=1e-4)
+
+
+def test_unusable_rotation_columns_leave_an_instrument_position_only():
+    """A trial without rotation columns is named in one warning and left out of the orientation identification; an
+    instrument with none usable is exported without orientation, and pose='require' refuses it naming the trial."""
+    from tikf.data import synthetic
+    trials = synthetic.generate_dataset(seed=2, users="BC", trials_per_user=2, duration_s=10.0)
+    bad = [dataclasses.replace(trials[0], kin=_with(trials[0].kin, "psm_right.rot", 0.0)), *trials[1:]]
+    rep, omap, jmap, warnings = sysid.identify_pose(bad, "psm_right", "mtm_right")
+    assert len(warnings) == 1 and warnings[0].startswith(trials[0].name) and "not a rotation" in warnings[0]
+    assert omap is not None and trials[0].name not in rep["orientation"]["trials"] and jmap is not None
+    none = [dataclasses.replace(t, kin=_with(t.kin, "psm_right.rot", np.nan)) for t in trials]
+    rep, model = sysid.run_sysid(none, arm="right", families=("arx",))
+    ins = model.instrument("right")
+    assert ins.orientation is None and ins.jaw is not None and not model.position_only
+    assert rep["warnings"][-1] == "psm_right: no trial with usable psm_right.rot and mtm_right.rot columns: " \
+        "exported without an orientation map"
+    with pytest.raises(DataError, match=trials[0].name):
+        sysid.run_sysid(none, arm="right", families=("arx",), pose="require")
+
+
+def test_loo_full_models_never_see_the_held_out_user():
+    """loo_full_models gives per user a v2 model of both instruments fitted without that user: positions equal
+    loo_models', maps fitted on the same trials."""
+    from tikf.data import synthetic
+    trials = synthetic.generate_dataset(seed=3, users="BCD", trials_per_user=1, duration_s=15.0)
+    full = sysid.loo_full_models(trials, family="arx")
+    pos = sysid.loo_models(trials, arm="right", family="arx")
+    assert sorted(full) == ["B", "C", "D"]
+    for user, m in full.items():
+        held = {t.name for t in trials if t.user == user}
+        assert m.sides == ("right", "left") and not held & set(m.training_trials)
+        assert m.position("right") == pos[user] and m.extra["held_out_user"] == user
+        assert {m.instrument(s).orientation.family for s in m.sides} == {"frame"}
+        assert {m.instrument(s).jaw.family for s in m.sides} == {"monotone"}
+    with pytest.raises(ConfigError, match="arms"):
+        sysid.loo_full_models(trials, arms=("middle",))
+
+
+@pytest.fixture(scope="module")
+def real_suturing():
+    from support import jigsaws_task
+
+    from tikf.data.jigsaws import load_dataset
+    return load_dataset(jigsaws_task("Suturing").parent, task="Suturing").trials
+
+
+def test_real_orientation_and_jaw(real_suturing):
+    """On JIGSAWS Suturing (crossed pairing) the anchored orientation families beat hold and the fixed offset at h = 5
+    by a factor of 10 or more, and the monotone jaw map beats the affine one, for both instruments."""
+    i = sysid.pose.CURVE_HORIZONS.index(5)
+    for psm, other in (("psm_right", "mtm_right"), ("psm_left", "mtm_left")):
+        mtm, _ = sysid.detect_pairing(real_suturing, psm)
+        assert mtm != other
+        rep, omap, jmap, warnings = sysid.identify_pose(real_suturing, psm, mtm)
+        o, j = rep["orientation"]["summary"], rep["jaw"]["summary"]
+        assert warnings == [] and omap.family in ("frame", "world") and jmap.family == "monotone"
+        for fam in ("frame", "world"):
+            assert o[fam][i] < 0.1 * min(o["hold"][i], o["fixed"][i]), (psm, fam, o)
+        assert j["monotone"][i] < 0.85 * j["affine"][i] < j["hold"][i], (psm, j)

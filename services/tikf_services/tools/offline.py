@@ -18,13 +18,13 @@ def _warn(msg: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- data
-def _add_data_flags(p: argparse.ArgumentParser, arms=("right", "left")) -> None:
+def _add_data_flags(p: argparse.ArgumentParser, arms=("right", "left"), arm: str = "right") -> None:
     p.add_argument("--data", metavar="DIR", help="JIGSAWS root or task folder (default: the embedded "
                    "synthetic dataset)")
     p.add_argument("--task", default=None, help="task to use (default: Suturing with --data)")
     p.add_argument("--users", default=None, help="users to use, e.g. BCDEF (default: all)")
     p.add_argument("--skill", default=None, choices=("N", "I", "E"), help="only trials of this skill level")
-    p.add_argument("--arm", default="right", choices=arms, help="instrument (PSM) to estimate")
+    p.add_argument("--arm", default=arm, choices=arms, help=f"instrument (PSM) to estimate (default {arm})")
     p.add_argument("--rate-hz", type=float, default=None, help="resample trials to this rate (e.g. 1000)")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the synthetic dataset")
 
@@ -62,20 +62,26 @@ def cmd_sysid(args) -> int:
     trials = load_trials(args)
     test_users = args.test_users or None
     report, model = run_sysid(trials, arm=args.arm, families=tuple(args.families.split(",")),
-                              test_users=test_users, export_family=args.export)
+                              test_users=test_users, export_family=args.export, pose=args.pose)
+    for w in report["warnings"]:
+        _warn(w)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
-    fig = out.with_suffix(".png")
-    from tikf.plots import plot_comparison
+    fig, fig_pose = out.with_suffix(".png"), out.with_name(f"{out.stem}-pose.png")
+    from tikf.plots import plot_comparison, plot_pose
     from tikf.sysid import report_table
 
     plot_comparison(report, fig)
+    if not plot_pose(report, fig_pose):
+        fig_pose = None
     if args.json:
-        print(json.dumps({"report": report, "model": str(out), "figure": str(fig)}, indent=1, default=str))
+        print(json.dumps({"report": report, "model": str(out), "figure": str(fig),
+                          "figure_pose": fig_pose and str(fig_pose)}, indent=1, default=str))
     else:
         print(report_table(report))
-        print(f"model ({model.family}) -> {out}; figure -> {fig}")
+        print(f"model ({model.schema_}: {model.description}) -> {out}; figures -> {fig}"
+              + (f", {fig_pose}" if fig_pose else ""))
     return 0
 
 
@@ -128,11 +134,16 @@ def add_commands(sub) -> None:
 
     add_reproduce_commands(sub, _add_data_flags)
 
-    s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model")
-    _add_data_flags(s, arms=("right", "left", "both"))
+    s = sub.add_parser("sysid", help="identify how each instrument (position, orientation, jaw) follows its master, "
+                       "compare families, export the model file (tikf.model/2)")
+    _add_data_flags(s, arms=("right", "left", "both"), arm="both")
     s.add_argument("--families", default="narx,arx,tf,ss")
     s.add_argument("--export", default=None, help="family to export (default: best exportable)")
     s.add_argument("--test-users", default=None, help="also report this train/test split, e.g. F")
+    s.add_argument("--pose", default="auto", choices=("auto", "require", "off"),
+                   help="orientation and jaw maps: auto (trials without usable rotation or grip columns are left out, "
+                   "an instrument with none left is exported position-only, each said on stderr), require (fail "
+                   "instead), off (positions only)")
     s.add_argument("--out", default=f"{DEFAULT_OUT}/model.json", metavar="MODEL.json")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_sysid)

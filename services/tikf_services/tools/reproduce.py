@@ -26,11 +26,11 @@ def _check(args) -> None:
 
 def models_for(trials, arm: str, family: str, model_file: str | None = None):
     """(model or per-trial function, what it is): one model file, or leave-one-user-out identification."""
-    from tikf.model import StateSpaceModel
+    from tikf.model import load_model
     from tikf.sysid import loo_models
 
     if model_file:
-        model = StateSpaceModel.load(model_file)
+        model = load_model(model_file, arm)  # tikf.model/2 (this arm's instrument) or /1
         return model, {"file": model_file, "family": model.family, "training_trials": model.training_trials}
     per_user = loo_models(trials, arm=arm, family=family)
     any_model = next(iter(per_user.values()))

@@ -35,25 +35,36 @@ Q is the covariance of the one-step state residuals x[k] − A x[k-1] − B u[k]
 (made PSD); R is the robust high-frequency estimate of :func:`measurement_noise`. Outputs are named per
 axis (``psm_right.pos.x`` …); ``output="psm_left.pos+psm_right.pos"`` identifies both instruments jointly.
 
+Orientation and jaw (:mod:`tikf.sysid.pose`): how each instrument's rotation and jaw follow its master's rotation
+and grip, predicted from an anchor (a received instrument sample) — families compared on held-out users by their
+residual in degrees h ticks ahead, the best exported as an ``OrientationMap`` / ``JawMap`` (:mod:`tikf.model`) with
+a variance ``r + q·h``. :func:`run_sysid` identifies per instrument (``arm="both"``: each instrument
+that moves and that a master explains) its position model, orientation map and jaw map and exports one
+``tikf.model/2`` :class:`tikf.model.Model`.
+
 Entry points: :func:`detect_pairing`, :func:`identify`, :func:`evaluate`, :func:`compare`,
-:func:`report_table`, :func:`run_sysid` (``tikf sysid``) and :func:`loo_models`; the figure is
-:func:`tikf.plots.plot_comparison`.
+:func:`report_table`, :func:`run_sysid` (``tikf sysid``), :func:`loo_models` (one instrument's position) and
+:func:`loo_full_models` (whole v2 models), :func:`identify_pose`; the figures are
+:func:`tikf.plots.plot_comparison` and :func:`tikf.plots.plot_pose`.
 
 Modules: ``common`` (names, output columns, lag matrices, least squares, checks, pairing), ``noise`` (R),
 ``statespace`` (exported models on measured data), ``families/`` (``base``, ``arx``, ``narx``, ``tf``, ``ss``),
-``scores`` (fit figures), ``validate`` (identify, compare, run_sysid, loo_models), ``report`` (the table).
+``scores`` (fit figures), ``pose`` (orientation and jaw), ``validate`` (identify, compare, run_sysid, loo_models,
+loo_full_models), ``report`` (the tables).
 """
 
 from tikf.sysid.common import AXES, EXPORTABLE, FAMILIES, MASTERS, R_FLOOR, detect_pairing, output_columns, output_names
 from tikf.sysid.families import ARX, NARX, SS, TF, Family, make_family
 from tikf.sysid.noise import measurement_noise
+from tikf.sysid.pose import identify_pose
 from tikf.sysid.report import report_table
 from tikf.sysid.scores import evaluate
 from tikf.sysid.statespace import state_space_one_step, state_space_simulate
-from tikf.sysid.validate import compare, identify, loo_models, run_sysid
+from tikf.sysid.validate import compare, identify, loo_full_models, loo_models, run_sysid
 
 __all__ = [
     "ARX", "AXES", "EXPORTABLE", "FAMILIES", "MASTERS", "NARX", "R_FLOOR", "SS", "TF", "Family", "compare",
-    "detect_pairing", "evaluate", "identify", "loo_models", "make_family", "measurement_noise", "output_columns",
-    "output_names", "report_table", "run_sysid", "state_space_one_step", "state_space_simulate",
+    "detect_pairing", "evaluate", "identify", "identify_pose", "loo_full_models", "loo_models", "make_family",
+    "measurement_noise", "output_columns", "output_names", "report_table", "run_sysid", "state_space_one_step",
+    "state_space_simulate",
 ]

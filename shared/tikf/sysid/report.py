@@ -1,10 +1,12 @@
-"""The plain-text table of a comparison report."""
+"""The plain-text tables of a comparison report (position) and of a :func:`run_sysid` report (per instrument:
+position, orientation, jaw)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from tikf.sysid.common import EXPORTABLE
+from tikf.sysid.pose import CURVE_HORIZONS, TABLE_HORIZONS
 
 
 def _fmt(v) -> str:
@@ -12,7 +14,13 @@ def _fmt(v) -> str:
 
 
 def report_table(report: dict) -> str:
-    """A plain-text table of a :func:`compare` / :func:`run_sysid` report."""
+    """A plain-text table of a :func:`compare` report, or the tables of a :func:`run_sysid` report."""
+    if "instruments" in report:
+        return _instruments_table(report)
+    return _position_table(report)
+
+
+def _position_table(report: dict) -> str:
     fams = report["families"]
     src = ", ".join(report["inputs"])
     lines = [f"System identification: {report['output']} <- {src}  ({report['n_trials']} trials, "
@@ -58,3 +66,39 @@ def report_table(report: dict) -> str:
         lines += ["", f"exported: {ex['family']} ({ex['selected_by']}), {ex['n_states']} states, "
                       f"R diag {', '.join(f'{v:.2e}' for v in ex['R_diag'])} m²"]
     return "\n".join(lines)
+
+
+def _pose_table(name: str, rep: dict, psm: str, mtm: str) -> list[str]:
+    """The families' residuals (degrees) at the table horizons — mean over the held-out groups, and the test-user
+    split — and the exported map."""
+    if not rep.get("exported"):
+        return ["", f"{name} of {psm}: none exported ({rep.get('reason', '')})"]
+    what = "geodesic angle" if name == "orientation" else "jaw error"
+    idx = [CURVE_HORIZONS.index(h) for h in TABLE_HORIZONS]
+    blocks = [(f"{rep['scheme']} (mean of {len(rep['folds'])})", rep["summary"])] if rep["folds"] else []
+    if rep.get("split"):
+        blocks.append((f"test users {','.join(rep['split']['test_users'])}", rep["split"]["residual_deg"]))
+    width = 8 * len(idx)
+    lines = ["", f"{name} of {psm} from {mtm}: RMS {what} (°) h ticks after the anchor",
+             f"{'':<16}" + " | ".join(f"{label:>{width}}" for label, _ in blocks),
+             f"{'family':<9} {'export':<6}" + " | ".join("".join(f"{f'h={h}':>8}" for h in TABLE_HORIZONS)
+                                                        for _ in blocks)]
+    for f in rep["families"]:
+        cells = " | ".join("".join(f"{res[f][i]:8.3f}" for i in idx) for _, res in blocks)
+        lines.append(f"{f:<9} {'no' if f == 'hold' else 'yes':<6}" + cells)
+    ex = rep["export"]
+    frame = f", F {ex['F_angle_deg']:.3f}° from I" if "F_angle_deg" in ex else ""
+    lines.append(f"exported: {ex['family']} ({ex['selected_by']}){frame}; variance r + q·h: "
+                 f"r {ex['r_rad2']:.3g} rad², q {ex['q_rad2_per_tick']:.3g} rad²/tick")
+    return lines
+
+
+def _instruments_table(report: dict) -> str:
+    lines = []
+    for side in report["sides"]:
+        rep = report["instruments"][side]
+        psm = f"psm_{side}"
+        lines += ["" if lines else "", f"=== {psm} (driven by {rep['mtm']}) ===", _position_table(rep["position"])]
+        lines += _pose_table("orientation", rep["orientation"], psm, rep["mtm"])
+        lines += _pose_table("jaw", rep["jaw"], psm, rep["mtm"])
+    return "\n".join(lines[1:] if lines and lines[0] == "" else lines)

@@ -1,4 +1,5 @@
-"""Identification and validation: fit one family, compare families on held-out users, export a model."""
+"""Identification and validation: fit one family, compare families on held-out users, export a model (position,
+and with :mod:`tikf.sysid.pose` each instrument's orientation and jaw maps)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,26 @@ import time
 
 import numpy as np
 
+from tikf import __version__
 from tikf.data.columns import psm_arm
 from tikf.errors import ConfigError
 from tikf.metrics import summarize
-from tikf.model import StateSpaceModel
-from tikf.sysid.common import EXPORTABLE, FAMILIES, check_inputs, check_trials, default_inputs, output_names
+from tikf.model import SIDES, InstrumentModel, Model, StateSpaceModel
+from tikf.sysid.common import (
+    EXPORTABLE,
+    FAMILIES,
+    MASTERS,
+    check_inputs,
+    check_trials,
+    default_inputs,
+    detect_pairing,
+    output_names,
+)
 from tikf.sysid.families import REGISTRY, Family, make_family
+from tikf.sysid.pose import HORIZON_TICKS, identify_pose
 from tikf.sysid.scores import evaluate
+
+PAIRING_MIN_R2 = 0.5  # with --arm both, an instrument no master explains better than this is left out
 
 
 def identify(trials, family: str = "arx", inputs=None, output: str = "psm_right.pos", **orders) -> Family:
@@ -135,31 +149,17 @@ def _best_exportable(report: dict, families) -> tuple[str | None, str]:
 
 
 def _arm_output(arm: str) -> str:
-    """The identified output of ``arm``: ``psm_<arm>.pos``, or both instruments for ``"both"``."""
+    """The identified output of one instrument: ``psm_<arm>.pos``."""
     try:
-        return "psm_left.pos+psm_right.pos" if arm == "both" else f"{psm_arm(arm)}.pos"
+        return f"{psm_arm(arm)}.pos"
     except ValueError as e:
         raise ConfigError(f"arm must be 'left', 'right' or 'both', not {arm!r}") from e
 
 
-def run_sysid(trials, arm: str = "right", families=FAMILIES, inputs=None, export_family: str = "best",
-              test_users=None, orders: dict | None = None) -> tuple[dict, StateSpaceModel]:
-    """Compare the families and export one model of ``psm_<arm>.pos``: ``(report, StateSpaceModel)``.
-
-    ``inputs=None`` uses the detected paired master's ``pos.delta``. ``export_family="best"`` exports the
-    exportable family with the best leave-one-user-out one-step fit (fitted on all ``trials``); any of
-    ``arx``/``tf``/``ss`` can be forced. The model's ``fit`` holds that family's validation figures and
-    ``extra`` the pairing, orders and state map. ``arm="both"`` identifies one joint model of both
-    instruments (output ``psm_left.pos+psm_right.pos``, 6 outputs, both paired masters' increments in).
-    """
-    output = _arm_output(arm)
-    trials = check_trials(trials)
-    families = [families] if isinstance(families, str) else list(families)
-    orders = dict(orders or {})
-    export_family = export_family or "best"
-    if export_family != "best" and export_family not in EXPORTABLE:
-        raise ConfigError(f"export family must be 'best' or one of {', '.join(EXPORTABLE)}, not "
-                          f"{export_family!r}")
+def _identify_position(trials, side: str, families, inputs, export_family: str, test_users,
+                       orders: dict) -> tuple[dict, StateSpaceModel]:
+    """Compare the families and export one model of ``psm_<side>.pos``: ``(report, StateSpaceModel)``."""
+    output = _arm_output(side)
     report = compare(trials, families, inputs, output, test_users, orders)
     if export_family == "best":
         fam, why = _best_exportable(report, families)
@@ -195,29 +195,166 @@ def run_sysid(trials, arm: str = "right", families=FAMILIES, inputs=None, export
     return report, ssm
 
 
-def loo_models(trials, arm: str = "right", family: str | None = "arx", inputs=None,
-               orders: dict | None = None) -> dict[str, StateSpaceModel]:
-    """Leave-one-user-out exported models: ``{user: model fitted on all other users' trials}``.
+def _sides(trials, arm: str) -> tuple[list[str], list[str]]:
+    """The instruments to identify, and why any of ``both`` is left out: one that never moves, or that no master
+    explains (pairing R² below PAIRING_MIN_R2)."""
+    if arm != "both":
+        _arm_output(arm)
+        return [arm], []
+    sides, warnings = [], []
+    for side in SIDES:
+        psm = f"psm_{side}"
+        if not any(np.ptp(t.get(f"{psm}.pos"), axis=0).max() > 0 for t in trials):
+            warnings.append(f"{psm}: its position never moves in these trials: not identified")
+            continue
+        mtm, r2 = detect_pairing(trials, psm)
+        if r2[mtm] < PAIRING_MIN_R2:
+            warnings.append(f"{psm}: no master explains its motion (pairing R² "
+                            + ", ".join(f"{k} {v:.3f}" for k, v in r2.items()) + "): not identified")
+            continue
+        sides.append(side)
+    if not sides:
+        raise ConfigError("--arm both: no instrument to identify (" + "; ".join(warnings) + ")")
+    return sides, warnings
 
-    For evaluating a filter on every user with a model that never saw that user. ``inputs=None`` detects
-    the pairing on each fold's training trials; ``orders`` maps a family to its keywords as in
-    :func:`compare`. Needs trials of at least two users.
+
+def _master(trials, side: str, pos_report: dict) -> str:
+    """The master driving ``psm_<side>``: the detected pairing, else the one master the inputs come from."""
+    pairing = pos_report.get("pairing") or {}
+    if pairing.get("mtm") in MASTERS:
+        return pairing["mtm"]
+    masters = {name.split(".")[0] for name in pos_report["inputs"]}
+    return masters.pop() if len(masters) == 1 else detect_pairing(trials, f"psm_{side}")[0]
+
+
+def _summary_fit(ins: InstrumentModel) -> dict:
+    fit = {"position": {k: ins.position.fit.get(k) for k in ("scheme", "one_step_pct", "free_run_pct")}}
+    for name, m in (("orientation", ins.orientation), ("jaw", ins.jaw)):
+        if m is not None:
+            h = m.horizon_ticks
+            res = m.residual_deg
+            i = res["h_ticks"].index(h) if h in res.get("h_ticks", []) else None
+            fit[name] = {"family": m.family, "scheme": res.get("scheme"), "horizon_ticks": h,
+                         "residual_deg": res[m.family][i] if i is not None and m.family in res else None}
+    return fit
+
+
+def _full_model(instruments: dict[str, InstrumentModel], trials, warnings: list[str], h: int,
+                description: str) -> Model:
+    return Model(rate_hz=float(trials[0].rate_hz), instruments=instruments, description=description,
+                 training_trials=[t.name for t in trials],
+                 fit={side: _summary_fit(ins) for side, ins in instruments.items()},
+                 extra={"identification": "tikf.sysid", "tikf_version": __version__, "horizon_ticks": h,
+                        "warnings": warnings})
+
+
+def run_sysid(trials, arm: str = "both", families=FAMILIES, inputs=None, export_family: str = "best",
+              test_users=None, orders: dict | None = None, pose: str = "auto", orientation: str = "best",
+              jaw: str = "best", horizon_ticks: int = HORIZON_TICKS) -> tuple[dict, Model]:
+    """Identify each instrument — its position model, orientation map and jaw map — and export a
+    ``tikf.model/2`` :class:`~tikf.model.Model`: ``(report, model)``.
+
+    ``arm``: ``right``, ``left`` or ``both`` (every instrument that moves and that a master explains). Position,
+    per instrument exactly as before: the families compared leave-one-user-out, ``export_family="best"`` the
+    exportable one with the best one-step fit (``arx``/``tf``/``ss`` can be forced), ``inputs=None`` the detected
+    paired master's ``pos.delta``. Orientation and jaw (:mod:`tikf.sysid.pose`): the families compared at
+    ``horizon_ticks``, ``orientation``/``jaw`` ``"best"`` or a family; ``pose`` ``auto`` (trials with unusable
+    columns left out, an instrument without any exported position-only, each said in ``report["warnings"]``),
+    ``require`` (DataError instead) or ``off``. ``report["instruments"][side]`` holds ``position`` (the
+    :func:`compare` report with its ``export``), ``orientation``, ``jaw`` and ``mtm``.
     """
+    trials = check_trials(trials)
+    families = [families] if isinstance(families, str) else list(families)
+    orders = dict(orders or {})
+    export_family = export_family or "best"
+    if export_family != "best" and export_family not in EXPORTABLE:
+        raise ConfigError(f"export family must be 'best' or one of {', '.join(EXPORTABLE)}, not "
+                          f"{export_family!r}")
+    sides, warnings = _sides(trials, arm)
+    split_users = _user_set(test_users) if test_users else None
+    reports, instruments = {}, {}
+    for side in sides:
+        pos_report, ssm = _identify_position(trials, side, families, inputs, export_family, test_users, orders)
+        mtm = _master(trials, side, pos_report)
+        pose_report, omap, jmap, w = identify_pose(trials, f"psm_{side}", mtm, orientation, jaw, horizon_ticks,
+                                                   split_users, pose)
+        warnings += w
+        instruments[side] = InstrumentModel(arm=side, mtm=mtm, position=ssm, orientation=omap, jaw=jmap)
+        reports[side] = {"mtm": mtm, "position": pos_report, "orientation": pose_report["orientation"],
+                         "jaw": pose_report["jaw"]}
+    desc = "; ".join(f"psm_{s} from {i.mtm}: position {i.position.family}, orientation "
+                     f"{i.orientation.family if i.orientation else 'none'}, jaw {i.jaw.family if i.jaw else 'none'}"
+                     for s, i in instruments.items())
+    model = _full_model(instruments, trials, warnings, horizon_ticks, desc)
+    report = {"arm": arm, "sides": sides, "rate_hz": float(trials[0].rate_hz), "n_trials": len(trials),
+              "users": sorted({t.user for t in trials}), "horizon_ticks": horizon_ticks, "warnings": warnings,
+              "instruments": reports}
+    return report, model
+
+
+def _loo_position(train, user: str, side: str, family: str, inputs, orders: dict | None) -> StateSpaceModel:
+    """The exported position model of ``psm_<side>`` fitted on ``train`` (the fold without ``user``)."""
+    output = _arm_output(side)
+    ins, pairing = (inputs, None) if inputs is not None else default_inputs(train, output)
+    model = make_family(family, **(orders or {}).get(family, {})).fit(train, ins, output)
+    return model.to_state_space(train, fit={"scheme": "training", "held_out_user": user},
+                                extra={"pairing": pairing, "held_out_user": user, "orders": model.params()})
+
+
+def _loo_users(trials, family: str | None) -> tuple[list, str, list[str]]:
     trials = check_trials(trials)
     family = family or "arx"
     if family not in EXPORTABLE:
         raise ConfigError(f"family {family!r} cannot be exported; use one of {', '.join(EXPORTABLE)}")
-    output = _arm_output(arm)
     users = sorted({t.user for t in trials})
     if len(users) < 2:
         raise ConfigError(f"leave-one-user-out models need trials of two or more users (found "
                           f"{','.join(users) or 'none'}); identify one with `tikf sysid` and pass --model")
+    return trials, family, users
+
+
+def loo_models(trials, arm: str = "right", family: str | None = "arx", inputs=None,
+               orders: dict | None = None) -> dict[str, StateSpaceModel]:
+    """Leave-one-user-out exported position models of one instrument: ``{user: model fitted on all other users'
+    trials}``.
+
+    For evaluating a filter on every user with a model that never saw that user. ``inputs=None`` detects
+    the pairing on each fold's training trials; ``orders`` maps a family to its keywords as in
+    :func:`compare`. Needs trials of at least two users. Both instruments: :func:`loo_full_models`.
+    """
+    if arm == "both":
+        raise ConfigError("loo_models gives one instrument's position model; for both use loo_full_models")
+    _arm_output(arm)
+    trials, family, users = _loo_users(trials, family)
+    return {user: _loo_position([t for t in trials if t.user != user], user, arm, family, inputs, orders)
+            for user in users}
+
+
+def loo_full_models(trials, arms=("right", "left"), family: str | None = "ss", inputs=None,
+                    orders: dict | None = None, orientation: str = "frame", jaw: str = "monotone",
+                    horizon_ticks: int = HORIZON_TICKS, pose: str = "auto") -> dict[str, Model]:
+    """Leave-one-user-out ``tikf.model/2`` models: ``{user: Model fitted on all other users' trials}``.
+
+    Per instrument of ``arms``: its position model exactly as :func:`loo_models` gives it, and its orientation and
+    jaw maps of the families ``orientation``/``jaw`` (``"best"``: chosen by leave-one-user-out among the training
+    users only) fitted on the same trials; ``pose`` as in :func:`run_sysid` (its warnings in ``extra``).
+    """
+    arms = [arms] if isinstance(arms, str) else list(arms)
+    for side in arms:
+        if side not in SIDES:
+            raise ConfigError(f"arms must be 'left' and/or 'right', not {side!r}")
+    trials, family, users = _loo_users(trials, family)
     models = {}
     for user in users:
         train = [t for t in trials if t.user != user]
-        ins, pairing = (inputs, None) if inputs is not None else default_inputs(train, output)
-        model = make_family(family, **(orders or {}).get(family, {})).fit(train, ins, output)
-        models[user] = model.to_state_space(
-            train, fit={"scheme": "training", "held_out_user": user},
-            extra={"pairing": pairing, "held_out_user": user, "orders": model.params()})
+        instruments, warnings = {}, []
+        for side in arms:
+            ssm = _loo_position(train, user, side, family, inputs, orders)
+            mtm = _master(train, side, {"pairing": ssm.extra.get("pairing"), "inputs": ssm.inputs})
+            _, omap, jmap, w = identify_pose(train, f"psm_{side}", mtm, orientation, jaw, horizon_ticks,
+                                             mode=pose, validate="best" in (orientation, jaw))
+            warnings += w
+            instruments[side] = InstrumentModel(arm=side, mtm=mtm, position=ssm, orientation=omap, jaw=jmap)
+        model = _full_model(instruments, train, warnings, horizon_ticks, f"leave-one-user-out: without user {user}")
+        models[user] = model.model_copy(update={"extra": {**model.extra, "held_out_user": user}})
     return models
