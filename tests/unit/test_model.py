@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 
 import numpy as np
 import pytest
@@ -182,3 +183,25 @@ def test_jaw_map_saturates_or_extrapolates_and_variance_grows():
     np.testing.assert_allclose(mono.predict(g, -0.5, 0.1), 0.1 + mono.f(g) + 1.0)
     assert mono.variance(0) == 4e-6 and mono.variance(-3) == mono.variance(3) == pytest.approx(4e-6 + 3e-5)
     np.testing.assert_allclose(_orientation().variance(np.arange(3)), 1e-6 + 2e-6 * np.arange(3))
+
+
+def test_default_model_keeps_the_right_position_model():
+    """The built-in model (now tikf.model/2, both instruments with orientation and jaw maps) returns through
+    default_model() the same right position model as the v1 file it replaced (at b2a7666, main when tikf.model/2 was
+    made), to the last bits of the other machine's floating point that made the old file (≤ 1e-12 relative)."""
+    from support import ROOT
+
+    from tikf.model import default_full, default_model
+
+    old = subprocess.run(["git", "-C", str(ROOT), "show", "b2a7666:shared/tikf/resources/default_model.json"],
+                         capture_output=True, text=True)
+    if old.returncode != 0:
+        pytest.skip(f"the git history with b2a7666 is not available: {old.stderr.strip()}")
+    old = StateSpaceModel.model_validate(json.loads(old.stdout))
+    full, new = default_full(), default_model()
+    assert full.sides == ("right", "left") and not full.position_only and new == full.position("right")
+    assert all(full.instrument(s).orientation.family == "frame" for s in full.sides)
+    assert (new.family, new.inputs, new.outputs, new.training_trials) == (old.family, old.inputs, old.outputs,
+                                                                           old.training_trials)
+    for a, b in zip(new.matrices(), old.matrices(), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
