@@ -163,7 +163,7 @@ POSE_STYLES = {"frame": "tab:blue", "world": "tab:cyan", "fixed": "tab:red", "ho
 def _residual_panel(ax, rep: dict, title: str) -> None:
     h = rep["horizons"]
     for f in rep["families"]:
-        ax.plot(h, rep["summary"][f], "o-", ms=3, color=POSE_STYLES[f], label=f)
+        ax.plot(h, rep["summary"][f], "o--" if f == "world" else "o-", ms=3, color=POSE_STYLES[f], label=f)
     ax.axvline(rep["horizon_ticks"], color="k", lw=0.6, ls=":")
     ax.set_yscale("log")
     ax.set_xlabel("h (ticks after the anchor)")

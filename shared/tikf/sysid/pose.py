@@ -60,13 +60,14 @@ class Track:
 
     trial: str
     user: str
+    n: int  # samples
     Rm: np.ndarray | None
     Rp: np.ndarray | None
     grip: np.ndarray | None
     jaw: np.ndarray | None
 
     def __len__(self) -> int:
-        return len(self.grip if self.grip is not None else self.Rm)
+        return self.n
 
 
 def tracks(trials, psm: str, mtm: str) -> tuple[list[Track], list[str]]:
@@ -84,7 +85,7 @@ def tracks(trials, psm: str, mtm: str) -> tuple[list[Track], list[str]]:
             grip = jaw = None
             warnings.append(f"{tr.name}: {mtm}.grip or {psm}.grip holds NaN or inf: left out of {psm}'s jaw "
                             "identification")
-        out.append(Track(tr.name, tr.user, Rm, Rp, grip, jaw))
+        out.append(Track(tr.name, tr.user, len(tr), Rm, Rp, grip, jaw))
     return out, warnings
 
 
@@ -315,17 +316,18 @@ def _figures(val: dict, families) -> dict:
     """The map's ``residual_deg``: the validation scheme and each family's residual at the table horizons."""
     idx = [CURVE_HORIZONS.index(h) for h in TABLE_HORIZONS]
     out = {"scheme": val["scheme"], "h_ticks": list(TABLE_HORIZONS)}
-    out.update({f: [val["summary"][f][i] for i in idx] for f in families if f in val["summary"]})
+    fig = lambda v: v if np.isfinite(v) else None  # noqa: E731 (no test sample that far ahead: JSON null)
+    out.update({f: [fig(val["summary"][f][i]) for i in idx] for f in families if f in val["summary"]})
     return out
 
 
-def _binned_medians(usable: list[Track], bins: int = 24) -> dict:
+def _binned_medians(usable: list[Track], bins: int = 24, min_count: int = 10) -> dict:
+    """The median jaw per grip bin (equal widths over the grip's range; bins with fewer than ``min_count`` samples
+    left out), for the figure."""
     g = np.concatenate([t.grip for t in usable])
     y = np.concatenate([t.jaw for t in usable])
-    edges = np.quantile(g, np.linspace(0.0, 1.0, bins + 1))
-    edges = np.unique(edges)
-    idx = np.clip(np.searchsorted(edges, g, side="right") - 1, 0, len(edges) - 2)
-    keep = [i for i in range(len(edges) - 1) if np.any(idx == i)]
+    idx = np.minimum(((g - g.min()) / (np.ptp(g) / bins)).astype(int), bins - 1)
+    keep = [i for i in range(bins) if np.count_nonzero(idx == i) >= min_count]
     return {"grip_rad": [float(np.median(g[idx == i])) for i in keep],
             "jaw_rad": [float(np.median(y[idx == i])) for i in keep]}
 

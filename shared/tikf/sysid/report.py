@@ -75,22 +75,25 @@ def _pose_table(name: str, rep: dict, psm: str, mtm: str) -> list[str]:
         return ["", f"{name} of {psm}: none exported ({rep.get('reason', '')})"]
     what = "geodesic angle" if name == "orientation" else "jaw error"
     idx = [CURVE_HORIZONS.index(h) for h in TABLE_HORIZONS]
-    blocks = [(f"{rep['scheme']} (mean of {len(rep['folds'])})", rep["summary"])] if rep["folds"] else []
+    short = {"leave-one-user-out": "LOUO", "leave-one-trial-out": "leave-one-trial-out"}
+    blocks = [(f"{short[rep['scheme']]}, mean of {len(rep['folds'])}", rep["summary"])] if rep["folds"] else []
     if rep.get("split"):
         blocks.append((f"test users {','.join(rep['split']['test_users'])}", rep["split"]["residual_deg"]))
+    ex = rep["export"]
+    frame = f", F {ex['F_angle_deg']:.3f}° from I" if "F_angle_deg" in ex else ""
+    exported = (f"exported: {ex['family']} ({ex['selected_by']}){frame}; variance r + q·h: "
+                f"r {ex['r_rad2']:.3g} rad², q {ex['q_rad2_per_tick']:.3g} rad²/tick")
+    if not blocks:
+        return ["", f"{name} of {psm} from {mtm}: not validated (a single trial)", exported]
     width = 8 * len(idx)
     lines = ["", f"{name} of {psm} from {mtm}: RMS {what} (°) h ticks after the anchor",
-             f"{'':<16}" + " | ".join(f"{label:>{width}}" for label, _ in blocks),
+             f"{'':<16}" + " | ".join(f"{label:>{max(width, len(label))}}" for label, _ in blocks),
              f"{'family':<9} {'export':<6}" + " | ".join("".join(f"{f'h={h}':>8}" for h in TABLE_HORIZONS)
                                                         for _ in blocks)]
     for f in rep["families"]:
         cells = " | ".join("".join(f"{res[f][i]:8.3f}" for i in idx) for _, res in blocks)
         lines.append(f"{f:<9} {'no' if f == 'hold' else 'yes':<6}" + cells)
-    ex = rep["export"]
-    frame = f", F {ex['F_angle_deg']:.3f}° from I" if "F_angle_deg" in ex else ""
-    lines.append(f"exported: {ex['family']} ({ex['selected_by']}){frame}; variance r + q·h: "
-                 f"r {ex['r_rad2']:.3g} rad², q {ex['q_rad2_per_tick']:.3g} rad²/tick")
-    return lines
+    return [*lines, exported]
 
 
 def _instruments_table(report: dict) -> str:
