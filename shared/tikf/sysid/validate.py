@@ -257,11 +257,12 @@ def run_sysid(trials, arm: str = "both", families=FAMILIES, inputs=None, export_
     ``arm``: ``right``, ``left`` or ``both`` (every instrument that moves and that a master explains). Position,
     per instrument exactly as before: the families compared leave-one-user-out, ``export_family="best"`` the
     exportable one with the best one-step fit (``arx``/``tf``/``ss`` can be forced), ``inputs=None`` the detected
-    paired master's ``pos.delta``. Orientation and jaw (:mod:`tikf.sysid.pose`): the families compared at
-    ``horizon_ticks``, ``orientation``/``jaw`` ``"best"`` or a family; ``pose`` ``auto`` (trials with unusable
-    columns left out, an instrument without any exported position-only, each said in ``report["warnings"]``),
-    ``require`` (DataError instead) or ``off``. ``report["instruments"][side]`` holds ``position`` (the
-    :func:`compare` report with its ``export``), ``orientation``, ``jaw`` and ``mtm``.
+    paired master's ``pos.delta`` (inputs given are used for every instrument). Orientation and jaw
+    (:mod:`tikf.sysid.pose`): the families compared at ``horizon_ticks``, ``orientation``/``jaw`` ``"best"`` or a
+    family; ``pose`` ``auto`` (trials with unusable columns left out, an instrument without any exported
+    position-only, each said in ``report["warnings"]``), ``require`` (DataError instead) or ``off``.
+    ``report["instruments"][side]`` holds ``position`` (the :func:`compare` report with its ``export``),
+    ``orientation``, ``jaw`` and ``mtm``.
     """
     trials = check_trials(trials)
     families = [families] if isinstance(families, str) else list(families)
