@@ -170,6 +170,9 @@ def _check_rotation(M, name: str):
     return M
 
 
+MAX_JAW_LAGS = 16  # the most lag maps a dynamic jaw map may hold (the estimator reads them all, per tick)
+
+
 class _Map(BaseModel):
     """What the orientation and jaw maps share: the variance r + q·|h| of a prediction h ticks from its anchor."""
 
@@ -220,11 +223,18 @@ class OrientationMap(_Map):
 
 class JawMap(_Map):
     """How the instrument's jaw follows its master's grip: ``ĵ(m) = jaw_a + f(grip_m) − f(grip_a)``, f piecewise
-    linear through the knots (``affine``: extrapolated linearly; ``monotone``: nondecreasing, flat beyond)."""
+    linear through the knots (``affine``: extrapolated linearly; ``monotone``: nondecreasing, flat beyond).
 
-    family: Literal["affine", "monotone"]
+    ``dynamic``: the jaw follows the grip a few ticks late, so the map is one piecewise-linear f_l per lag l
+    (``lag_jaw_rad``, flat beyond the knots) and ``jaw_rad`` their sum f (the response to a grip held still):
+    ``ĵ(m) = jaw_a + ũ(m) − ũ(a) + κ(m − a) Δo(a)`` with ``ũ(s) = Σ_l f_l(grip(s − l))``, the offset o = jaw − ũ
+    carried on with its velocity Δo decaying as an AR(1) of coefficient ``offset_ar`` (κ(h) = Σ_{l=1..h} ρˡ)."""
+
+    family: Literal["affine", "monotone", "dynamic"]
     grip_rad: list[float] = Field(min_length=2)  # knots: the master's grip angle, strictly increasing
     jaw_rad: list[float]  # f at the knots
+    lag_jaw_rad: list[list[float]] = []  # dynamic: f_l at the knots, lag l = 0, 1, …
+    offset_ar: float = Field(0.0, ge=-0.99, le=0.99, allow_inf_nan=False)  # dynamic: ρ of the offset's increments
 
     @field_validator("grip_rad", "jaw_rad")
     @classmethod
@@ -237,10 +247,22 @@ class JawMap(_Map):
 
     @model_validator(mode="after")
     def _values(self):
-        if len(self.jaw_rad) != len(self.grip_rad):
-            raise ValueError(f"jaw_rad has {len(self.jaw_rad)} values for {len(self.grip_rad)} knots in grip_rad")
+        n = len(self.grip_rad)
+        if len(self.jaw_rad) != n:
+            raise ValueError(f"jaw_rad has {len(self.jaw_rad)} values for {n} knots in grip_rad")
         if self.family == "monotone" and np.any(np.diff(self.jaw_rad) < 0):
             raise ValueError("jaw_rad must be nondecreasing for family 'monotone'")
+        if self.family != "dynamic":
+            if self.lag_jaw_rad or self.offset_ar:
+                raise ValueError(f"lag_jaw_rad and offset_ar belong to family 'dynamic', not {self.family!r}")
+            return self
+        if not self.lag_jaw_rad or len(self.lag_jaw_rad) > MAX_JAW_LAGS:
+            raise ValueError(f"lag_jaw_rad needs 1 to {MAX_JAW_LAGS} maps for family 'dynamic'")
+        L = np.asarray(self.lag_jaw_rad, dtype=np.float64) if all(len(v) == n for v in self.lag_jaw_rad) else None
+        if L is None or not np.all(np.isfinite(L)):
+            raise ValueError(f"lag_jaw_rad: each map holds {n} finite values (one per knot)")
+        if np.max(np.abs(L.sum(axis=0) - np.asarray(self.jaw_rad))) > 1e-9:
+            raise ValueError("jaw_rad must be the sum of the lag maps for family 'dynamic'")
         return self
 
     def f(self, grip) -> np.ndarray:
@@ -253,9 +275,34 @@ class JawMap(_Map):
             v = np.where(g < x[0], y[0] + lo * (g - x[0]), np.where(g > x[-1], y[-1] + hi * (g - x[-1]), v))
         return v
 
+    def filtered(self, grip) -> np.ndarray:
+        """ũ(s) = Σ_l f_l(grip(s − l)) over a grip series (the series' first value before it); f for static maps."""
+        g = np.asarray(grip, dtype=np.float64)
+        if self.family != "dynamic":
+            return self.f(g)
+        out = np.zeros_like(g)
+        for lag, vals in enumerate(self.lag_jaw_rad):
+            shifted = np.concatenate([np.full(min(lag, g.size), g[:1]), g[:g.size - lag]]) if lag else g
+            out += np.interp(shifted, self.grip_rad, vals)
+        return out
+
     def predict(self, grip_m, grip_a, jaw_a) -> np.ndarray:
-        """The jaw (rad) under master grip ``grip_m``, anchored at grip ``grip_a`` in force when it was ``jaw_a``."""
+        """The jaw (rad) under master grip ``grip_m``, anchored at grip ``grip_a`` in force when it was ``jaw_a``,
+        through the static map."""
         return np.asarray(jaw_a, dtype=np.float64) + self.f(grip_m) - self.f(grip_a)
+
+    def predict_series(self, grip, jaw, h: int) -> np.ndarray:
+        """ĵ(k) for k = h … N−1 from anchors k − h of one recorded series, as the estimator predicts: through ũ and,
+        for ``dynamic``, the offset's velocity at the anchor (o(a) − o(a − 1))."""
+        g, j = np.asarray(grip, dtype=np.float64), np.asarray(jaw, dtype=np.float64)
+        u = self.filtered(g)
+        pred = j[:-h] + u[h:] - u[:-h]
+        if self.family == "dynamic" and self.offset_ar:
+            o = j - u
+            do = np.concatenate([[0.0], np.diff(o)])[:-h]
+            rho = self.offset_ar
+            pred = pred + rho * (1.0 - rho**h) / (1.0 - rho) * do
+        return pred
 
 
 class InstrumentModel(BaseModel):

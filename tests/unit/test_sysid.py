@@ -416,33 +416,36 @@ def test_orientation_recovers_the_frame_and_picks_an_anchored_family(synthetic_p
 
 
 def test_jaw_map_recovers_the_saturating_shape(synthetic_pose):
-    """On synthetic data the monotone jaw map follows the generator's saturating map (up to a constant) within 2°
-    over the grip's range, is flat where the jaw is closed, and beats the affine map and hold at h = 5."""
+    """On synthetic data (a lagged saturating jaw) the exported jaw map is the dynamic one, whose static map follows the
+    generator's saturating map (up to a constant) within 2° over the grip's range and is flat where the jaw is closed;
+    at h = 5 it beats the static monotone map, which beats the affine map and hold."""
     from tikf.data.synthetic import SynthParams, jaw_of_grip
     trials, (rep, _, jmap, _) = synthetic_pose
     p = SynthParams()
-    assert jmap.family == "monotone"
+    assert jmap.family == "dynamic" and len(jmap.lag_jaw_rad) == sysid.pose.JAW_LAGS
     g = np.linspace(p.grip_closed_rad, p.grip_open_rad, 61)
     err = np.degrees((jmap.f(g) - jmap.f(0.0)) - (jaw_of_grip(g, p) - jaw_of_grip(0.0, p)))
     assert np.max(np.abs(err)) < 2.0, np.round(err, 2)
     closed = g < p.jaw_knee_rad - 0.15
     assert np.degrees(np.ptp(jmap.f(g[closed]))) < 1.0
     s, i = rep["jaw"]["summary"], sysid.pose.CURVE_HORIZONS.index(5)
-    assert s["monotone"][i] < 0.8 * s["affine"][i] and s["monotone"][i] < 0.2 * s["hold"][i]
+    assert s["dynamic"][i] < s["monotone"][i] < 0.8 * s["affine"][i] and s["monotone"][i] < 0.2 * s["hold"][i]
 
 
 def test_variance_line_fits_the_training_residuals(synthetic_pose):
-    """The exported q, r are the least-squares line r + q·h with r, q ≥ 0 (solved here by scipy's bounded least
-    squares) through the training mean squared errors at h = 1 … 30, which grow with h; r floored."""
-    from scipy.optimize import lsq_linear
+    """The exported q, r are the least-squares line r + q·h with r, q ≥ 0 (the two-parameter bounded solution written
+    out: the unconstrained one, else the best line with r = 0) through the training mean squared errors at h = 1 … 12,
+    which grow with h; r floored."""
     _, (rep, omap, jmap, _) = synthetic_pose
     for comp, m, floor in (("orientation", omap, sysid.pose.ROT_R_FLOOR), ("jaw", jmap, sysid.pose.JAW_R_FLOOR)):
         v = rep[comp]["export"]["variance_fit"]
         h, msq = np.asarray(v["h_ticks"], float), np.asarray(v["msq_rad2"])
-        assert h.tolist() == list(range(1, 31)) and np.all(np.diff(msq[:10]) > 0)
-        r, q = lsq_linear(np.column_stack([np.ones_like(h), h]), msq, bounds=(0.0, np.inf), tol=1e-14).x
-        assert q > 0 and m.q_rad2_per_tick == pytest.approx(q, rel=1e-4)
-        assert m.r_rad2 == pytest.approx(max(r, floor), rel=1e-4)
+        assert h.tolist() == list(range(1, 13)) and np.all(np.diff(msq[:10]) > 0)
+        r, q = np.linalg.lstsq(np.column_stack([np.ones_like(h), h]), msq, rcond=None)[0]
+        if r < 0:
+            r, q = 0.0, float(h @ msq / (h @ h))
+        assert q > 0 and m.q_rad2_per_tick == pytest.approx(q, rel=1e-6)
+        assert m.r_rad2 == pytest.approx(max(r, floor), rel=1e-6)
 
 
 def test_unusable_rotation_columns_leave_an_instrument_position_only():
@@ -492,14 +495,15 @@ def real_suturing():
 
 def test_real_orientation_and_jaw(real_suturing):
     """On JIGSAWS Suturing (crossed pairing) the anchored orientation families beat hold and the fixed offset at h = 5
-    by a factor of 10 or more, and the monotone jaw map beats the affine one, for both instruments."""
+    by a factor of 10 or more; the monotone jaw map beats the affine one and the dynamic one (lag maps, the offset's
+    velocity) beats both and is exported, for both instruments."""
     i = sysid.pose.CURVE_HORIZONS.index(5)
     for psm, other in (("psm_right", "mtm_right"), ("psm_left", "mtm_left")):
         mtm, _ = sysid.detect_pairing(real_suturing, psm)
         assert mtm != other
         rep, omap, jmap, warnings = sysid.identify_pose(real_suturing, psm, mtm)
         o, j = rep["orientation"]["summary"], rep["jaw"]["summary"]
-        assert warnings == [] and omap.family in ("frame", "world") and jmap.family == "monotone"
+        assert warnings == [] and omap.family in ("frame", "world") and jmap.family == "dynamic"
         for fam in ("frame", "world"):
             assert o[fam][i] < 0.1 * min(o["hold"][i], o["fixed"][i]), (psm, fam, o)
-        assert j["monotone"][i] < 0.85 * j["affine"][i] < j["hold"][i], (psm, j)
+        assert j["dynamic"][i] < 0.95 * j["monotone"][i] < 0.85 * j["affine"][i] < j["hold"][i], (psm, j)

@@ -20,11 +20,14 @@ intercept per trial, i.e. on the per-trial demeaned data, so that per-trial jaw 
 ``affine``    f(g) = a g + b (least squares), i.e. the increment model jaw += a Δgrip
 ``monotone``  f nondecreasing, piecewise linear on ``JAW_KNOTS`` knots at training-grip quantiles, flat beyond:
               bounded least squares (``scipy.optimize.lsq_linear``) on the knot increments, each ≥ 0
+``dynamic``   one piecewise-linear map per lag (the same knots, flat beyond), ũ(s) = Σ_l f_l(g(s − l)), fitted by
+              least squares on the increments Δjaw(k) = Σ_l Δf_l(g(k − l)); and the AR(1) coefficient ρ of the
+              offset o = jaw − ũ's increments, by least squares on the training data
 ``hold``      ĵ = jaw_a (the reference)
 
 The exported family of each is the one with the best residual at ``horizon_ticks`` (default 5). Its variance
 ``r + q·h`` (rad², per tangent axis for orientation) is the non-negative least-squares line through the mean squared
-error (per axis) of its anchored predictions on the training data at h = 1 … 30; r is floored.
+error (per axis) of its anchored predictions on the training data at h = 1 … 12; r is floored.
 """
 
 from __future__ import annotations
@@ -40,11 +43,13 @@ from tikf.errors import ConfigError, DataError
 from tikf.model import JawMap, OrientationMap
 
 ORIENTATION_FAMILIES = ("frame", "world", "fixed")
-JAW_FAMILIES = ("affine", "monotone")
+JAW_FAMILIES = ("affine", "monotone", "dynamic")
+JAW_LAGS = 5  # the dynamic map's lag maps f_0 … f_4 (the jaw follows the grip over about 150 ms at 30 Hz)
 REFERENCE = "hold"
 TABLE_HORIZONS = (1, 5, 10)  # the horizons of the tables (ticks)
 CURVE_HORIZONS = (1, 2, 3, 5, 7, 10, 15, 20, 30)  # … and of the residual-vs-horizon figure
-VARIANCE_HORIZONS = tuple(range(1, 31))  # the horizons q, r are fitted on
+VARIANCE_HORIZONS = tuple(range(1, 13))  # the horizons q, r are fitted on (those a two-way link puts between
+# the newest sample and the command in force)
 HORIZON_TICKS = 5
 JAW_KNOTS = 12
 ROT_R_FLOOR = 1e-3**2  # rad²: (1 mrad)² per axis
@@ -208,23 +213,70 @@ def fit_jaw_shape(train: list[Track], family: str, n_knots: int = JAW_KNOTS) -> 
     return x, float(np.mean(y - S @ d)) + np.concatenate([[0.0], np.cumsum(d)])
 
 
+def _hats(g: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, K) piecewise-linear basis of the knots x at grips g (flat beyond the ends): f(g) = B(g) · values."""
+    gg = np.clip(g, x[0], x[-1])
+    i = np.clip(np.searchsorted(x, gg) - 1, 0, x.size - 2)
+    t = (gg - x[i]) / (x[i + 1] - x[i])
+    B = np.zeros((g.size, x.size))
+    B[np.arange(g.size), i] = 1.0 - t
+    B[np.arange(g.size), i + 1] += t
+    return B
+
+
+def fit_jaw_dynamic(train: list[Track], n_knots: int = JAW_KNOTS, lags: int = JAW_LAGS) -> dict:
+    """The ``dynamic`` map fitted on ``train``: lag maps by least squares on the jaw's increments (each trial's own
+    rows), the static map their sum, and ρ of the offset's increments."""
+    x = jaw_knots(np.concatenate([t.grip for t in train]), n_knots)
+    X, Y = [], []
+    for t in train:
+        dB = np.diff(_hats(t.grip, x), axis=0)
+        if dB.shape[0] <= lags:
+            continue
+        X.append(np.concatenate([dB[lags - 1 - l:dB.shape[0] - l] for l in range(lags)], axis=1))
+        Y.append(np.diff(t.jaw)[lags - 1:])
+    beta = np.linalg.lstsq(np.concatenate(X), np.concatenate(Y), rcond=1e-10)[0].reshape(lags, x.size)
+    level = float(np.mean(np.concatenate([t.jaw for t in train]))) - float(np.mean(
+        np.concatenate([_hats(t.grip, x) for t in train]) @ beta.sum(axis=0)))
+    beta[0] += level  # the static map's level (increments do not see it; only differences are used)
+    lag_maps = beta.tolist()
+    static = JawMap(family="dynamic", grip_rad=x.tolist(), jaw_rad=beta.sum(axis=0).tolist(), lag_jaw_rad=lag_maps,
+                    q_rad2_per_tick=0.0, r_rad2=JAW_R_FLOOR, horizon_ticks=1)
+    a, b = [], []
+    for t in train:
+        do = np.diff(t.jaw - static.filtered(t.grip))
+        a.append(do[:-1])
+        b.append(do[1:])
+    a, b = np.concatenate(a), np.concatenate(b)
+    rho = float(np.clip(a @ b / (a @ a), -0.95, 0.95)) if a @ a > 0 else 0.0
+    return {"grip_rad": x, "jaw_rad": beta.sum(axis=0), "lag_jaw_rad": lag_maps, "offset_ar": rho}
+
+
 def jaw_map(family: str, knots: np.ndarray, values: np.ndarray, h: int = HORIZON_TICKS, q: float = 0.0,
-            r: float = JAW_R_FLOOR, residual_deg: dict | None = None) -> JawMap:
-    """The validated map (monotone values made exactly nondecreasing against rounding)."""
+            r: float = JAW_R_FLOOR, residual_deg: dict | None = None, **dynamic) -> JawMap:
+    """The validated map (monotone values made exactly nondecreasing against rounding; ``dynamic`` carries
+    ``lag_jaw_rad`` and ``offset_ar``)."""
     values = np.maximum.accumulate(values) if family == "monotone" else values
     return JawMap(family=family, grip_rad=np.asarray(knots).tolist(), jaw_rad=np.asarray(values).tolist(),
-                  q_rad2_per_tick=q, r_rad2=r, horizon_ticks=h, residual_deg=residual_deg or {})
+                  q_rad2_per_tick=q, r_rad2=r, horizon_ticks=h, residual_deg=residual_deg or {}, **dynamic)
+
+
+def _fit_jaw_map(train: list[Track], family: str, h: int = HORIZON_TICKS) -> JawMap:
+    if family == "dynamic":
+        d = fit_jaw_dynamic(train)
+        return jaw_map(family, d.pop("grip_rad"), d.pop("jaw_rad"), h, **d)
+    return jaw_map(family, *fit_jaw_shape(train, family), h)
 
 
 def jaw_predict(jmap: JawMap | None, t: Track, h: int) -> np.ndarray:
     """ĵ of samples k = h … N−1 from anchors k − h; ``jmap=None`` is ``hold``."""
     if jmap is None:
         return t.jaw[:-h]
-    return jmap.predict(t.grip[h:], t.grip[:-h], t.jaw[:-h])
+    return jmap.predict_series(t.grip, t.jaw, h)
 
 
 def _jaw_predictors(train: list[Track], h: int) -> dict[str, Callable]:
-    maps = {fam: jaw_map(fam, *fit_jaw_shape(train, fam), h) for fam in JAW_FAMILIES}
+    maps = {fam: _fit_jaw_map(train, fam, h) for fam in JAW_FAMILIES}
     maps[REFERENCE] = None
     return {fam: (lambda t, k, m=m: np.degrees(jaw_predict(m, t, k) - t.jaw[k:])) for fam, m in maps.items()}
 
@@ -232,7 +284,7 @@ def _jaw_predictors(train: list[Track], h: int) -> dict[str, Callable]:
 def fit_jaw(train: list[Track], family: str, h: int = HORIZON_TICKS,
             residual_deg: dict | None = None) -> tuple[JawMap, dict]:
     """The exported jaw map of ``family`` fitted on ``train`` with its q, r; and the variance fit's figures."""
-    jmap = jaw_map(family, *fit_jaw_shape(train, family), h)
+    jmap = _fit_jaw_map(train, family, h)
     msq = [_mean_sq([jaw_predict(jmap, t, k) - t.jaw[k:] for t in train if len(t) > k]) for k in VARIANCE_HORIZONS]
     q, r, fit = _variance_line(msq, JAW_R_FLOOR)
     return jmap.model_copy(update={"q_rad2_per_tick": q, "r_rad2": r, "residual_deg": residual_deg or {}}), fit
@@ -366,8 +418,8 @@ def identify_jaw(usable: list[Track], psm: str, family: str = "best", h: int = H
            else {"scheme": "none", "folds": [], "summary": {}, "split": None})
     fam, why = _select(val, JAW_FAMILIES, family, h, "monotone")
     jmap, var = fit_jaw(usable, fam, h, {**_figures(val, (*JAW_FAMILIES, REFERENCE)), "selected_by": why})
-    maps = {f: dict(zip(("grip_rad", "jaw_rad"), (v.tolist() for v in fit_jaw_shape(usable, f)), strict=True))
-            for f in JAW_FAMILIES} if validate else {}
+    maps = {f: {"grip_rad": m.grip_rad, "jaw_rad": m.jaw_rad} for f in JAW_FAMILIES
+            for m in (_fit_jaw_map(usable, f, h),)} if validate else {}
     rep = {"exported": True, "trials": [t.trial for t in usable], "families": [*JAW_FAMILIES, REFERENCE],
            "horizons": list(CURVE_HORIZONS), "horizon_ticks": h, **val,
            "export": {"family": fam, "selected_by": why, "q_rad2_per_tick": jmap.q_rad2_per_tick,
