@@ -410,7 +410,7 @@ def _readme_table() -> str:
 
 
 def test_the_readme_states_the_table_of_the_code():
-    """The README's security section holds the permission table, row for row and cell for cell as in acl.py."""
+    """The README's security section holds the permission table, row for row and cell for cell as in roles.py."""
     want = "\n".join(["| role | " + " | ".join(f"`{k}`" for k in security.KEYS) + " |",
                       "|---" * (len(security.KEYS) + 1) + "|",
                       *("| " + " | ".join([r, *("+".join(a for a in (security.PUT, security.READ) if a in cells) or "-"

@@ -4,7 +4,7 @@ Only the surgeon-console may command the robot, only the operator may change the
 service connects to the router over TLS with its own certificate (common name = the role name, signed by the
 project's CA); the router refuses anyone without such a certificate, and its ACL (``default_permission: "deny"``)
 lets each common name put, read and declare liveliness only as its row of the one permission table
-:data:`~tikf_services.security.acl.TABLE_TEXT` says (see :func:`acl`). An unknown but CA-signed name (e.g.
+:data:`~tikf_services.security.roles.TABLE_TEXT` says (see :func:`acl`). An unknown but CA-signed name (e.g.
 ``intruder``) may do nothing at all.
 
 Usage::
@@ -39,7 +39,8 @@ from tikf_services.security.acl import (  # noqa: F401  (the package's API)
     router_config,
     write_configs,
 )
-from tikf_services.security.certs import DEFAULT_SANS, cert_sans, default_services, make_certs  # noqa: F401
+from tikf_services.security.certs import DEFAULT_SANS, cert_sans, make_certs  # noqa: F401
+from tikf_services.security.roles import default_services  # noqa: F401
 
 # --------------------------------------------------------------------------------------------- command line
 

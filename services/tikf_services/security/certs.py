@@ -16,8 +16,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from tikf.errors import ConfigError
+from tikf_services.security.roles import default_services
 
-EXTRA_SERVICES = ("intruder",)  # a CA-signed name the ACL does not know (for tests and drills)
 DEFAULT_SANS = ("IP:127.0.0.1", "DNS:localhost")
 CA_NAME = "tikf-ca"
 CA_DAYS = 3650
@@ -25,13 +25,6 @@ CERT_DAYS = 825
 BACKDATE = dt.timedelta(minutes=5)  # valid a little before "now": hosts' clocks differ slightly
 _LABEL = r"[A-Za-z0-9_](?:[A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?"
 _DNS_NAME = re.compile(rf"{_LABEL}(?:\.{_LABEL})*\.?")
-
-
-def default_services() -> tuple[str, ...]:
-    """Every role of the ACL table (:data:`tikf_services.security.acl.ROLES`) plus :data:`EXTRA_SERVICES`."""
-    from tikf_services.security.acl import ROLES  # acl imports this module
-
-    return (*ROLES, *EXTRA_SERVICES)
 
 
 # --------------------------------------------------------------------------------------------- reading

@@ -9,50 +9,9 @@ import sys
 from pathlib import Path
 
 from tikf.errors import TikfError
+from tikf_services.tools.trials import add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
-
-
-def _warn(msg: str) -> None:
-    print(f"tikf: {msg}", file=sys.stderr)
-
-
-# ---------------------------------------------------------------------------------------------- data
-def _add_data_flags(p: argparse.ArgumentParser, arms=("right", "left")) -> None:
-    p.add_argument("--data", metavar="DIR", help="JIGSAWS root or task folder (default: the embedded "
-                   "synthetic dataset)")
-    p.add_argument("--task", default=None, help="task to use (default: Suturing with --data)")
-    p.add_argument("--users", default=None, help="users to use, e.g. BCDEF (default: all)")
-    p.add_argument("--skill", default=None, choices=("N", "I", "E"), help="only trials of this skill level")
-    p.add_argument("--arm", default="right", choices=arms, help="instrument (PSM) to estimate")
-    p.add_argument("--rate-hz", type=float, default=None, help="resample trials to this rate (e.g. 1000)")
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the synthetic dataset")
-
-
-def load_trials(args) -> list:
-    """Trials from ``--data`` (reporting files that failed) or the synthetic generator; resampled."""
-    from tikf.data.resample import resample
-
-    if args.data:
-        from tikf.data.jigsaws import load_dataset
-
-        task = args.task or "Suturing"
-        res = load_dataset(args.data, task=task, users=args.users, skill=args.skill)
-        for err in res.errors:
-            _warn(f"skipped a bad file: {err}")
-        trials = res.trials
-        if not trials:
-            raise TikfError(f"--data {args.data}: no usable {task} trials"
-                            + (f" for users {args.users}" if args.users else ""))
-    else:
-        from tikf.data.synthetic import generate_dataset
-
-        trials = generate_dataset(seed=args.data_seed, users=args.users or "BCDEF")
-    if args.rate_hz and any(abs(t.rate_hz - args.rate_hz) > 1e-9 for t in trials):
-        if args.rate_hz <= 0 or args.rate_hz > 20_000:
-            raise TikfError(f"--rate-hz {args.rate_hz:g}: must be in (0, 20000]")
-        trials = [resample(t, args.rate_hz) for t in trials]
-    return trials
 
 
 # --------------------------------------------------------------------------------------------- sysid
@@ -109,27 +68,37 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, fewer steps and repeats")
 
 
+def bench_argv(args) -> list[str]:
+    """The flags of parsed ``tikf bench`` arguments, for ``benchmarks/run.py``."""
+    argv = [f for f, on in (("--json", args.json), ("--no-live", args.no_live), ("--quick", args.quick)) if on]
+    for flag, value in (("--seeds", args.seeds), ("--data", args.data)):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv
+
+
 def cmd_bench(args) -> int:
+    """``benchmarks/run.py`` of the source checkout beside this tikf, as a subprocess (the package never imports
+    ``benchmarks``); its exit code."""
+    import subprocess
+
     root = Path(__file__).resolve().parents[3]  # the source checkout, for an editable install
-    if not (root / "benchmarks" / "suite.py").is_file():
+    script = root / "benchmarks" / "run.py"
+    if not script.is_file():
         raise TikfError(f"bench: no source checkout beside this tikf ({root} holds no benchmarks/): the "
                         "benchmarks are not part of the installed package; clone the repository, "
                         "`pip install -e .` in it and run `tikf bench` there")
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
-    from benchmarks.suite import run
-
-    return run(args)
+    return subprocess.run([sys.executable, str(script), *bench_argv(args)], cwd=root).returncode
 
 
 def add_commands(sub) -> None:
     """The offline subcommands (reproduce, results, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
     from tikf_services.tools.reproduce import add_reproduce_commands
 
-    add_reproduce_commands(sub, _add_data_flags)
+    add_reproduce_commands(sub)
 
     s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model")
-    _add_data_flags(s, arms=("right", "left", "both"))
+    add_data_flags(s, arms=("right", "left", "both"))
     s.add_argument("--families", default="narx,arx,tf,ss")
     s.add_argument("--export", default=None, help="family to export (default: best exportable)")
     s.add_argument("--test-users", default=None, help="also report this train/test split, e.g. F")

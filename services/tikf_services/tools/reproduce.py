@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tikf import __version__
 from tikf.errors import TikfError
+from tikf_services.tools.trials import add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
@@ -69,7 +70,6 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
 
 def cmd_reproduce(args) -> int:
     from tikf.evaluate import format_table
-    from tikf_services.tools.offline import load_trials
 
     _check(args)
     trials = load_trials(args)
@@ -212,7 +212,7 @@ def _evaluation_flags(r: argparse.ArgumentParser) -> None:
                    "each period (≤ --tick-phase)")
 
 
-def add_reproduce_commands(sub, add_data_flags) -> None:
+def add_reproduce_commands(sub) -> None:
     """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
                        "paper, zoh and the dead reckoner under network conditions, on identical draws")

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from tikf.metrics import error_mm, fit_percent, fit_percent_axes
 
-if TYPE_CHECKING:
-    from tikf.sysid.families.base import Family
+
+class Fitted(Protocol):
+    """What :func:`evaluate` needs of a fitted model (a :class:`tikf.sysid.families.base.Family`, which imports
+    this module)."""
+
+    family: str
+
+    def outputs_of(self, trial) -> np.ndarray: ...
+    def predict_one_step(self, trial) -> np.ndarray: ...
+    def simulate(self, trial) -> np.ndarray: ...
 
 
-def evaluate(model: Family, trials) -> dict:
+def evaluate(model: Fitted, trials) -> dict:
     """Per-trial and mean fit % (one-step-ahead and free-run) of a fitted model on ``trials``."""
     rows = []
     for tr in trials:
