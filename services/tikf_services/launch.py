@@ -21,7 +21,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from tikf.errors import TikfError
+from tikf.errors import OutputError, TikfError
+from tikf.fileio import reason, write_text_atomic
 from tikf_services.config import ENV_PREFIX, ServiceConfig, Settings
 from tikf_services.runtime import open_session, wait_for_services
 
@@ -52,8 +53,7 @@ def run_to_end(argv: Sequence[str], timeout_s: float | None = None) -> subproces
 
 def write_config(config: Settings, path: Path) -> Path:
     """``config`` as the JSON file a child reads with ``--config``: the fields that were set."""
-    path.write_text(config.model_dump_json(exclude_unset=True, indent=1) + "\n")
-    return path
+    return write_text_atomic(path, config.model_dump_json(exclude_unset=True, indent=1) + "\n")
 
 
 def unset_environment(config: Settings) -> list[str]:
@@ -98,12 +98,16 @@ class Children:
         """Start any program as the child ``label`` (a load generator, say)."""
         log = None
         if self.out is not None:
-            log = open(self.out / f"{label}.log", "wb")
+            path = self.out / f"{label}.log"
+            try:
+                log = open(path, "wb")  # noqa: SIM115 - the child's output, closed at stop_all
+            except OSError as e:
+                raise OutputError(path, f"cannot write it ({reason(e, path)})") from None
             self._logs.append(log)
         p = spawn(list(argv), log) if spawn is not None else popen(argv, log, show)
         self.procs[label] = p
         if self.out is not None:
-            (self.out / "children.json").write_text(json.dumps({n: q.pid for n, q in self.procs.items()}))
+            write_text_atomic(self.out / "children.json", json.dumps({n: q.pid for n, q in self.procs.items()}))
         return p
 
     def run(self, label: str, service: str, config: Settings, *args: str, timeout_s: float | None = None,

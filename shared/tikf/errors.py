@@ -24,3 +24,12 @@ class ModelError(TikfError):
 
 class ConfigError(TikfError):
     """A flag, environment variable or configuration file holds a value that cannot be used."""
+
+
+class OutputError(TikfError):
+    """A file or folder that cannot be written: names it (after the flag it came from, where known) and why."""
+
+    def __init__(self, path: object, problem: str, what: str | None = None):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{what + ' ' if what else ''}{self.path}: {problem}")

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tikf.errors import ModelError
 from tikf.features import feature_width
+from tikf.fileio import write_text_atomic
 
 SCHEMA = "tikf.model/1"
 
@@ -87,7 +88,7 @@ class StateSpaceModel(BaseModel):
         return json.dumps(self.model_dump(by_alias=True), indent=1)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json() + "\n")
+        write_text_atomic(path, self.to_json() + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> StateSpaceModel:

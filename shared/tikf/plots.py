@@ -3,14 +3,28 @@ identification comparison."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from tikf.errors import ConfigError
 from tikf.evaluate import Evaluation
+from tikf.fileio import atomic_output
 from tikf.sysid import EXPORTABLE
 
 STYLES = {"zoh": ("tab:gray", "zoh (newest sample)"), "paper": ("tab:orange", "paper (Alg. 1)"),
           "dr": ("tab:green", "dr (dead reckoner)"), "tikf": ("tab:blue", "tikf (now)")}
+
+
+def _save(fig, path, dpi: int) -> None:
+    """``fig`` as the image ``path`` (format by its suffix, PNG without one), written atomically; closed."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_output(path) as f:
+            fig.savefig(f, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: float = 20.0) -> str | None:
@@ -48,8 +62,7 @@ def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: fl
     axes[0].set_title(f"PSM position vs estimates — {ev.profile} profile, condition {name}")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, 110)
     return name
 
 
@@ -84,8 +97,7 @@ def plot_conditions(ev: Evaluation, path) -> None:
     a.set_title(f"estimation error by condition ({ev.profile} profile)")
     b.set_title("fit % by condition (95 % CI)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, 110)
 
 
 def plot_comparison(report: dict, path_png) -> None:
@@ -142,4 +154,4 @@ def plot_comparison(report: dict, path_png) -> None:
             ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(f"{report['output']} from {', '.join(report['inputs'])}  (* = comparison only)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(str(path_png), dpi=120)
+    _save(fig, path_png, 120)

@@ -9,6 +9,10 @@ while no messages come — so a process killed with SIGKILL loses at most the ch
 ``flush_interval_s`` of data). The file is only ever appended to; :func:`read` returns every message of the
 complete chunks of a truncated file (it reads in the MCAP reader's non-seeking streaming mode) and stops at the
 first incomplete record.
+
+While recording, the file is ``<name>.partial``; :meth:`Recorder.close` renames it to ``<name>`` once the summary and
+footer are written. A recording cut short (the process killed, the disk full) stays ``<name>.partial``, holding every
+complete chunk: nothing that looks complete is ever a recording that is not.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 
 from tikf import __version__
 from tikf.errors import DataError
+from tikf.fileio import reason
 
 log = logging.getLogger("tikf.recording")
 
@@ -40,10 +45,33 @@ MAX_RECORD_BYTES = 512 * 1024 * 1024  # a damaged length field must not make the
 MAX_CHANNELS = 4096  # a flood of distinct topics must not grow the file's channel table without bound
 
 
+def partial_path(path) -> Path:
+    """Where the recording ``path`` is written until it is closed: ``<path>.partial``."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def check_new(path) -> Path:
+    """``Path(path)`` once it is sure that a recording can begin there: neither it nor ``<path>.partial`` exists,
+    and its folder is there (made if need be); a :class:`DataError` naming the path otherwise."""
+    path = Path(path)
+    for p in (path, partial_path(path)):
+        if p.exists():
+            cut = " (a recording cut short?)" if p != path else ""
+            raise DataError(p, f"exists{cut}; a recording is never overwritten (choose another path)")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DataError(path, f"cannot create its folder ({reason(e, path.parent)})") from None
+    return path
+
+
 class Recorder:
     """Append JSON messages to a new MCAP file; thread-safe.
 
-    ``path`` must not exist (a recording is never overwritten: :class:`DataError` otherwise). A chunk is closed
+    ``path`` must not exist, nor ``<path>.partial`` (a recording is never overwritten: :class:`DataError`
+    otherwise); the messages go into ``<path>.partial`` (:attr:`file`), renamed to ``path`` by a clean
+    :meth:`close`. A chunk is closed
     when it exceeds ``chunk_size`` bytes or is ``flush_interval_s`` old, whichever comes first; each closed chunk
     is written and flushed to the OS at once (and, with ``fsync``, synced to disk by the background thread).
     ``counters`` counts ``written`` messages and whatever the caller adds (e.g. skipped payloads)."""
@@ -55,6 +83,7 @@ class Recorder:
         if not 0 < chunk_size <= MAX_RECORD_BYTES // 2:
             raise ValueError(f"chunk_size must be in (0, {MAX_RECORD_BYTES // 2}]")
         self.path = Path(path)
+        self.file = partial_path(self.path)  # where the messages are now; ``path`` once closed cleanly
         self.flush_interval_s = float(flush_interval_s)
         self.counters: Counter = Counter()
         self._fsync = fsync
@@ -67,12 +96,14 @@ class Recorder:
         self._chunk_opened = 0.0  # monotonic time of the open chunk's first message
         self._closed = False
         self.failed: str | None = None  # why writing stopped, after a write error
+        check_new(self.path)
         try:
-            self._file = open(self.path, "xb")  # noqa: SIM115 - kept open for the recording's life
+            self._file = open(self.file, "xb")  # noqa: SIM115 - kept open for the recording's life
         except FileExistsError:
-            raise DataError(self.path, "exists; a recording is never overwritten (choose another path)") from None
+            raise DataError(self.file, "exists (a recording cut short?); a recording is never overwritten (choose "
+                                       "another path)") from None
         except OSError as e:
-            raise DataError(self.path, f"cannot create ({e.strerror or e})") from None
+            raise DataError(self.path, f"cannot create ({reason(e, self.file)})") from None
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
         self._writer.start(profile=profile, library=f"tikf {__version__}")
@@ -154,7 +185,7 @@ class Recorder:
             self._closed = True
             self.counters["write_errors"] += 1
             log.error("recording %s: cannot write (%s): recording stopped; the file holds what came before",
-                      self.path, self.failed)
+                      self.file, self.failed)
             try:
                 self._file.close()
             except OSError:
@@ -209,16 +240,37 @@ class Recorder:
             except OSError as e:  # logged, not raised: the file still holds every complete chunk
                 self.failed = f"{e.strerror or e}"
                 self.counters["write_errors"] += 1
-                log.error("recording %s: cannot finish (%s); readable up to its last complete chunk", self.path,
+                log.error("recording %s: cannot finish (%s); readable up to its last complete chunk", self.file,
                           self.failed)
             finally:
                 try:
                     self._file.close()
                 except OSError:
                     pass
+            if self.failed is None:
+                self._complete()
         self._wake.set()
         if self._flusher is not threading.current_thread():
             self._flusher.join(5)
+
+    def _complete(self) -> None:
+        """``<path>.partial`` becomes ``path`` (never over a file that appeared there meanwhile)."""
+        try:
+            os.link(self.file, self.path)  # fails if ``path`` exists: nothing is overwritten
+            os.unlink(self.file)
+        except FileExistsError:
+            log.error("recording %s: %s appeared meanwhile; the recording stays %s", self.path, self.path, self.file)
+            return
+        except OSError:  # a file system without hard links
+            try:
+                if self.path.exists():
+                    raise FileExistsError(self.path)
+                os.replace(self.file, self.path)
+            except OSError as e:
+                log.error("recording %s: cannot rename %s to it (%s); the recording stays there", self.path,
+                          self.file, e.strerror or e)
+                return
+        self.file = self.path
 
     def __enter__(self) -> Recorder:
         return self
@@ -252,7 +304,9 @@ class Reading:
         try:
             f = open(self.path, "rb")  # noqa: SIM115 - closed when the iteration ends
         except OSError as e:
-            raise DataError(self.path, f"cannot read ({e.strerror or e})") from None
+            cut = partial_path(self.path)
+            hint = f"; {cut} is a recording cut short" if not self.path.exists() and cut.is_file() else ""
+            raise DataError(self.path, f"cannot read ({e.strerror or e}{hint})") from None
         head = f.read(len(MAGIC))
         if head != MAGIC:
             f.close()

@@ -242,3 +242,4 @@ def test_a_busy_foxglove_port_is_a_clear_error(router_ep, tmp_path):
     assert p.returncode == 2, p.stderr
     assert f"--foxglove 127.0.0.1:{port}: cannot serve Foxglove's WebSocket there" in p.stderr
     assert "Traceback" not in p.stderr and not (tmp_path / "r.mcap").exists()
+    assert not (tmp_path / "r.mcap.partial").exists()

@@ -16,7 +16,7 @@ import pytest
 from procs import Pipeline, zenoh_config
 
 from tikf.errors import DataError
-from tikf.recording import Recorder, read
+from tikf.recording import Recorder, partial_path, read
 from tikf_services import wire
 from tikf_services.launch import TIKF
 from tikf_services.monitor.recorder import messages, record_message, record_sample, replay, report_from_recording
@@ -87,10 +87,11 @@ def one_of_each(t: int = T0) -> list[tuple[str, object]]:
 def test_every_message_type_round_trips(tmp_path):
     """Every wire message type, recorded from its msgpack payload, reads back as the same message on its key with
     log time = receive time and publish time = its publish_time_ns, on Foxglove-readable JSON-schema channels;
-    bad payloads and unknown keys are counted and never written."""
+    bad payloads and unknown keys are counted and never written; the file is <name>.partial until closed."""
     path = tmp_path / "all.mcap"
     sent = one_of_each()
     with Recorder(path) as rec:
+        assert rec.file == partial_path(path) and partial_path(path).is_file() and not path.exists()
         for i, (stream, msg) in enumerate(sent):
             assert record_sample(rec, wire.key(S, stream), wire.encode(msg), T0 + 1000 * i)
         assert not record_sample(rec, wire.key(S, wire.PSM_RAW), b"\xc1 garbage", T0)
@@ -99,6 +100,7 @@ def test_every_message_type_round_trips(tmp_path):
         assert not record_sample(rec, "tikf/rec/unknown", wire.encode(psm(1, T0)), T0)
         assert dict(rec.counters) == {"written": len(sent), "skipped_not_msgpack": 1, "skipped_schema": 1,
                                       "skipped_session": 1, "skipped_unknown_key": 1}
+    assert rec.file == path and not partial_path(path).exists()
     got = list(read(path))
     assert [(t, d, lt, pt) for t, d, lt, pt in got] == [
         (wire.key(S, stream), msg.model_dump(mode="json"), T0 + 1000 * i, msg.publish_time_ns)
@@ -117,7 +119,8 @@ def test_every_message_type_round_trips(tmp_path):
 
 
 def test_an_existing_recording_is_never_overwritten(tmp_path):
-    """Recorder refuses a path that exists (DataError naming it) and leaves the old recording intact."""
+    """Recorder refuses a path that exists, or whose <name>.partial exists (a recording cut short), with a
+    DataError naming it, and leaves the old file intact."""
     path = tmp_path / "old.mcap"
     with Recorder(path) as rec:
         record_message(rec, wire.key(S, wire.PSM_RAW), psm(0, T0), T0)
@@ -125,6 +128,11 @@ def test_an_existing_recording_is_never_overwritten(tmp_path):
     with pytest.raises(DataError, match="old.mcap: exists"):
         Recorder(path)
     assert path.read_bytes() == before and len(list(read(path))) == 1
+    cut = partial_path(tmp_path / "cut.mcap")
+    cut.write_bytes(before)
+    with pytest.raises(DataError, match="cut.mcap.partial: exists"):
+        Recorder(tmp_path / "cut.mcap")
+    assert cut.read_bytes() == before and not (tmp_path / "cut.mcap").exists()
 
 
 def test_garbage_files_give_a_data_error_naming_them(tmp_path):
@@ -183,7 +191,7 @@ class _DiskFillsUp:
 
 def test_a_failing_disk_stops_the_recording_but_keeps_what_came_before(tmp_path, monkeypatch):
     """When a write fails halfway through a chunk (disk full), the recorder stops without raising to its caller
-    and the file still reads back every chunk completed before the failure."""
+    and the file, left as <name>.partial, still reads back every chunk completed before the failure."""
     import tikf.recording as recording
 
     real_open = open
@@ -198,7 +206,8 @@ def test_a_failing_disk_stops_the_recording_but_keeps_what_came_before(tmp_path,
                 rec.flush()
     rec.close()
     assert rec.failed and not all(ok) and rec.counters["write_errors"] == 1
-    docs = [d["seq"] for _t, d, _l, _p in read(path)]
+    assert not path.exists() and rec.file == partial_path(path)
+    docs = [d["seq"] for _t, d, _l, _p in read(partial_path(path))]
     assert docs and len(docs) % 10 == 0 and docs == list(range(len(docs))) and ok[:len(docs)] == [True] * len(docs)
 
 
@@ -223,8 +232,9 @@ while True:
 
 
 def test_kill_9_loses_at_most_the_last_second(tmp_path):
-    """A process recording at 100 Hz for ~3 s and then killed with SIGKILL leaves a file whose readable messages
-    are gapless from the first and reach to within ~1 s of the kill."""
+    """A process recording at 100 Hz for ~3 s and then killed with SIGKILL leaves <name>.partial (and no <name>)
+    whose readable messages are gapless from the first and reach to within ~1 s of the kill; reading <name> says
+    where the cut-short recording is."""
     path = tmp_path / "killed.mcap"
     p = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(path)], stdout=subprocess.PIPE, text=True)
     try:
@@ -239,7 +249,10 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path):
             p.kill()
             p.wait()
         p.stdout.close()
-    rd = read(path)
+    assert not path.exists()
+    with pytest.raises(DataError, match="killed.mcap.partial is a recording cut short"):
+        read(path)
+    rd = read(partial_path(path))
     got = [(d["seq"], lt) for _t, d, lt, _p in rd]
     assert rd.truncated
     assert [k for k, _ in got] == list(range(len(got)))

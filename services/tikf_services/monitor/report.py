@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
+
+from tikf.fileio import ensure_dir, write_text_atomic
 
 
 def fmt(x, unit: str = "", digits: int = 2) -> str:
@@ -74,29 +74,15 @@ def _markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_report(report: dict, dir) -> tuple[Path, Path]:
     """Write ``report.json``, ``report.md`` and their ``report-<run>`` copies into ``dir``, each atomically."""
-    d = Path(dir)
-    d.mkdir(parents=True, exist_ok=True)
+    d = ensure_dir(dir)
     doc = json.dumps(report, indent=2, allow_nan=False) + "\n"
     md = _markdown(report)
     run = (report.get("trial") or {}).get("run", 0)
     for stem in (f"report-{run}", "report"):
-        _atomic_write(d / f"{stem}.json", doc)
-        _atomic_write(d / f"{stem}.md", md)
+        write_text_atomic(d / f"{stem}.json", doc)
+        write_text_atomic(d / f"{stem}.md", md)
     return d / "report.json", d / "report.md"
 
 

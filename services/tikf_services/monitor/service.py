@@ -9,11 +9,11 @@ import os
 import sys
 import threading
 import time
-from pathlib import Path
 
 from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf.fileio import ensure_dir
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.monitor.core import EXPECT, NAME, MonitorCore, MonitorLimits, limits_of
@@ -183,7 +183,7 @@ class Monitor:
             paths = write_report(rep, cfg.report_dir)
             svc.counters.inc("reports_written")
             log.info("monitor: trial %s report written to %s", (rep["trial"] or {}).get("name"), paths[0])
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, TikfError) as e:
             self.failures += 1
             svc.counters.inc("report_errors")
             log.error("monitor: cannot write the report into %s: %s", cfg.report_dir, e)
@@ -236,16 +236,20 @@ class Monitor:
             if self.recorder is not None:
                 with self.lock:  # after the last callback that got the lock
                     self.recorder.close()
-                log.info("monitor: recording %s closed (%s)", self.cfg.record, dict(self.recorder.counters))
+                log.info("monitor: recording %s closed (%s)", self.recorder.file, dict(self.recorder.counters))
 
 
 def run(cfg: MonitorConfig, stop: Stopper | None = None, session=None) -> int:
     """Follow trials until ``stop`` (or the ``exit_after_trials``-th report); 0 on success, 1 if a report failed."""
     stop = stop or Stopper()
-    try:
-        Path(cfg.report_dir).mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise TikfError(f"--report-dir {cfg.report_dir}: cannot create it ({e.strerror or e})") from None
+    ensure_dir(cfg.report_dir, "--report-dir")
+    if cfg.record:  # said now, not once connected
+        from tikf.recording import check_new
+
+        try:
+            check_new(cfg.record)
+        except TikfError as e:
+            raise TikfError(f"--record {e}") from None
     if not os.access(cfg.report_dir, os.W_OK | os.X_OK):  # said now, not after the first trial
         raise TikfError(f"--report-dir {cfg.report_dir}: not writable by this user (uid {os.getuid()})")
     mon = None

@@ -11,6 +11,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from tikf.errors import ConfigError
+from tikf.fileio import ensure_dir, write_text_atomic
 from tikf_services import wire
 from tikf_services.security.certs import cert_sans
 from tikf_services.security.roles import (  # noqa: F401  (the table, also known here)
@@ -182,16 +183,8 @@ def write_configs(out_dir, listen: str | Iterable[str], connect: str | Iterable[
     _check_dialled(connect, certs_dir)
     for name in services:
         docs[name] = client_config(connect, certs_dir, name)
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        paths = {}
-        for name, doc in docs.items():
-            path = out / f"{name}.json5"
-            path.write_text(json.dumps(doc, indent=2) + "\n")
-            paths[name] = path
-    except OSError as e:
-        raise ConfigError(f"{out}: cannot write the configs ({e.strerror or e})") from None
-    return paths
+    out = ensure_dir(out_dir)
+    return {name: write_text_atomic(out / f"{name}.json5", json.dumps(doc, indent=2) + "\n")
+            for name, doc in docs.items()}
 
 

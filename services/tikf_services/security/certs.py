@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
-import os
 import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -16,6 +15,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from tikf.errors import ConfigError
+from tikf.fileio import ensure_dir, write_bytes_atomic
 from tikf_services.security.roles import default_services
 
 DEFAULT_SANS = ("IP:127.0.0.1", "DNS:localhost")
@@ -139,23 +139,12 @@ def _new_key(path: Path) -> ec.EllipticCurvePrivateKey:
     key = ec.generate_private_key(ec.SECP256R1())
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                             serialization.NoEncryption())
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT
-            os.write(fd, pem)
-        finally:
-            os.close(fd)
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot write the key ({e.strerror or e})") from None
+    write_bytes_atomic(path, pem, mode=0o600)  # a new file: an old one's mode does not carry over
     return key
 
 
 def _write_cert(path: Path, cert: x509.Certificate) -> None:
-    try:
-        path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot write the certificate ({e.strerror or e})") from None
+    write_bytes_atomic(path, cert.public_bytes(serialization.Encoding.PEM))
 
 
 def _builder(subject: str, issuer: x509.Name, public_key, days: int) -> x509.CertificateBuilder:
@@ -241,10 +230,7 @@ def make_certs(out_dir, services: Sequence[str] | None = None, sans: Sequence[st
             raise ConfigError(f"service name {name!r}: use letters, digits, '-', '_' or '.'")
     if days < 1:
         raise ConfigError(f"days {days}: a certificate must be valid for at least one day")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"{out}: cannot create it ({e.strerror or e})") from None
+    ensure_dir(out)
     ca, ca_key = out / "ca.pem", out / "ca-key.pem"
     new_ca = force or not (ca.is_file() and ca_key.is_file())
     ca_cert, ca_priv = _make_ca(ca, ca_key) if new_ca else _load_ca(ca, ca_key, remedy)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import gc
 import json
-import os
 import time
 from pathlib import Path
 from typing import Literal
@@ -18,6 +17,7 @@ from pydantic import Field
 
 from tikf.data.columns import column_names
 from tikf.data.source import DEFAULT_SYNTH_SEED, select_trial
+from tikf.fileio import write_text_atomic
 from tikf_services import wire
 from tikf_services.config import ServiceConfig
 from tikf_services.runtime import Service, Stopper, log, run_fixed_rate, set_realtime, wait_for_services
@@ -74,10 +74,7 @@ def _save_state(path: str | None, st: dict | None) -> None:
     if st is None:
         p.unlink(missing_ok=True)
         return
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(".tmp")
-    tmp.write_text(json.dumps(st))
-    os.replace(tmp, p)
+    write_text_atomic(p, json.dumps(st))
 
 
 class Console:

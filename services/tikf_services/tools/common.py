@@ -11,6 +11,7 @@ from pathlib import Path
 from pydantic import Field, model_validator
 
 from tikf.errors import ConfigError
+from tikf.fileio import ensure_dir
 from tikf_services.config import Settings
 
 LOCAL_SANS = ("IP:127.0.0.1", "DNS:localhost")  # what a router on this machine is dialled by
@@ -19,13 +20,8 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", *WILDCARDS)
 
 
 def output_folder(path) -> Path:
-    """``path`` (``--out``) made if need be; one that cannot be is a ConfigError naming it."""
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"--out {out}: cannot create it ({e.strerror or e})") from None
-    return out
+    """``path`` (``--out``) made if need be; one that cannot be is an OutputError naming it."""
+    return ensure_dir(path, "--out")
 
 
 class SecureTool(Settings):

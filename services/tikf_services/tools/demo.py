@@ -16,6 +16,7 @@ from typing import ClassVar
 from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf.fileio import write_text_atomic
 from tikf_services.config import build
 from tikf_services.launch import Children, wait_alive
 from tikf_services.tools.common import (
@@ -101,10 +102,17 @@ class Demo:
     def __init__(self, cfg: DemoConfig):
         from tikf.data.source import select_trial
         from tikf.model import load_model
+        from tikf.recording import check_new
 
         self.cfg = cfg
         self.endpoint, self.connect = router_endpoints(cfg.listen, cfg.secure)  # the router's; its dialled one
         self.out = output_folder(cfg.out)
+        self.record = str(Path(cfg.record).resolve()) if cfg.record else None
+        if self.record:
+            try:
+                check_new(self.record)  # said now, not by the monitor once the pipeline is up
+            except TikfError as e:
+                raise TikfError(f"--record {e}") from None
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
         self.model = load_model(cfg.model)
         self.certs = str(self.out / "certs") if cfg.secure else None
@@ -114,9 +122,6 @@ class Demo:
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
-        self.record = str(Path(cfg.record).resolve()) if cfg.record else None
-        if self.record and Path(self.record).exists():
-            raise TikfError(f"--record {cfg.record}: exists; a recording is never overwritten (choose another path)")
         if cfg.foxglove:
             from tikf_services.monitor.dashboard import parse_http
 
@@ -205,6 +210,14 @@ class Demo:
             time.sleep(0.2)
         return None
 
+    def recording(self) -> str | None:
+        """The recording's file: ``--record``'s path, or ``<path>.partial`` while (or if) it is not complete."""
+        from tikf.recording import partial_path
+
+        if self.record and not Path(self.record).exists() and partial_path(self.record).exists():
+            return str(partial_path(self.record))
+        return self.record
+
     def result(self, codes: dict, left: list[str], wall_s: float) -> dict:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
@@ -221,7 +234,7 @@ class Demo:
                 "agreement": {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
                               "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit,
                               "limit_pp": cfg.agree_pp, "ok": bool(agree)},
-                "recording": self.record, "foxglove": self.foxglove,
+                "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
 
@@ -290,7 +303,7 @@ def run(cfg: DemoConfig) -> int:
     finally:
         codes = kids.stop_all()
     doc = demo.result(codes, kids.left(), time.monotonic() - t_start)
-    (demo.out / "demo.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(demo.out / "demo.json", json.dumps(doc, indent=1) + "\n")
     if cfg.json_out:
         print(json.dumps(doc, indent=1))
     elif not cfg.stay:  # (with --stay the summary came before the wait)

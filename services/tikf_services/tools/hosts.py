@@ -29,6 +29,7 @@ from typing import ClassVar, Literal
 from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf.fileio import write_text_atomic
 from tikf.network import Condition, netem_args
 from tikf_services.config import build
 from tikf_services.launch import Children, popen, wait_alive
@@ -197,8 +198,7 @@ class Topology:
             docs[name] = client_config([self.connect(host)], certs, name)
         paths = {}
         for name, doc in docs.items():
-            paths[name] = certs / f"{name}.json5"
-            paths[name].write_text(json.dumps(doc, indent=1))
+            paths[name] = write_text_atomic(certs / f"{name}.json5", json.dumps(doc, indent=1))
         return {k: str(v) for k, v in paths.items()}
 
     def connect(self, host: str, udp: bool = False) -> str:
@@ -297,6 +297,7 @@ def run(cfg: HostsConfig) -> int:
     if cfg.action == "wait":
         wait_alive(cfg.connect, cfg.session, cfg.names, 90.0, zenoh_config=cfg.zenoh_config)
         return 0
+    out = output_folder(Path(cfg.out) / cfg.backend) if cfg.action == "run" else None  # before any namespace
     if os.geteuid() != 0:
         raise TikfError("network namespaces need root")
     hosts = Hosts(cfg.prefix)
@@ -309,7 +310,6 @@ def run(cfg: HostsConfig) -> int:
         print("hosts down")
     else:
         cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-        out = Path(cfg.out) / cfg.backend
         rep = run_topology(hosts, cfg.backend, cond, cfg.duration_s, out, secure=cfg.secure)
         if cfg.json_out:
             print(json.dumps(rep, indent=1))

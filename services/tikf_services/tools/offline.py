@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from tikf.errors import TikfError
+from tikf.fileio import ensure_dir, ensure_parent, write_text_atomic
 from tikf_services.tools.trials import add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
@@ -18,13 +19,12 @@ DEFAULT_OUT = "tikf-out"
 def cmd_sysid(args) -> int:
     from tikf.sysid import run_sysid
 
+    ensure_parent(args.out, "--out")  # before the work
     trials = load_trials(args)
     test_users = args.test_users or None
     report, model = run_sysid(trials, arm=args.arm, families=tuple(args.families.split(",")),
                               test_users=test_users, export_family=args.export)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(out)
+    out = write_text_atomic(args.out, model.to_json() + "\n", "--out")
     fig = out.with_suffix(".png")
     from tikf.plots import plot_comparison
     from tikf.sysid import report_table
@@ -46,7 +46,7 @@ def cmd_synth(args) -> int:
         raise TikfError("--trials-per-user must be ≥ 1 and --duration-s > 0")
     trials = generate_dataset(seed=args.seed, users=args.users, trials_per_user=args.trials_per_user,
                               duration_s=args.duration_s, rate_hz=args.rate_hz)
-    write_dataset(args.out, trials)
+    write_dataset(ensure_dir(args.out, "--out"), trials)
     print(f"wrote {len(trials)} synthetic trials (seed {args.seed}) to {args.out}")
     return 0
 

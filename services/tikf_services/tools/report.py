@@ -8,7 +8,7 @@ from typing import ClassVar
 
 from pydantic import Field
 
-from tikf.errors import TikfError
+from tikf.fileio import ensure_dir
 from tikf_services.config import Settings
 from tikf_services.monitor.core import MonitorLimits, limits_of
 from tikf_services.monitor.recorder import reports_from_recording
@@ -52,13 +52,11 @@ class ReportConfig(Settings, MonitorLimits):
 
 def run(cfg: ReportConfig) -> int:
     """Recompute the report of ``cfg.file``, write it into ``cfg.out``, print a summary (or the report)."""
+    out = ensure_dir(cfg.out, "--out")  # before the work: a folder that cannot be made is said at once
     info: dict = {}
     report = reports_from_recording(cfg.file, window_s=cfg.window_s, grace_s=cfg.grace_s, info=info,
                                     limits=limits_of(cfg))[-1]
-    try:
-        paths = write_report(report, cfg.out)
-    except OSError as e:
-        raise TikfError(f"--out {cfg.out}: cannot write the report ({e.strerror or e})") from None
+    paths = write_report(report, out)
     print(json.dumps(report, indent=1) if cfg.json_out else summary(report, info, paths))
     return 0
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tikf import __version__
 from tikf.errors import TikfError
+from tikf.fileio import ensure_dir, write_text_atomic
 from tikf_services.tools.trials import add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
@@ -47,7 +48,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     from tikf.plots import plot_conditions, plot_example
 
     conds = load_conditions(conditions)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir, "--out")
     example = min(trials, key=lambda t: t.name).name
     ev = evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
                   profile=profile, progress=progress, keep_example=example, tick_phase=args.tick_phase,
@@ -64,7 +65,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
            "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
            "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
            "conditions": ev.summary()}
-    (out_dir / "reproduce.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(out_dir / "reproduce.json", json.dumps(doc, indent=1) + "\n")
     return doc, ev
 
 
@@ -72,6 +73,7 @@ def cmd_reproduce(args) -> int:
     from tikf.evaluate import format_table
 
     _check(args)
+    ensure_dir(args.out, "--out")  # before the work
     trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     source = args.data or f"synthetic(seed={args.data_seed})"
@@ -152,7 +154,7 @@ def cmd_results(args) -> int:
     _check(args)
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
-    out = Path(args.out)
+    out = ensure_dir(args.out, "--out")  # before the work
     parts, docs = [], []
     for task in args.tasks.split(","):
         res = load_dataset(args.data, task=task)
@@ -177,12 +179,11 @@ def cmd_results(args) -> int:
                               f"`{where}/reproduce.json`)\n", summary_table(doc)]
                     print(f"tikf results: {task} {arm} {profile} {conditions}: {doc['seconds']:.0f} s",
                           file=sys.stderr, flush=True)
-    out.mkdir(parents=True, exist_ok=True)
     head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
             f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
             f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
             overview(docs)]
-    (out / "summary.md").write_text("\n".join(head + parts) + "\n")
+    write_text_atomic(out / "summary.md", "\n".join(head + parts) + "\n")
     print(f"tikf results: {out / 'summary.md'}")
     return 0
 

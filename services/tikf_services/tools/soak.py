@@ -16,6 +16,7 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
+from tikf.fileio import write_text_atomic
 from tikf_services.config import build
 from tikf_services.launch import Children, free_port, wait_alive
 from tikf_services.tools.common import SecureTool, insecure_warning, local_configs, output_folder, summary_line
@@ -177,7 +178,7 @@ def soak(cfg: SoakConfig) -> dict:
     if not cfg.json_out:
         print(file=sys.stderr)
     res = s.result(codes)
-    (s.out / "soak.json").write_text(json.dumps(res, indent=1) + "\n")
+    write_text_atomic(s.out / "soak.json", json.dumps(res, indent=1) + "\n")
     return res
 
 

@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from tikf.data.columns import ARM_OFFSET, N_COLUMNS, column_slice
 from tikf.data.trial import Trial
+from tikf.fileio import ensure_dir, write_bytes_atomic
 
 Vec3 = tuple[float, float, float]
 _ROW_FORMAT = " %14.8f" * N_COLUMNS + "\n"
@@ -247,11 +248,11 @@ def write_dataset(out_dir: str | Path, trials: Iterable[Trial], gzip: bool = Fal
     written, meta_lines = [], {}
     for trial in trials:
         kin_dir = out_dir / trial.task / "kinematics" / "AllGestures"
-        kin_dir.mkdir(parents=True, exist_ok=True)
+        ensure_dir(kin_dir)
         # " %14.8f" equals JIGSAWS' "%15.8f" while |x| < 1e5 and keeps a separator beyond
         text = "".join(_ROW_FORMAT % tuple(row) for row in trial.kin.tolist()).encode()
         path = kin_dir / f"{trial.name}.txt{'.gz' if gzip else ''}"
-        path.write_bytes(_gzip.compress(text, compresslevel=6, mtime=0) if gzip else text)
+        write_bytes_atomic(path, _gzip.compress(text, compresslevel=6, mtime=0) if gzip else text)
         written.append(path)
         items = trial.meta.get("grs_items")
         if trial.skill is not None and trial.grs is not None and items is not None and len(items) == 6:
@@ -259,6 +260,6 @@ def write_dataset(out_dir: str | Path, trials: Iterable[Trial], gzip: bool = Fal
             meta_lines.setdefault(trial.task, []).append(line)
     for task, lines in meta_lines.items():
         path = out_dir / task / f"meta_file_{task}.txt"
-        path.write_bytes(("\r\n".join(sorted(lines)) + "\r\n").encode())  # CRLF like the JIGSAWS files
+        write_bytes_atomic(path, ("\r\n".join(sorted(lines)) + "\r\n").encode())  # CRLF like the JIGSAWS files
         written.append(path)
     return written
