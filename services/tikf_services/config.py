@@ -15,13 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import tomllib
 import types
 import typing
 from collections.abc import Mapping
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, Field, ValidationError
 from pydantic_settings import (
@@ -150,7 +151,22 @@ class _Plan:
             return ConfigError(f"{where}: unknown setting {field!r}")
         if err["type"] == "missing":
             return ConfigError(f"{where}: required")
-        return ConfigError(f"{where}: {err['msg']} (got {err.get('input')!r})")
+        return ConfigError(f"{where}: {_problem(err, model, field)}")
+
+
+def choices(annotation) -> tuple[str, ...]:
+    """The values of a ``Literal[...]`` field (also inside ``Optional``/a list), else ``()``."""
+    if typing.get_origin(annotation) is Literal:
+        return tuple(str(a) for a in typing.get_args(annotation))
+    return next((c for a in typing.get_args(annotation) if a is not type(None) and (c := choices(a))), ())
+
+
+def _problem(err: dict, model, field: str) -> str:
+    """What is wrong, in words: a wrong choice names the allowed ones."""
+    allowed = choices(model.model_fields[field].annotation) if field in model.model_fields else ()
+    if err["type"] == "literal_error" and allowed:
+        return f"{err.get('input')!r} is not one of {', '.join(allowed)}"
+    return f"{err['msg']} (got {err.get('input')!r})"
 
 
 _PLAN: ContextVar[_Plan | None] = ContextVar("tikf_config_plan", default=None)
@@ -179,7 +195,7 @@ class ServiceConfig(Settings):
     """What every service shares: its session and how it reaches Zenoh."""
 
     session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
-    mode: str = Field("client", pattern=r"^(client|peer|router)$", description="Zenoh mode")
+    mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh mode")
     connect: list[str] = Field([DEFAULT_ROUTER], description="Zenoh endpoints to connect to")
     listen: list[str] = Field([], description="Zenoh endpoints to listen on")
     zenoh_config: str | None = Field(None, description="a Zenoh JSON5 config file (applied first)")
@@ -188,7 +204,7 @@ class ServiceConfig(Settings):
     reconnect_max_ms: float = Field(500.0, ge=10, le=60_000, description="after losing the router, retry at most "
                                     "this far apart (from 100 ms, doubling); Zenoh's default backs off to 4 s, so "
                                     "a restarted router was reached about 2 s late")
-    log_level: str = Field("info", pattern=r"^(debug|info|warning|error)$")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
     rt_priority: int = Field(0, ge=0, le=99, description="run the service's real-time loop under SCHED_FIFO at "
                              "this priority (1–99; 0: normal scheduling). Needs root or CAP_SYS_NICE")
     cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
@@ -229,25 +245,51 @@ def flag_names(model: type[Settings], name: str) -> tuple[str, ...]:
     return model.FLAGS.get(name) or (default,)
 
 
+def _shown(value) -> str | None:
+    """A default as the help shows it (None: not shown — no value, or a switch)."""
+    if value is None or isinstance(value, bool):
+        return None
+    if isinstance(value, list | tuple):
+        return ",".join(map(str, value)) or "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _help(model: type[Settings], name: str, f) -> str:
+    """A field's help: its description, one default (unless the description gives its own) and its variable."""
+    desc = f.description or ""
+    default = None if f.is_required() or re.search(r"\(default\b", desc) else _shown(f.default)
+    switch = ["on by default; this flag turns it off"] if f.default is True else []
+    notes = switch + ([f"default: {default}"] if default is not None else []) + (
+        [f"env {ENV_PREFIX}{name.upper()}"] if model.READS_ENVIRONMENT else [])
+    return (desc + (f" ({'; '.join(notes)})" if notes else "")).strip().replace("%", "%%")
+
+
+def boolean_flag(model: type[Settings], name: str) -> str:
+    """A boolean's one flag: the opposite of its default (``--stay``; ``--no-display`` for one that is on)."""
+    flag = flag_names(model, name)[0]
+    return "--no-" + flag[2:] if model.model_fields[name].default is True else flag
+
+
 def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
-    """``--config`` and one flag per field (``--field-name``; ``--x/--no-x`` for a boolean; lists
-    comma-separated); values stay unvalidated until :func:`resolve`."""
+    """``--config`` and one flag per field (``--field-name``; a boolean's one flag turns its default over, see
+    :func:`boolean_flag`; a choice's metavar lists the choices; lists comma-separated); values stay unvalidated
+    until :func:`resolve`."""
     parser.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings")
     for name, f in model.model_fields.items():
-        notes = ([] if f.is_required() else [f"default: {f.default!r}"]) + (
-            [f"env {ENV_PREFIX}{name.upper()}"] if model.READS_ENVIRONMENT else [])
-        help_ = ((f.description or "") + (f" ({'; '.join(notes)})" if notes else "")).replace("%", "%%")
-        kw: dict[str, Any] = {"help": help_}
+        kw: dict[str, Any] = {"help": _help(model, name, f)}
+        allowed = choices(f.annotation)
         if name in model.POSITIONAL:
             if _is_list(f.annotation):
                 kw["nargs"] = "+" if f.is_required() else "*"
-            parser.add_argument(name, metavar=flag_names(model, name)[0], **kw)
+            parser.add_argument(name, metavar="{" + ",".join(allowed) + "}" if allowed else flag_names(model, name)[0],
+                                **kw)
             continue
         if f.annotation is bool:
-            kw["action"] = argparse.BooleanOptionalAction
-        else:
-            kw["metavar"] = name.upper().split("_")[-1]
-            kw["type"] = comma_list if _is_list(f.annotation) else str
+            parser.add_argument(boolean_flag(model, name), dest=name, action="store_const", const=not f.default,
+                                default=None, **kw)
+            continue
+        kw["metavar"] = "{" + ",".join(allowed) + "}" if allowed else name.upper().split("_")[-1]
+        kw["type"] = comma_list if _is_list(f.annotation) else str
         parser.add_argument(*flag_names(model, name), dest=name, default=None, **kw)
 
 
@@ -275,7 +317,7 @@ def build(config_cls: type[Settings], what: str, /, **values):
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(map(str, err["loc"]))
-        raise ConfigError(f"{what}: {field}: {err['msg']} (got {err.get('input')!r})") from None
+        raise ConfigError(f"{what}: {field}: {_problem(err, config_cls, field)}") from None
 
 
 def to_zenoh(cfg: ServiceConfig):

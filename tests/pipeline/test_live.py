@@ -302,7 +302,7 @@ def test_demo_insecure_says_so(tmp_path):
 
 def test_demo_reuses_its_certificates_and_names_bad_ones(tmp_path):
     """A secure demo's certificates are reused from <out>/certs when valid (same CA, same files); an unusable CA
-    there, an --out that is a file, or --secure with --insecure stop the demo with one line naming the input."""
+    there, or an --out that is a file, stops the demo with one line naming the input."""
     from tikf_services.tools.common import local_configs
 
     certs = tmp_path / "ok" / "certs"
@@ -317,8 +317,7 @@ def test_demo_reuses_its_certificates_and_names_bad_ones(tmp_path):
     (tmp_path / "file").write_text("")
     for args, needle in ((["--out", str(bad)], f"{bad / 'certs' / 'ca.pem'}: not a PEM certificate (remove "
                                                  f"{bad / 'certs'} to make new certificates)"),
-                         (["--out", str(tmp_path / "file")], f"--out {tmp_path / 'file'}: cannot create it"),
-                         (["--secure", "--insecure"], "--secure and --insecure contradict each other")):
+                         (["--out", str(tmp_path / "file")], f"--out {tmp_path / 'file'}: cannot create it")):
         p = subprocess.run([*TIKF, "demo", *args], capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -30,9 +30,9 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, mon
     """An error inside the block, or a rename that fails, leaves the old file as it was and no temporary."""
     path = tmp_path / "doc.json"
     write_text_atomic(path, "old\n")
-    with pytest.raises(ZeroDivisionError), atomic_output(path) as f:
+    with pytest.raises(RuntimeError), atomic_output(path) as f:
         f.write(b"half of the new")
-        1 / 0
+        raise RuntimeError("stopped half-way")
     monkeypatch.setattr(os, "replace", lambda *_: (_ for _ in ()).throw(OSError(28, "No space left on device")))
     with pytest.raises(OutputError, match=f"^{path}: cannot write it \\(No space left on device\\)$"):
         write_text_atomic(path, "new\n")

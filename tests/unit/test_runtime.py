@@ -71,8 +71,9 @@ def test_bad_config_file(tmp_path):
 
 
 def test_booleans_lists_and_positional_fields(tmp_path):
-    """Booleans come as --x/--no-x flags or true/false-like variables, lists comma-separated, a positional field
-    (a tool's action) from the command line; a tool's alias flag (--duration) sets its field."""
+    """A boolean comes as its one flag (the opposite of its default) or a true/false-like variable, lists
+    comma-separated, a positional field (a tool's action) from the command line, a wrong choice names the allowed
+    ones; a tool's alias flag (--duration) sets its field."""
     from tikf_services.monitor import MonitorConfig
     from tikf_services.tools.demo import DemoConfig
     from tikf_services.tools.hosts import HostsConfig
@@ -86,7 +87,7 @@ def test_booleans_lists_and_positional_fields(tmp_path):
         include={"duration_s", "json_out"}) == {"duration_s": 5.0, "json_out": True}
     hosts = resolve(HostsConfig, _args(HostsConfig, ["wait", "--names", "x,y"]))
     assert (hosts.action, hosts.names) == ("wait", ["x", "y"])
-    with pytest.raises(ConfigError, match=r"^ACTION: Input should be 'up', 'down', 'run' or 'wait'"):
+    with pytest.raises(ConfigError, match=r"^ACTION: 'sideways' is not one of up, down, run, wait$"):
         resolve(HostsConfig, _args(HostsConfig, ["sideways"]))
 
 

@@ -17,6 +17,7 @@ import itertools
 import threading
 import time
 from collections import deque
+from typing import Literal
 
 import zenoh
 from pydantic import Field, ValidationError
@@ -41,7 +42,7 @@ PATHS = {"backward": (BACKWARD,), "forward": (FORWARD,), "both": (BACKWARD, FORW
 
 
 class ShaperConfig(WindowConfig):
-    profile: str = Field("paper", pattern=r"^(paper|two-way)$", description="paper: a perfect forward link (the "
+    profile: Literal["paper", "two-way"] = Field("paper", description="paper: a perfect forward link (the "
                          "paper's experiment); two-way: the forward link impaired too")
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="backward link: mean one-way delay")
     jitter_ms: float = Field(5.0, ge=0, le=60_000, description="backward link: delay standard deviation")

@@ -6,6 +6,7 @@ runs one session's trial schedule around it and publishes ``now``, ``commanded``
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -23,7 +24,7 @@ MASTER, PSM = 0, 1  # the kinds of rows the estimator takes
 class EstimatorConfig(WindowConfig):
     model: str | None = Field(None, description="model JSON from `tikf sysid` (default: the built-in model "
                               "for the synthetic generator)")
-    filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$", description="estimator")
+    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="estimator")
     watchdog_ms: float = Field(100.0, gt=0, le=60_000, description="STALE when the newest measurement is older")
     history_s: float = Field(3.0, gt=0, le=60, description="how far back a late sample is still applied (both "
                              "links' delays: a sample comes back after the forward and the backward one)")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from tikf_services.config import DEFAULT_ROUTER, ServiceConfig
@@ -9,7 +11,7 @@ from tikf_services.runtime import Service, Stopper, log, open_session, set_realt
 
 
 class RouterConfig(ServiceConfig):
-    mode: str = Field("router", pattern=r"^router$", description="always router")
+    mode: Literal["router"] = Field("router", description="always router")
     listen: list[str] = Field([DEFAULT_ROUTER], description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
     connect: list[str] = Field([], description="other routers to connect to")
 

@@ -30,7 +30,7 @@ class ConsoleConfig(ServiceConfig):
     task: str = Field("Suturing", description="task of --trial")
     trial: str | None = Field(None, description="trial name, e.g. Suturing_B001 (default: the first)")
     seed: int = Field(DEFAULT_SYNTH_SEED, description="seed of the synthetic trial")
-    arm: str = Field("right", pattern=r"^(left|right)$", description="instrument being estimated")
+    arm: Literal["left", "right"] = Field("right", description="instrument being estimated")
     rate_hz: float | None = Field(None, gt=0, le=20_000, description="replay rate (default: the trial's)")
     duration_s: float | None = Field(None, gt=0, description="replay only the first S seconds")
     loop: bool = Field(False, description="replay again and again (soak runs)")

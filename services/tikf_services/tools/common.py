@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from tikf.errors import ConfigError
 from tikf.fileio import ensure_dir
@@ -25,26 +25,15 @@ def output_folder(path) -> Path:
 
 
 class SecureTool(Settings):
-    """A tool's choice of security: ``secure`` unless ``--insecure`` (or ``--no-secure``); ``--secure`` is accepted
-    and changes nothing. Both fields always agree once built."""
+    """A tool's choice of security: mutual TLS and the default-deny ACL, unless ``--insecure``."""
 
-    secure: bool = Field(True, description="mutual TLS and the default-deny ACL, certificates made in (or reused "
-                         "from) <out>/certs; the default (--no-secure is --insecure)")
     insecure: bool = Field(False, description="plain TCP with no TLS and no access control: anyone who reaches the "
-                           "router may read every stream and command the robot")
+                           "router may read every stream and command the robot (without it: mutual TLS and the "
+                           "default-deny ACL, certificates made in, or reused from, <out>/certs)")
 
-    @model_validator(mode="after")
-    def _one_choice(self):
-        given = self.model_fields_set
-        if self.secure == self.insecure:
-            if {"secure", "insecure"} <= given:
-                raise ConfigError("--secure and --insecure contradict each other (secure is the default; "
-                                  "--insecure turns it off)")
-            if "insecure" in given:
-                self.secure = not self.insecure
-            else:
-                self.insecure = not self.secure
-        return self
+    @property
+    def secure(self) -> bool:
+        return not self.insecure
 
 
 def local_configs(certs: Path, endpoint: str, connect: str | None = None) -> dict[str, str]:

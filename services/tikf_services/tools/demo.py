@@ -11,7 +11,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
@@ -38,27 +38,31 @@ class DemoConfig(SecureTool):
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"duration_s": ("--duration-s", "--duration"),
                                                    "json_out": ("--json",)}
     data: str | None = Field(None, description="JIGSAWS folder (default: the synthetic generator)")
-    task: str = "Suturing"
-    trial: str | None = None
+    task: str = Field("Suturing", description="with --data: the task")
+    trial: str | None = Field(None, description="with --data: the trial (default: the first)")
     seed: int = Field(1000, description="seed of the synthetic trial")
     duration_s: float | None = Field(None, gt=0, le=36_000, description="replay only the first S seconds")
-    rate_hz: float | None = Field(None, gt=0, le=20_000)
-    delay_ms: float = Field(7.0, ge=0, le=60_000)
-    jitter_ms: float = Field(5.0, ge=0, le=60_000)
-    loss: float = Field(0.2, ge=0, le=1)
-    profile: str = Field("paper", pattern=r"^(paper|two-way)$", description="paper: a perfect forward link; "
+    rate_hz: float | None = Field(None, gt=0, le=20_000, description="resample the trial to this rate (default: "
+                                  "its own)")
+    delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
+    jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
+    loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
+    profile: Literal["paper", "two-way"] = Field("paper", description="paper: a perfect forward link; "
                          "two-way: the condition on both links (commands and feedback), independent seeds")
     forward_delay_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's delay "
                                            "(default: the condition's)")
-    forward_jitter_ms: float | None = Field(None, ge=0, le=60_000)
-    forward_loss: float | None = Field(None, ge=0, le=1)
-    filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$")
-    model: str | None = None
+    forward_jitter_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's jitter "
+                                            "(default: the condition's)")
+    forward_loss: float | None = Field(None, ge=0, le=1, description="two-way: the forward link's loss (default: "
+                                       "the condition's)")
+    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="the estimator's filter")
+    model: str | None = Field(None, description="the estimator's model, a `tikf sysid` file (default: the "
+                              "built-in one)")
     net_seed: int = Field(0, description="base seed of the network draws")
-    watchdog_ms: float = Field(100.0, gt=0)
-    out: str = "tikf-out/demo"
-    session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    agree_pp: float = 0.5
+    watchdog_ms: float = Field(100.0, gt=0, description="the estimate is STALE once the newest sample is older")
+    out: str = Field("tikf-out/demo", description="folder for the logs, configurations, certificates and report")
+    session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
+    agree_pp: float = Field(0.5, description="live and offline fit % must agree within this many points")
     json_out: bool = Field(False, description="print the final report as one JSON document")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
     listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
@@ -70,7 +74,7 @@ class DemoConfig(SecureTool):
                                  "e.g. 127.0.0.1:8765 (no authentication)")
     stay: bool = Field(False, description="after the report, keep every service up — the dashboard, /metrics and the "
                        "Foxglove server with them — until Ctrl-C (which then ends the demo normally)")
-    startup_timeout_s: float = 30.0
+    startup_timeout_s: float = Field(30.0, description="how long the services may take to be ready")
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
 

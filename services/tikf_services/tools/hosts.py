@@ -154,7 +154,8 @@ class HostsConfig(SecureTool):
     READS_ENVIRONMENT: ClassVar[bool] = False
     POSITIONAL: ClassVar[tuple[str, ...]] = ("action",)
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"json_out": ("--json",)}
-    action: Literal["up", "down", "run", "wait"] = Field(..., description="up, down, run or wait")
+    action: Literal["up", "down", "run", "wait"] = Field(..., description="build the namespaces, remove them, run "
+                                                         "one trial across them, or (inside one) wait for services")
     session: str = Field("hosts", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="with wait: the session")
     names: list[str] = Field([], description="with wait: services whose liveliness to wait for")
     connect: str = Field("tcp/127.0.0.1:7447", description="with wait: the router")
@@ -162,11 +163,11 @@ class HostsConfig(SecureTool):
     prefix: str = Field("tikf", description="names of the namespaces: <prefix>-surgeon, … (1–8 letters or digits)")
     backend: Literal["app", "netem"] = Field("app", description="who shapes the traffic: app (the network-shaper) "
                                              "or netem (tc netem on the patient's link)")
-    delay_ms: float = Field(7.0, ge=0, le=60_000)
-    jitter_ms: float = Field(5.0, ge=0, le=60_000)
-    loss: float = Field(0.2, ge=0, le=1)
+    delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
+    jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
+    loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
     duration_s: float = Field(30.0, gt=0, le=36_000, description="length of the trial")
-    out: str = "tikf-out/hosts"
+    out: str = Field("tikf-out/hosts", description="folder for the logs, certificates and report (under <backend>/)")
     json_out: bool = Field(False, description="print the report as JSON")
 
 

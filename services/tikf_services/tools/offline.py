@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tikf.errors import TikfError
 from tikf.fileio import ensure_dir, ensure_parent, write_text_atomic
-from tikf_services.tools.trials import add_data_flags, load_trials
+from tikf_services.tools.trials import Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 
@@ -97,25 +97,31 @@ def add_commands(sub) -> None:
 
     add_reproduce_commands(sub)
 
-    s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model")
+    from tikf.sysid.common import EXPORTABLE, FAMILIES
+
+    s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model",
+                       formatter_class=Help)
     add_data_flags(s, arms=("right", "left", "both"))
-    s.add_argument("--families", default="narx,arx,tf,ss")
-    s.add_argument("--export", default=None, help="family to export (default: best exportable)")
+    s.add_argument("--families", default=",".join(FAMILIES), metavar="FAMILY,…",
+                   help=f"the families to compare, comma-separated, of {', '.join(FAMILIES)}")
+    s.add_argument("--export", default=None, choices=EXPORTABLE, help="family to export (default: the best "
+                   "exportable one)")
     s.add_argument("--test-users", default=None, help="also report this train/test split, e.g. F")
-    s.add_argument("--out", default=f"{DEFAULT_OUT}/model.json", metavar="MODEL.json")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--out", default=f"{DEFAULT_OUT}/model.json", metavar="MODEL.json",
+                   help="the exported model; its figure beside it as MODEL.png")
+    s.add_argument("--json", action="store_true", help="print one JSON document")
     s.set_defaults(func=cmd_sysid)
 
-    g = sub.add_parser("synth", help="write a synthetic dataset in the JIGSAWS layout")
-    g.add_argument("--out", required=True, metavar="DIR")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--users", default="BCDEF")
-    g.add_argument("--trials-per-user", type=int, default=3)
-    g.add_argument("--duration-s", type=float, default=60.0)
-    g.add_argument("--rate-hz", type=float, default=30.0)
+    g = sub.add_parser("synth", help="write a synthetic dataset in the JIGSAWS layout", formatter_class=Help)
+    g.add_argument("--out", required=True, metavar="DIR", help="the dataset's root folder (made if need be)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the generator")
+    g.add_argument("--users", default="BCDEF", help="one trial set per user letter")
+    g.add_argument("--trials-per-user", type=int, default=3, help="trials per user")
+    g.add_argument("--duration-s", type=float, default=60.0, help="length of each trial, seconds")
+    g.add_argument("--rate-hz", type=float, default=30.0, help="sample rate")
     g.set_defaults(func=cmd_synth)
 
-    b = sub.add_parser("bench", help=BENCH_HELP)
+    b = sub.add_parser("bench", help=BENCH_HELP, formatter_class=Help)
     add_bench_arguments(b)
     b.set_defaults(func=cmd_bench)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from tikf import __version__
 from tikf.errors import TikfError
 from tikf.fileio import ensure_dir, write_text_atomic
-from tikf_services.tools.trials import add_data_flags, load_trials
+from tikf_services.tools.trials import Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
@@ -199,8 +199,10 @@ def _reused(where: Path, args) -> dict | None:
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
-    r.add_argument("--family", default="ss", help="model family when identifying (default ss: the exportable family "
-                   "`tikf sysid` ranks first)")
+    from tikf.sysid.common import FAMILIES
+
+    r.add_argument("--family", default="ss", choices=FAMILIES, help="model family when identifying (default ss: "
+                   "the exportable family `tikf sysid` ranks first)")
     r.add_argument("--seeds", type=int, default=20, help="network seeds per trial and condition")
     r.add_argument("--seed", type=int, default=0, help="base seed of every random draw (reported)")
     r.add_argument("--schedule", default="packet", choices=("packet", "paper"),
@@ -216,7 +218,8 @@ def _evaluation_flags(r: argparse.ArgumentParser) -> None:
 def add_reproduce_commands(sub) -> None:
     """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
-                       "paper, zoh and the dead reckoner under network conditions, on identical draws")
+                       "paper, zoh and the dead reckoner under network conditions, on identical draws",
+                       formatter_class=Help)
     add_data_flags(r)
     r.add_argument("--model", metavar="MODEL.json", help="model to use (default: identify leave-one-user-out)")
     r.add_argument("--conditions", default="table1",
@@ -230,7 +233,7 @@ def add_reproduce_commands(sub) -> None:
     r.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("results", help="reproduce for every task, arm, profile and condition set, with a markdown "
-                       "summary (the README's results)")
+                       "summary (the README's results)", formatter_class=Help)
     s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root")
     s.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all three)")
     s.add_argument("--arms", default="right,left", help="comma-separated (default: right,left)")

@@ -36,7 +36,7 @@ class SoakConfig(SecureTool):
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network-shapers' mean delay")
     jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the network-shapers' jitter")
     loss: float = Field(0.2, ge=0, le=1, description="the network-shapers' loss probability")
-    out: str = "tikf-out/soak"
+    out: str = Field("tikf-out/soak", description="folder for the logs, certificates and soak.json")
     json_out: bool = Field(False, description="print the result as one JSON document (without the memory trace)")
 
 

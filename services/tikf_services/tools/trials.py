@@ -1,11 +1,24 @@
-"""What the offline commands (reproduce, sysid) share: the data flags and the trials they select."""
+"""What the offline commands (reproduce, results, sysid, synth) share: their help's layout, the data flags and the
+trials they select."""
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from tikf.errors import TikfError
+
+
+class Help(argparse.HelpFormatter):
+    """Help that shows each option's default once: appended where the text does not already say it."""
+
+    def _get_help_string(self, action) -> str:
+        text = action.help or ""
+        if (action.option_strings and action.default is not None and action.default is not False
+                and action.default != argparse.SUPPRESS and not re.search(r"\(default\b", text)):
+            text += " (default: %(default)s)"
+        return text
 
 
 def warn(msg: str) -> None:
