@@ -99,6 +99,14 @@ def test_the_offline_commands_list_their_choices_and_defaults(argv, capsys):
     assert "(default: tikf-out" in text
 
 
+def test_the_parser_names_the_families_of_the_library():
+    """The offline parser's family choices (named there to keep `tikf --help` fast) are tikf.sysid's."""
+    from tikf.sysid.common import EXPORTABLE, FAMILIES
+    from tikf_services.tools import trials
+
+    assert (trials.FAMILIES, trials.EXPORTABLE) == (FAMILIES, EXPORTABLE)
+
+
 @pytest.mark.parametrize("args, env, needle", [
     (["demo", "--profile", "x"], {}, "tikf demo: error: --profile: 'x' is not one of paper, two-way"),
     (["demo", "--filter", "kalman"], {}, "--filter: 'kalman' is not one of tikf, paper, zoh"),

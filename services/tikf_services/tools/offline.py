@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tikf.errors import TikfError
 from tikf.fileio import ensure_dir, ensure_parent, write_text_atomic
-from tikf_services.tools.trials import Help, add_data_flags, load_trials
+from tikf_services.tools.trials import EXPORTABLE, FAMILIES, Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 
@@ -96,8 +96,6 @@ def add_commands(sub) -> None:
     from tikf_services.tools.reproduce import add_reproduce_commands
 
     add_reproduce_commands(sub)
-
-    from tikf.sysid.common import EXPORTABLE, FAMILIES
 
     s = sub.add_parser("sysid", help="identify MTM→PSM models, compare families, export the filter model",
                        formatter_class=Help)

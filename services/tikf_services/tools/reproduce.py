@@ -12,7 +12,7 @@ from pathlib import Path
 from tikf import __version__
 from tikf.errors import TikfError
 from tikf.fileio import ensure_dir, write_text_atomic
-from tikf_services.tools.trials import Help, add_data_flags, load_trials
+from tikf_services.tools.trials import FAMILIES, Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
@@ -199,8 +199,6 @@ def _reused(where: Path, args) -> dict | None:
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
-    from tikf.sysid.common import FAMILIES
-
     r.add_argument("--family", default="ss", choices=FAMILIES, help="model family when identifying (default ss: "
                    "the exportable family `tikf sysid` ranks first)")
     r.add_argument("--seeds", type=int, default=20, help="network seeds per trial and condition")

@@ -9,6 +9,11 @@ import sys
 
 from tikf.errors import TikfError
 
+# tikf.sysid's families, named here so that building the parser imports none of the science (scipy: ~1.5 s);
+# tests/unit/test_help.py checks them against tikf.sysid.common
+FAMILIES = ("narx", "arx", "tf", "ss")
+EXPORTABLE = ("arx", "tf", "ss")
+
 
 class Help(argparse.HelpFormatter):
     """Help that shows each option's default once: appended where the text does not already say it."""
