@@ -154,13 +154,13 @@ class Children:
 
 
 def wait_alive(endpoint: str, session: str, names, timeout_s: float, check: Callable[[], None] | None = None,
-               zenoh_config: str | None = None) -> None:
+               zenoh_config: str | None = None, progress: Callable[[list[str]], None] | None = None) -> float:
     """Wait until every named service of ``session`` holds its liveliness token (``check`` runs between
-    polls, e.g. to fail fast when a child process died)."""
+    polls, e.g. to fail fast when a child process died; ``progress(missing)`` too); the seconds waited."""
     cfg = ServiceConfig(session=session, connect=[endpoint], connect_timeout_s=timeout_s, zenoh_config=zenoh_config)
     s = open_session(cfg)
     try:
-        wait_for_services(s, session, names, timeout_s, check)
+        return wait_for_services(s, session, names, timeout_s, check, progress=progress)
     finally:
         s.close()
 

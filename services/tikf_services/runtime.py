@@ -195,10 +195,11 @@ def alive_services(session, session_name: str, timeout_s: float = 1.0) -> set[st
 
 
 def wait_for_services(session, session_name: str, names, timeout_s: float, check: Callable[[], None] | None = None,
-                      stop: Stopper | None = None) -> float:
+                      stop: Stopper | None = None, progress: Callable[[list[str]], None] | None = None) -> float:
     """Wait until every service in ``names`` holds its liveliness token (a service declares it once it is ready:
     its subscriptions made, its kernels compiled); returns the seconds waited. ``check`` runs between polls (to
-    fail fast); still missing after ``timeout_s`` is a TikfError naming them; ``stop`` set: returns at once."""
+    fail fast), ``progress(missing)`` with the services still missing, in the order of ``names``; still missing
+    after ``timeout_s`` is a TikfError naming them; ``stop`` set: returns at once."""
     t0 = time.monotonic()
     deadline = t0 + timeout_s
     want = set(names)
@@ -206,6 +207,8 @@ def wait_for_services(session, session_name: str, names, timeout_s: float, check
         alive = alive_services(session, session_name)
         if want <= alive or (stop is not None and stop.is_set()):
             return time.monotonic() - t0
+        if progress is not None:
+            progress([n for n in names if n not in alive])
         if check is not None:
             check()
         if time.monotonic() > deadline:

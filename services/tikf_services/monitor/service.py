@@ -19,6 +19,7 @@ from tikf_services.config import ServiceConfig
 from tikf_services.monitor.core import EXPECT, NAME, MonitorCore, MonitorLimits, limits_of
 from tikf_services.monitor.report import fmt, write_report
 from tikf_services.runtime import Service, Stopper
+from tikf_services.status import StatusLine, services_line
 
 log = logging.getLogger("tikf.monitor")
 
@@ -39,14 +40,14 @@ class MonitorConfig(ServiceConfig, MonitorLimits):
                                  "the tikf messages) on HOST:PORT, e.g. 127.0.0.1:8765; no authentication")
 
 
-def _live_line(s: dict) -> str:
+def _live_line(s: dict, seen=()) -> str:
     alive = s["alive"]
     down = [k for k, v in alive.items() if not v]
     stuck = [k for k, v in s.get("stuck", {}).items() if v]
     tail = f"alive {len(alive) - len(down)}/{len(alive)}" + (f" (down: {', '.join(down)})" if down else "") + (
         f" STUCK: {', '.join(stuck)}" if stuck else "")
-    if s["trial"] is None:
-        return f"[idle] waiting for a trial; {tail}"
+    if s["trial"] is None:  # which services are still starting (never seen) and which went down
+        return f"[idle] {services_line(alive, seen)}" + (f" STUCK: {', '.join(stuck)}" if stuck else "")
     return (f"[{s['trial']} run {s['run']} {s['state']}] k {s['k']}/{s['n_samples']} "
             f"fit {fmt(s['fit_percent'], '%')} (win {fmt(s['window_fit_percent'], '%')}) "
             f"rmse {fmt(s['rmse_mm'], ' mm')} loss {fmt(None if s['loss'] is None else 100 * s['loss'], '%', 1)} "
@@ -78,6 +79,7 @@ class Monitor:
         self.subs: list = []
         self.svc = self.recorder = self.dash = self.view = self.live = None
         self.reports = self.failures = 0
+        self.status = StatusLine(sys.stderr)  # in place on a terminal, else a line when it changes
         self.svc = _MonitorService(NAME, cfg, stop, session, on_reject=self._on_reject, ready=False)
         self.core.count = lambda reason: self.svc.counters.inc(f"rejected_{reason}")  # what the core refused
         try:
@@ -179,6 +181,7 @@ class Monitor:
     def write(self, rep: dict) -> bool:
         """Write one trial's report; True when that was the last one asked for (``exit_after_trials``)."""
         cfg, svc = self.cfg, self.svc
+        self.status.end()  # the log line below on a line of its own
         try:
             paths = write_report(rep, cfg.report_dir)
             svc.counters.inc("reports_written")
@@ -195,8 +198,10 @@ class Monitor:
                                                        "delay_p50_ms", "latency_p50_ms", "stale_alarm")
                            if snap[k] is not None}
         if self.cfg.display:
-            line = _live_line(snap)
-            print("\r\x1b[K" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+            with self.lock:
+                seen = [k for k, r in self.core.alive.items() if r["seen"]]
+            self.status.tty = tty
+            self.status.show(_live_line(snap, seen))
 
     def loop(self, stop: Stopper) -> int:
         tty = sys.stderr.isatty()

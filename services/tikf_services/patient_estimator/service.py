@@ -23,6 +23,7 @@ from tikf.model import load_model
 from tikf_services import wire
 from tikf_services.patient_estimator.core import MASTER, PSM, EstimatorConfig, EstimatorCore, Lane
 from tikf_services.runtime import Service, Stopper, log, open_session, set_realtime
+from tikf_services.status import COMPILING
 
 # how long the loop sleeps at most between looks at its subscriptions (control messages start trials)
 POLL_S = 0.005
@@ -145,7 +146,10 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
     so no thread ever waits for the interpreter lock (with hundreds of sessions, callbacks spent most of the
     time handing the lock around). Several sessions share one wildcard subscription per stream."""
     model = load_model(cfg.model)
+    t0 = time.perf_counter()
+    log.info("patient-estimator: %s (filter %s; from numba's cache after the first run)", COMPILING, cfg.filter)
     warm_up(cfg.filter, model)  # before the first trial, not during its first tick
+    log.info("patient-estimator: kernels ready in %.1f s", time.perf_counter() - t0)
     stop = stop or Stopper()
     zs = session if session is not None else open_session(cfg, stop)
     est = None

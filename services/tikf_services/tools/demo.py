@@ -19,6 +19,7 @@ from tikf.errors import TikfError
 from tikf.fileio import write_text_atomic
 from tikf_services.config import build
 from tikf_services.launch import Children, wait_alive
+from tikf_services.status import COMPILING, StatusLine, waiting_for
 from tikf_services.tools.common import (
     SecureTool,
     insecure_warning,
@@ -93,6 +94,18 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase}
+
+
+def startup_line(missing, logs: Path) -> str:
+    """What the demo waits for: the services not ready yet, each noted with what its log (``logs/<name>.log``)
+    says it is doing — the estimator compiling its kernels (about 13 s on a fresh install)."""
+    def doing(name: str) -> str | None:
+        try:
+            return COMPILING if COMPILING in (logs / f"{name}.log").read_text(errors="replace") else None
+        except OSError:
+            return None
+
+    return f"tikf demo: waiting for {waiting_for(missing, {m: doing(m) for m in missing})}"
 
 
 def _given(**values) -> dict:
@@ -189,10 +202,19 @@ class Demo:
         configs = self.configs()
         self.phases = (configs["patient-estimator"].tick_phase, configs["patient-robot"].robot_phase)
         console = configs.pop("surgeon-console")
+        t0 = time.monotonic()
         for label, config in configs.items():
             kids.start(label, label, config, show=label == "monitor" and not cfg.json_out)
-        wait_alive(self.connect, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
-                   self.zconf.get("monitor"))
+        status = StatusLine(sys.stderr)  # one line, rewritten in place on a terminal, else printed on each change
+        try:
+            wait_alive(self.connect, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
+                       self.zconf.get("monitor"), progress=None if cfg.json_out else
+                       lambda missing: status.show(startup_line(missing, self.out)))
+        except BaseException:
+            status.end()
+            raise
+        status.end(None if cfg.json_out else f"tikf demo: every service ready after {time.monotonic() - t0:.1f} s; "
+                   "starting the trial")
         kids.start("surgeon-console", "surgeon-console", console)
         limit = len(trial) / trial.rate_hz + cfg.startup_timeout_s + 10
         code = self.wait_report(kids, limit) if cfg.stay else kids.wait("monitor", limit)
