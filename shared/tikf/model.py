@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serial
 
 from tikf.errors import ModelError
 from tikf.features import feature_width
+from tikf.fileio import write_text_atomic
 
 SCHEMA = "tikf.model/1"
 SCHEMA_V2 = "tikf.model/2"
@@ -106,7 +107,7 @@ class StateSpaceModel(BaseModel):
         return json.dumps(self.model_dump(by_alias=True), indent=1)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json() + "\n")
+        write_text_atomic(path, self.to_json() + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> StateSpaceModel:

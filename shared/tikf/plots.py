@@ -3,15 +3,29 @@ identification comparison, and the orientation and jaw identification."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from tikf.errors import ConfigError
 from tikf.evaluate import Evaluation
+from tikf.fileio import atomic_output
 from tikf.model import JawMap
 from tikf.sysid import EXPORTABLE
 
 STYLES = {"zoh": ("tab:gray", "zoh (newest sample)"), "paper": ("tab:orange", "paper (Alg. 1)"),
           "dr": ("tab:green", "dr (dead reckoner)"), "tikf": ("tab:blue", "tikf (now)")}
+
+
+def _save(fig, path, dpi: int) -> None:
+    """``fig`` as the image ``path`` (format by its suffix, PNG without one), written atomically; closed."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_output(path) as f:
+            fig.savefig(f, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: float = 20.0) -> str | None:
@@ -49,8 +63,7 @@ def plot_example(ev: Evaluation, path, condition: str | None = None, seconds: fl
     axes[0].set_title(f"PSM position vs estimates — {ev.profile} profile, condition {name}")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, 110)
     return name
 
 
@@ -85,8 +98,7 @@ def plot_conditions(ev: Evaluation, path) -> None:
     a.set_title(f"estimation error by condition ({ev.profile} profile)")
     b.set_title("fit % by condition (95 % CI)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, 110)
 
 
 def _comparison_row(fig, row: int, n_rows: int, report: dict) -> None:
@@ -153,11 +165,11 @@ def plot_comparison(report: dict, path_png) -> None:
     title = "; ".join(f"{r['output']} from {', '.join(r['inputs'])}" for r in reports)
     fig.suptitle(f"{title}  (* = comparison only)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(str(path_png), dpi=120)
+    _save(fig, path_png, 120)
 
 
 POSE_STYLES = {"frame": "tab:blue", "world": "tab:cyan", "fixed": "tab:red", "hold": "tab:gray",
-               "affine": "tab:orange", "monotone": "tab:blue"}
+               "affine": "tab:orange", "monotone": "tab:blue", "dynamic": "tab:green"}
 
 
 def _residual_panel(ax, rep: dict, title: str) -> None:
@@ -199,8 +211,9 @@ def plot_pose(report: dict, path_png) -> bool:
             lo, hi = min(b["grip_rad"]), max(b["grip_rad"])
             g = np.linspace(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), 200)
             for f, m in jaw["maps"].items():
-                jm = JawMap(family=f, q_rad2_per_tick=0.0, r_rad2=1.0, horizon_ticks=1, **m)
-                ax.plot(np.degrees(g), np.degrees(jm.f(g)), color=POSE_STYLES[f],
+                v = (JawMap(family=f, q_rad2_per_tick=0.0, r_rad2=1.0, horizon_ticks=1, **m).f(g) if f == "affine"
+                     else np.interp(g, m["grip_rad"], m["jaw_rad"]))  # the static map (dynamic: its lags' sum)
+                ax.plot(np.degrees(g), np.degrees(v), color=POSE_STYLES[f],
                         label=f + (" (exported)" if f == jaw["export"]["family"] else ""))
             ax.set_xlabel(f"{rep['mtm']} grip (°)")
             ax.set_ylabel(f"{psm} jaw (°)")
@@ -208,5 +221,5 @@ def plot_pose(report: dict, path_png) -> bool:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(str(path_png), dpi=110)
+    _save(fig, path_png, 110)
     return True

@@ -58,6 +58,17 @@ def _pa(H=30, **kw):
     return PoseArrays([("mtm_left", "psm_right", rot, jaw), ("mtm_right", "psm_left", rot, jaw)], history=H)
 
 
+def _calibrate(log_lam, published, Rs, jaws) -> None:
+    """Each instrument's log λ (orientation, jaw) after a sample (rotations ``Rs``, jaws) against what was published
+    for its tick: the share of per-axis misses of ±2σ against CAL_MISS."""
+    for i, (qb, dv, jm, jv) in enumerate(published):
+        e = pose.error(pose.quat_to_rot(qb), Rs[i])
+        for c, miss in ((0, np.mean(e**2 > 4 * np.exp(log_lam[i, 0]) * dv)),
+                        (1, float((jaws[i] - jm) ** 2 > 4 * np.exp(log_lam[i, 1]) * jv))):
+            log_lam[i, c] = np.clip(log_lam[i, c] + TW.CAL_GAIN * (miss - TW.CAL_MISS), TW.CAL_LOG_MIN,
+                                    TW.CAL_LOG_MAX)
+
+
 def _reference(kin, run, H, rot, jaw, memory):
     """Both instruments' orientation and jaw tick by tick in numpy/scipy: the law from echoes (PyLaw), the anchor
     (the newest sample), the hypotheses through the maps, the quaternion mean (numpy's eigh) and tangent spread, the
@@ -90,15 +101,7 @@ def _reference(kin, run, H, rot, jaw, memory):
             else []
         for j, c in ev:
             if 1 <= j < k and j > k - H:
-                for i in range(2):
-                    qb, dv, jm, jv = pub[j][i]
-                    e = pose.error(pose.quat_to_rot(qb), Rp[i][c])
-                    miss = np.mean(e**2 > 4 * np.exp(log_lam[i, 0]) * dv)
-                    log_lam[i, 0] = np.clip(log_lam[i, 0] + TW.CAL_GAIN * (miss - TW.CAL_MISS), TW.CAL_LOG_MIN,
-                                            TW.CAL_LOG_MAX)
-                    miss = float((jw[i][c] - jm) ** 2 > 4 * np.exp(log_lam[i, 1]) * jv)
-                    log_lam[i, 1] = np.clip(log_lam[i, 1] + TW.CAL_GAIN * (miss - TW.CAL_MISS), TW.CAL_LOG_MIN,
-                                            TW.CAL_LOG_MAX)
+                _calibrate(log_lam, pub[j], [R[c] for R in Rp], [x[c] for x in jw])
         for j, c in ev:
             law.learn(j, c, k)
         if ev:

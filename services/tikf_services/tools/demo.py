@@ -11,13 +11,15 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf.fileio import write_text_atomic
 from tikf_services.config import build
 from tikf_services.launch import Children, wait_alive
+from tikf_services.status import COMPILING, StatusLine, waiting_for
 from tikf_services.tools.common import (
     SecureTool,
     insecure_warning,
@@ -37,27 +39,31 @@ class DemoConfig(SecureTool):
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"duration_s": ("--duration-s", "--duration"),
                                                    "json_out": ("--json",)}
     data: str | None = Field(None, description="JIGSAWS folder (default: the synthetic generator)")
-    task: str = "Suturing"
-    trial: str | None = None
+    task: str = Field("Suturing", description="with --data: the task")
+    trial: str | None = Field(None, description="with --data: the trial (default: the first)")
     seed: int = Field(1000, description="seed of the synthetic trial")
     duration_s: float | None = Field(None, gt=0, le=36_000, description="replay only the first S seconds")
-    rate_hz: float | None = Field(None, gt=0, le=20_000)
-    delay_ms: float = Field(7.0, ge=0, le=60_000)
-    jitter_ms: float = Field(5.0, ge=0, le=60_000)
-    loss: float = Field(0.2, ge=0, le=1)
-    profile: str = Field("paper", pattern=r"^(paper|two-way)$", description="paper: a perfect forward link; "
+    rate_hz: float | None = Field(None, gt=0, le=20_000, description="resample the trial to this rate (default: "
+                                  "its own)")
+    delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
+    jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
+    loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
+    profile: Literal["paper", "two-way"] = Field("paper", description="paper: a perfect forward link; "
                          "two-way: the condition on both links (commands and feedback), independent seeds")
     forward_delay_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's delay "
                                            "(default: the condition's)")
-    forward_jitter_ms: float | None = Field(None, ge=0, le=60_000)
-    forward_loss: float | None = Field(None, ge=0, le=1)
-    filter: str = Field("tikf", pattern=r"^(tikf|paper|zoh)$")
-    model: str | None = None
+    forward_jitter_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's jitter "
+                                            "(default: the condition's)")
+    forward_loss: float | None = Field(None, ge=0, le=1, description="two-way: the forward link's loss (default: "
+                                       "the condition's)")
+    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="the estimator's filter")
+    model: str | None = Field(None, description="the estimator's model, a `tikf sysid` file (default: the "
+                              "built-in one)")
     net_seed: int = Field(0, description="base seed of the network draws")
-    watchdog_ms: float = Field(100.0, gt=0)
-    out: str = "tikf-out/demo"
-    session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    agree_pp: float = 0.5
+    watchdog_ms: float = Field(100.0, gt=0, description="the estimate is STALE once the newest sample is older")
+    out: str = Field("tikf-out/demo", description="folder for the logs, configurations, certificates and report")
+    session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
+    agree_pp: float = Field(0.5, description="live and offline fit % must agree within this many points")
     json_out: bool = Field(False, description="print the final report as one JSON document")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
     listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
@@ -69,7 +75,7 @@ class DemoConfig(SecureTool):
                                  "e.g. 127.0.0.1:8765 (no authentication)")
     stay: bool = Field(False, description="after the report, keep every service up — the dashboard, /metrics and the "
                        "Foxglove server with them — until Ctrl-C (which then ends the demo normally)")
-    startup_timeout_s: float = 30.0
+    startup_timeout_s: float = Field(30.0, description="how long the services may take to be ready")
     rt_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority for the real-time loops of the "
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
 
@@ -90,6 +96,18 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase}
 
 
+def startup_line(missing, logs: Path) -> str:
+    """What the demo waits for: the services not ready yet, each noted with what its log (``logs/<name>.log``)
+    says it is doing — the estimator compiling its kernels (about 13 s on a fresh install)."""
+    def doing(name: str) -> str | None:
+        try:
+            return COMPILING if COMPILING in (logs / f"{name}.log").read_text(errors="replace") else None
+        except OSError:
+            return None
+
+    return f"tikf demo: waiting for {waiting_for(missing, {m: doing(m) for m in missing})}"
+
+
 def _given(**values) -> dict:
     """The values that are set (a child's defaults stand for the others)."""
     return {k: v for k, v in values.items() if v is not None}
@@ -101,10 +119,17 @@ class Demo:
     def __init__(self, cfg: DemoConfig):
         from tikf.data.source import select_trial
         from tikf.model import load_model
+        from tikf.recording import check_new
 
         self.cfg = cfg
         self.endpoint, self.connect = router_endpoints(cfg.listen, cfg.secure)  # the router's; its dialled one
         self.out = output_folder(cfg.out)
+        self.record = str(Path(cfg.record).resolve()) if cfg.record else None
+        if self.record:
+            try:
+                check_new(self.record)  # said now, not by the monitor once the pipeline is up
+            except TikfError as e:
+                raise TikfError(f"--record {e}") from None
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
         self.model = load_model(cfg.model)
         self.certs = str(self.out / "certs") if cfg.secure else None
@@ -114,9 +139,6 @@ class Demo:
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
-        self.record = str(Path(cfg.record).resolve()) if cfg.record else None
-        if self.record and Path(self.record).exists():
-            raise TikfError(f"--record {cfg.record}: exists; a recording is never overwritten (choose another path)")
         if cfg.foxglove:
             from tikf_services.monitor.dashboard import parse_http
 
@@ -180,10 +202,19 @@ class Demo:
         configs = self.configs()
         self.phases = (configs["patient-estimator"].tick_phase, configs["patient-robot"].robot_phase)
         console = configs.pop("surgeon-console")
+        t0 = time.monotonic()
         for label, config in configs.items():
             kids.start(label, label, config, show=label == "monitor" and not cfg.json_out)
-        wait_alive(self.connect, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
-                   self.zconf.get("monitor"))
+        status = StatusLine(sys.stderr)  # one line, rewritten in place on a terminal, else printed on each change
+        try:
+            wait_alive(self.connect, cfg.session, SERVICE_ORDER, cfg.startup_timeout_s, kids.check,
+                       self.zconf.get("monitor"), progress=None if cfg.json_out else
+                       lambda missing: status.show(startup_line(missing, self.out)))
+        except BaseException:
+            status.end()
+            raise
+        status.end(None if cfg.json_out else f"tikf demo: every service ready after {time.monotonic() - t0:.1f} s; "
+                   "starting the trial")
         kids.start("surgeon-console", "surgeon-console", console)
         limit = len(trial) / trial.rate_hz + cfg.startup_timeout_s + 10
         code = self.wait_report(kids, limit) if cfg.stay else kids.wait("monitor", limit)
@@ -205,6 +236,14 @@ class Demo:
             time.sleep(0.2)
         return None
 
+    def recording(self) -> str | None:
+        """The recording's file: ``--record``'s path, or ``<path>.partial`` while (or if) it is not complete."""
+        from tikf.recording import partial_path
+
+        if self.record and not Path(self.record).exists() and partial_path(self.record).exists():
+            return str(partial_path(self.record))
+        return self.record
+
     def result(self, codes: dict, left: list[str], wall_s: float) -> dict:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
@@ -221,7 +260,7 @@ class Demo:
                 "agreement": {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
                               "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit,
                               "limit_pp": cfg.agree_pp, "ok": bool(agree)},
-                "recording": self.record, "foxglove": self.foxglove,
+                "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
 
@@ -290,7 +329,7 @@ def run(cfg: DemoConfig) -> int:
     finally:
         codes = kids.stop_all()
     doc = demo.result(codes, kids.left(), time.monotonic() - t_start)
-    (demo.out / "demo.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(demo.out / "demo.json", json.dumps(doc, indent=1) + "\n")
     if cfg.json_out:
         print(json.dumps(doc, indent=1))
     elif not cfg.stay:  # (with --stay the summary came before the wait)

@@ -29,6 +29,7 @@ from typing import ClassVar, Literal
 from pydantic import Field
 
 from tikf.errors import TikfError
+from tikf.fileio import write_text_atomic
 from tikf.network import Condition, netem_args
 from tikf_services.config import build
 from tikf_services.launch import Children, popen, wait_alive
@@ -153,7 +154,8 @@ class HostsConfig(SecureTool):
     READS_ENVIRONMENT: ClassVar[bool] = False
     POSITIONAL: ClassVar[tuple[str, ...]] = ("action",)
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"json_out": ("--json",)}
-    action: Literal["up", "down", "run", "wait"] = Field(..., description="up, down, run or wait")
+    action: Literal["up", "down", "run", "wait"] = Field(..., description="build the namespaces, remove them, run "
+                                                         "one trial across them, or (inside one) wait for services")
     session: str = Field("hosts", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="with wait: the session")
     names: list[str] = Field([], description="with wait: services whose liveliness to wait for")
     connect: str = Field("tcp/127.0.0.1:7447", description="with wait: the router")
@@ -161,11 +163,11 @@ class HostsConfig(SecureTool):
     prefix: str = Field("tikf", description="names of the namespaces: <prefix>-surgeon, … (1–8 letters or digits)")
     backend: Literal["app", "netem"] = Field("app", description="who shapes the traffic: app (the network-shaper) "
                                              "or netem (tc netem on the patient's link)")
-    delay_ms: float = Field(7.0, ge=0, le=60_000)
-    jitter_ms: float = Field(5.0, ge=0, le=60_000)
-    loss: float = Field(0.2, ge=0, le=1)
+    delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
+    jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
+    loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
     duration_s: float = Field(30.0, gt=0, le=36_000, description="length of the trial")
-    out: str = "tikf-out/hosts"
+    out: str = Field("tikf-out/hosts", description="folder for the logs, certificates and report (under <backend>/)")
     json_out: bool = Field(False, description="print the report as JSON")
 
 
@@ -197,8 +199,7 @@ class Topology:
             docs[name] = client_config([self.connect(host)], certs, name)
         paths = {}
         for name, doc in docs.items():
-            paths[name] = certs / f"{name}.json5"
-            paths[name].write_text(json.dumps(doc, indent=1))
+            paths[name] = write_text_atomic(certs / f"{name}.json5", json.dumps(doc, indent=1))
         return {k: str(v) for k, v in paths.items()}
 
     def connect(self, host: str, udp: bool = False) -> str:
@@ -297,6 +298,7 @@ def run(cfg: HostsConfig) -> int:
     if cfg.action == "wait":
         wait_alive(cfg.connect, cfg.session, cfg.names, 90.0, zenoh_config=cfg.zenoh_config)
         return 0
+    out = output_folder(Path(cfg.out) / cfg.backend) if cfg.action == "run" else None  # before any namespace
     if os.geteuid() != 0:
         raise TikfError("network namespaces need root")
     hosts = Hosts(cfg.prefix)
@@ -309,7 +311,6 @@ def run(cfg: HostsConfig) -> int:
         print("hosts down")
     else:
         cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-        out = Path(cfg.out) / cfg.backend
         rep = run_topology(hosts, cfg.backend, cond, cfg.duration_s, out, secure=cfg.secure)
         if cfg.json_out:
             print(json.dumps(rep, indent=1))

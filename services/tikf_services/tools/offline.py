@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 
 from tikf.errors import TikfError
+from tikf.fileio import ensure_dir, ensure_parent, write_text_atomic
+from tikf_services.tools.trials import EXPORTABLE, FAMILIES, Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 
@@ -17,57 +19,18 @@ def _warn(msg: str) -> None:
     print(f"tikf: {msg}", file=sys.stderr)
 
 
-# ---------------------------------------------------------------------------------------------- data
-def _add_data_flags(p: argparse.ArgumentParser, arms=("right", "left"), arm: str = "right") -> None:
-    p.add_argument("--data", metavar="DIR", help="JIGSAWS root or task folder (default: the embedded "
-                   "synthetic dataset)")
-    p.add_argument("--task", default=None, help="task to use (default: Suturing with --data)")
-    p.add_argument("--users", default=None, help="users to use, e.g. BCDEF (default: all)")
-    p.add_argument("--skill", default=None, choices=("N", "I", "E"), help="only trials of this skill level")
-    p.add_argument("--arm", default=arm, choices=arms, help=f"instrument (PSM) to estimate (default {arm})")
-    p.add_argument("--rate-hz", type=float, default=None, help="resample trials to this rate (e.g. 1000)")
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the synthetic dataset")
-
-
-def load_trials(args) -> list:
-    """Trials from ``--data`` (reporting files that failed) or the synthetic generator; resampled."""
-    from tikf.data.resample import resample
-
-    if args.data:
-        from tikf.data.jigsaws import load_dataset
-
-        task = args.task or "Suturing"
-        res = load_dataset(args.data, task=task, users=args.users, skill=args.skill)
-        for err in res.errors:
-            _warn(f"skipped a bad file: {err}")
-        trials = res.trials
-        if not trials:
-            raise TikfError(f"--data {args.data}: no usable {task} trials"
-                            + (f" for users {args.users}" if args.users else ""))
-    else:
-        from tikf.data.synthetic import generate_dataset
-
-        trials = generate_dataset(seed=args.data_seed, users=args.users or "BCDEF")
-    if args.rate_hz and any(abs(t.rate_hz - args.rate_hz) > 1e-9 for t in trials):
-        if args.rate_hz <= 0 or args.rate_hz > 20_000:
-            raise TikfError(f"--rate-hz {args.rate_hz:g}: must be in (0, 20000]")
-        trials = [resample(t, args.rate_hz) for t in trials]
-    return trials
-
-
 # --------------------------------------------------------------------------------------------- sysid
 def cmd_sysid(args) -> int:
     from tikf.sysid import run_sysid
 
+    ensure_parent(args.out, "--out")  # before the work
     trials = load_trials(args)
     test_users = args.test_users or None
     report, model = run_sysid(trials, arm=args.arm, families=tuple(args.families.split(",")),
                               test_users=test_users, export_family=args.export, pose=args.pose)
     for w in report["warnings"]:
         _warn(w)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(out)
+    out = write_text_atomic(args.out, model.to_json() + "\n", "--out")
     fig, fig_pose = out.with_suffix(".png"), out.with_name(f"{out.stem}-pose.png")
     from tikf.plots import plot_comparison, plot_pose
     from tikf.sysid import report_table
@@ -93,7 +56,7 @@ def cmd_synth(args) -> int:
         raise TikfError("--trials-per-user must be ≥ 1 and --duration-s > 0")
     trials = generate_dataset(seed=args.seed, users=args.users, trials_per_user=args.trials_per_user,
                               duration_s=args.duration_s, rate_hz=args.rate_hz)
-    write_dataset(args.out, trials)
+    write_dataset(ensure_dir(args.out, "--out"), trials)
     print(f"wrote {len(trials)} synthetic trials (seed {args.seed}) to {args.out}")
     return 0
 
@@ -115,49 +78,62 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="smoke run: 3 seeds, fewer steps and repeats")
 
 
+def bench_argv(args) -> list[str]:
+    """The flags of parsed ``tikf bench`` arguments, for ``benchmarks/run.py``."""
+    argv = [f for f, on in (("--json", args.json), ("--no-live", args.no_live), ("--quick", args.quick)) if on]
+    for flag, value in (("--seeds", args.seeds), ("--data", args.data)):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv
+
+
 def cmd_bench(args) -> int:
+    """``benchmarks/run.py`` of the source checkout beside this tikf, as a subprocess (the package never imports
+    ``benchmarks``); its exit code."""
+    import subprocess
+
     root = Path(__file__).resolve().parents[3]  # the source checkout, for an editable install
-    if not (root / "benchmarks" / "suite.py").is_file():
+    script = root / "benchmarks" / "run.py"
+    if not script.is_file():
         raise TikfError(f"bench: no source checkout beside this tikf ({root} holds no benchmarks/): the "
                         "benchmarks are not part of the installed package; clone the repository, "
                         "`pip install -e .` in it and run `tikf bench` there")
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
-    from benchmarks.suite import run
-
-    return run(args)
+    return subprocess.run([sys.executable, str(script), *bench_argv(args)], cwd=root).returncode
 
 
 def add_commands(sub) -> None:
     """The offline subcommands (reproduce, results, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
     from tikf_services.tools.reproduce import add_reproduce_commands
 
-    add_reproduce_commands(sub, _add_data_flags)
+    add_reproduce_commands(sub)
 
     s = sub.add_parser("sysid", help="identify how each instrument (position, orientation, jaw) follows its master, "
-                       "compare families, export the model file (tikf.model/2)")
-    _add_data_flags(s, arms=("right", "left", "both"), arm="both")
-    s.add_argument("--families", default="narx,arx,tf,ss")
-    s.add_argument("--export", default=None, help="family to export (default: best exportable)")
+                       "compare families, export the model file (tikf.model/2)", formatter_class=Help)
+    add_data_flags(s, arms=("right", "left", "both"), arm="both")
+    s.add_argument("--families", default=",".join(FAMILIES), metavar="FAMILY,…",
+                   help=f"the position families to compare, comma-separated, of {', '.join(FAMILIES)}")
+    s.add_argument("--export", default=None, choices=EXPORTABLE, help="position family to export (default: the best "
+                   "exportable one)")
     s.add_argument("--test-users", default=None, help="also report this train/test split, e.g. F")
     s.add_argument("--pose", default="auto", choices=("auto", "require", "off"),
                    help="orientation and jaw maps: auto (trials without usable rotation or grip columns are left out, "
                    "an instrument with none left is exported position-only, each said on stderr), require (fail "
                    "instead), off (positions only)")
-    s.add_argument("--out", default=f"{DEFAULT_OUT}/model.json", metavar="MODEL.json")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--out", default=f"{DEFAULT_OUT}/model.json", metavar="MODEL.json",
+                   help="the exported model; its figures beside it as MODEL.png and MODEL-pose.png")
+    s.add_argument("--json", action="store_true", help="print one JSON document")
     s.set_defaults(func=cmd_sysid)
 
-    g = sub.add_parser("synth", help="write a synthetic dataset in the JIGSAWS layout")
-    g.add_argument("--out", required=True, metavar="DIR")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--users", default="BCDEF")
-    g.add_argument("--trials-per-user", type=int, default=3)
-    g.add_argument("--duration-s", type=float, default=60.0)
-    g.add_argument("--rate-hz", type=float, default=30.0)
+    g = sub.add_parser("synth", help="write a synthetic dataset in the JIGSAWS layout", formatter_class=Help)
+    g.add_argument("--out", required=True, metavar="DIR", help="the dataset's root folder (made if need be)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the generator")
+    g.add_argument("--users", default="BCDEF", help="one trial set per user letter")
+    g.add_argument("--trials-per-user", type=int, default=3, help="trials per user")
+    g.add_argument("--duration-s", type=float, default=60.0, help="length of each trial, seconds")
+    g.add_argument("--rate-hz", type=float, default=30.0, help="sample rate")
     g.set_defaults(func=cmd_synth)
 
-    b = sub.add_parser("bench", help=BENCH_HELP)
+    b = sub.add_parser("bench", help=BENCH_HELP, formatter_class=Help)
     add_bench_arguments(b)
     b.set_defaults(func=cmd_bench)
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 from tikf import __version__
 from tikf.errors import TikfError
+from tikf.fileio import ensure_dir, write_text_atomic
+from tikf_services.tools.trials import FAMILIES, Help, add_data_flags, load_trials
 
 DEFAULT_OUT = "tikf-out"
 TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
@@ -46,7 +48,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     from tikf.plots import plot_conditions, plot_example
 
     conds = load_conditions(conditions)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir, "--out")
     example = min(trials, key=lambda t: t.name).name
     ev = evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
                   profile=profile, progress=progress, keep_example=example, tick_phase=args.tick_phase,
@@ -63,15 +65,15 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
            "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
            "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
            "conditions": ev.summary()}
-    (out_dir / "reproduce.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(out_dir / "reproduce.json", json.dumps(doc, indent=1) + "\n")
     return doc, ev
 
 
 def cmd_reproduce(args) -> int:
     from tikf.evaluate import format_table
-    from tikf_services.tools.offline import load_trials
 
     _check(args)
+    ensure_dir(args.out, "--out")  # before the work
     trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     source = args.data or f"synthetic(seed={args.data_seed})"
@@ -152,7 +154,7 @@ def cmd_results(args) -> int:
     _check(args)
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
-    out = Path(args.out)
+    out = ensure_dir(args.out, "--out")  # before the work
     parts, docs = [], []
     for task in args.tasks.split(","):
         res = load_dataset(args.data, task=task)
@@ -177,12 +179,11 @@ def cmd_results(args) -> int:
                               f"`{where}/reproduce.json`)\n", summary_table(doc)]
                     print(f"tikf results: {task} {arm} {profile} {conditions}: {doc['seconds']:.0f} s",
                           file=sys.stderr, flush=True)
-    out.mkdir(parents=True, exist_ok=True)
     head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
             f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
             f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
             overview(docs)]
-    (out / "summary.md").write_text("\n".join(head + parts) + "\n")
+    write_text_atomic(out / "summary.md", "\n".join(head + parts) + "\n")
     print(f"tikf results: {out / 'summary.md'}")
     return 0
 
@@ -198,8 +199,8 @@ def _reused(where: Path, args) -> dict | None:
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
-    r.add_argument("--family", default="ss", help="model family when identifying (default ss: the exportable family "
-                   "`tikf sysid` ranks first)")
+    r.add_argument("--family", default="ss", choices=FAMILIES, help="model family when identifying (default ss: "
+                   "the exportable family `tikf sysid` ranks first)")
     r.add_argument("--seeds", type=int, default=20, help="network seeds per trial and condition")
     r.add_argument("--seed", type=int, default=0, help="base seed of every random draw (reported)")
     r.add_argument("--schedule", default="packet", choices=("packet", "paper"),
@@ -212,10 +213,11 @@ def _evaluation_flags(r: argparse.ArgumentParser) -> None:
                    "each period (≤ --tick-phase)")
 
 
-def add_reproduce_commands(sub, add_data_flags) -> None:
+def add_reproduce_commands(sub) -> None:
     """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
-                       "paper, zoh and the dead reckoner under network conditions, on identical draws")
+                       "paper, zoh and the dead reckoner under network conditions, on identical draws",
+                       formatter_class=Help)
     add_data_flags(r)
     r.add_argument("--model", metavar="MODEL.json", help="model to use (default: identify leave-one-user-out)")
     r.add_argument("--conditions", default="table1",
@@ -229,7 +231,7 @@ def add_reproduce_commands(sub, add_data_flags) -> None:
     r.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("results", help="reproduce for every task, arm, profile and condition set, with a markdown "
-                       "summary (the README's results)")
+                       "summary (the README's results)", formatter_class=Help)
     s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root")
     s.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all three)")
     s.add_argument("--arms", default="right,left", help="comma-separated (default: right,left)")
