@@ -393,9 +393,10 @@ def _cell(row: dict, f: str, cov: bool = False) -> str:
     return out
 
 
-def format_table(ev: Evaluation) -> str:
-    """The reproduce table: per condition the paper's figure and, per estimate, fit % [95 % CI], RMSE and max error
-    (mm), the 2σ coverage (%) of tikf, and tikf's RMSE over zoh's and dr's."""
+def format_table(ev: Evaluation, side: str | None = None) -> str:
+    """The reproduce table of instrument ``side``'s position (default: the leading instrument): per condition the
+    paper's figure and, per estimate, fit % [95 % CI], RMSE and max error (mm), the 2σ coverage (%) of tikf, and
+    tikf's RMSE over zoh's and dr's."""
     w = max(9, *(len(c.name) for c in ev.conditions))
     cols = [("tikf (now)", "tikf", True), ("dr", "dr", False), ("zoh", "zoh", False), ("paper", "paper", False),
             ("tikf commanded", "tikf_commanded", False)]
@@ -403,7 +404,8 @@ def format_table(ev: Evaluation) -> str:
         f"{t + ' fit % [95% CI] rmse max' + (' 2σ%' if cov else ''):>{43 if cov else 37}}" for t, _, cov in cols)
     head += " | tikf/zoh tikf/dr"
     lines = [head, "-" * len(head)]
-    for row in ev.summary():
+    for full in ev.summary():
+        row = {**full, **full["instruments"][side]["position"]} if side else full
         paper = f"{row['paper_table_pct']:.2f}" if row["paper_table_pct"] is not None else "-"
         r = row["ratios"]
         ratio = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731

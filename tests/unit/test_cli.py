@@ -35,24 +35,30 @@ def test_reproduce_on_embedded_default(tmp_path):
 
 
 def test_results_runs_every_combination_and_reuses_them(tmp_path):
-    """`tikf results` runs reproduce for every task, arm, profile and condition set asked for (leave-one-user-out),
-    writes each run's JSON and a summary with an overview row per run; `--reuse` reads them back instead of running
-    them again and writes the same summary."""
+    """`tikf results` runs reproduce for every task, profile and condition set asked for (leave-one-user-out, both
+    instruments in one evaluation), writes each run's JSON (every instrument's position, orientation and jaw) and a
+    summary with an overview row per run and instrument; `--reuse` reads them back instead of running them again and
+    writes the same summary."""
     data = tmp_path / "data"
     assert tikf("synth", "--out", data, "--users", "BCD", "--trials-per-user", "1", "--duration-s", "20")[0] == 0
-    args = ["results", "--data", data, "--tasks", "Synthetic", "--arms", "right", "--profiles", "paper,two-way",
+    args = ["results", "--data", data, "--tasks", "Synthetic", "--profiles", "paper,two-way",
             "--conditions", "table1", "--seeds", "1", "--family", "arx", "--out", tmp_path / "r"]
     code, out, err = tikf(*args)
     assert code == 0, err
     summary = (tmp_path / "r" / "summary.md").read_text()
     for profile in ("paper", "two-way"):
-        doc = json.loads((tmp_path / "r" / "Synthetic-right" / f"{profile}-table1" / "reproduce.json").read_text())
-        assert doc["profile"] == profile and len(doc["conditions"]) == 7
-        assert f"| Synthetic | right | {profile} | table1 |" in summary
-    mtime = (tmp_path / "r" / "Synthetic-right" / "paper-table1" / "reproduce.json").stat().st_mtime_ns
+        doc = json.loads((tmp_path / "r" / "Synthetic" / f"{profile}-table1" / "reproduce.json").read_text())
+        assert doc["profile"] == profile and len(doc["conditions"]) == 7 and doc["data"]["instruments"] == \
+            ["right", "left"]
+        for side in ("right", "left"):
+            assert f"| Synthetic | {side} | {profile} | table1 |" in summary
+            assert set(doc["conditions"][1]["instruments"][side]) == {"position", "orientation", "jaw"}
+            assert doc["conditions"][1]["instruments"][side]["orientation"]["tikf"]["rmse_deg"] >= 0
+        assert summary.count("orientation and jaw") >= 2
+    mtime = (tmp_path / "r" / "Synthetic" / "paper-table1" / "reproduce.json").stat().st_mtime_ns
     code, out, err = tikf(*args, "--reuse")
     assert code == 0, err
-    assert (tmp_path / "r" / "Synthetic-right" / "paper-table1" / "reproduce.json").stat().st_mtime_ns == mtime
+    assert (tmp_path / "r" / "Synthetic" / "paper-table1" / "reproduce.json").stat().st_mtime_ns == mtime
     assert (tmp_path / "r" / "summary.md").read_text() == summary
 
 

@@ -26,18 +26,41 @@ def _check(args) -> None:
                         "≤ tick phase < 1 (fractions of a period)")
 
 
+def _sides(arm: str) -> tuple[str, ...]:
+    return ("right", "left") if arm == "both" else (arm,)
+
+
 def models_for(trials, arm: str, family: str, model_file: str | None = None):
-    """(model or per-trial function, what it is): one model file, or leave-one-user-out identification."""
-    from tikf.model import load_model
-    from tikf.sysid import loo_models
+    """(model or per-trial function, what it is): one model file (``tikf.model/2``, or a position-only ``/1``), or
+    leave-one-user-out identification of every instrument of ``arm`` (``both``: right and left) — position (family
+    ``family``), orientation (``frame``) and jaw (``dynamic``) maps."""
+    from tikf.model import load_full
+    from tikf.sysid import loo_full_models
 
     if model_file:
-        model = load_model(model_file, arm)  # tikf.model/2 (this arm's instrument) or /1
-        return model, {"file": model_file, "family": model.family, "training_trials": model.training_trials}
-    per_user = loo_models(trials, arm=arm, family=family)
+        model = load_full(model_file)
+        return model, {"file": model_file, "sides": list(model.sides), "position_only": model.position_only,
+                       "families": _families(model), "training_trials": model.training_trials}
+    sides = [s for s in _sides(arm) if _has_instrument(trials, s)] if arm == "both" else list(_sides(arm))
+    per_user = loo_full_models(trials, arms=sides, family=family)
     any_model = next(iter(per_user.values()))
-    return (lambda t: per_user[t.user]), {"leave_one_user_out": True, "family": any_model.family,
-                                          "inputs": any_model.inputs, "users": sorted(per_user)}
+    return (lambda t: per_user[t.user]), {"leave_one_user_out": True, "sides": list(any_model.sides),
+                                          "families": _families(any_model), "family": family,
+                                          "users": sorted(per_user)}
+
+
+def _families(model) -> dict:
+    """Each instrument's position family and its orientation and jaw maps' (None: not identified)."""
+    return {s: {"position": i.position.family, "inputs": i.position.inputs,
+                "orientation": i.orientation.family if i.orientation else None,
+                "jaw": i.jaw.family if i.jaw else None} for s, i in model.instruments.items()}
+
+
+def _has_instrument(trials, side: str) -> bool:
+    """Whether the trials record instrument ``side`` moving (a dataset of one arm leaves the other all zeros)."""
+    import numpy as np
+
+    return any(np.ptp(t.get(f"psm_{side}.pos"), axis=0).max() > 0 for t in trials)
 
 
 def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
@@ -52,7 +75,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     example = min(trials, key=lambda t: t.name).name
     ev = evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
                   profile=profile, progress=progress, keep_example=example, tick_phase=args.tick_phase,
-                  robot_phase=args.robot_phase)
+                  robot_phase=args.robot_phase, arm=args.arm)
     fig, fig_conditions = out_dir / "reproduce.png", out_dir / "conditions.png"
     shown = plot_example(ev, fig)
     plot_conditions(ev, fig_conditions)
@@ -60,8 +83,8 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
            "schedule": args.schedule, "profile": profile, "conditions_set": conditions,
            "tick_phase": args.tick_phase, "robot_phase": args.robot_phase,
            "estimator_side": "surgeon (master local, PSM feedback delayed)",
-           "data": {"source": source, "task": trials[0].task, "arm": args.arm, "rate_hz": trials[0].rate_hz,
-                    "trials": [t.name for t in trials]},
+           "data": {"source": source, "task": trials[0].task, "arm": args.arm, "instruments": list(ev.sides),
+                    "rate_hz": trials[0].rate_hz, "trials": [t.name for t in trials]},
            "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
            "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
            "conditions": ev.summary()}
@@ -82,12 +105,18 @@ def cmd_reproduce(args) -> int:
     if args.json:
         print(json.dumps(doc, indent=1))
         return 0
-    print(f"tikf reproduce: {len(trials)} trials ({source}, {trials[0].task}, PSM {args.arm}) × "
+    print(f"tikf reproduce: {len(trials)} trials ({source}, {trials[0].task}, PSM {', '.join(ev.sides)}) × "
           f"{len(ev.conditions)} conditions × {args.seeds} seeds, base seed {args.seed}, schedule {args.schedule}, "
           f"profile {args.profile}, ticks at phase {args.tick_phase:g} (robot {args.robot_phase:g}); the estimator "
           "sits at the surgeon side")
     print(f"model: {info}")
-    print(format_table(ev))
+    for side in ev.sides:
+        print(f"\nPSM {side}: position")
+        print(format_table(ev, side))
+        table = pose_table(doc, side)
+        if table:
+            print(f"\nPSM {side}: orientation and jaw, degrees (paper is a position filter)")
+            print(table)
     print(f"{len(ev.runs)} runs in {ev.seconds:.1f} s; figures {doc['figure']} (condition {doc['figure_condition']}), "
           f"{doc['figure_conditions']}; JSON {Path(args.out) / 'reproduce.json'}")
     return 0
@@ -97,27 +126,61 @@ def _pct(x) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
 
-def summary_table(doc: dict) -> str:
-    """One markdown table of a reproduce document: per condition tikf now (fit %, RMSE / max mm, ±2σ coverage), dr,
-    zoh and paper (fit %, RMSE mm), tikf commanded (fit %, RMSE mm), and tikf's RMSE over zoh's and dr's."""
+def summary_table(doc: dict, side: str | None = None) -> str:
+    """One markdown table of a reproduce document's position of instrument ``side`` (default: the leading one): per
+    condition tikf now (fit %, RMSE / max mm, ±2σ coverage), dr, zoh and paper (fit %, RMSE mm), tikf commanded (fit %,
+    RMSE mm), and tikf's RMSE over zoh's and dr's."""
     head = ("| jitter ms | delay ms | loss | `tikf` now fit % | RMSE / max mm | ±2σ % | `dr` fit % / RMSE | "
             "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-
-    def rat(x) -> str:
-        return "–" if x is None else f"{x:.2f}"
-
-    for r in doc["conditions"]:
+    for c in doc["conditions"]:
+        r = _part(c, side, "position")
         t, ratio = r["tikf"], r["ratios"]
 
         def cell(f, r=r) -> str:
             return f"{r[f]['fit_pct']['mean']:.2f} / {r[f]['rmse_mm']:.2f}"
 
-        lines.append(f"| {r['jitter_ms']:g} | {r['delay_ms']:g} | {r['loss']:.2f} | {t['fit_pct']['mean']:.2f} | "
+        lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | {t['fit_pct']['mean']:.2f} | "
                      f"{t['rmse_mm']:.2f} / {t['max_mm']:.1f} | {_pct(t.get('coverage_2sigma'))} | {cell('dr')} | "
                      f"{cell('zoh')} | {cell('paper')} | {cell('tikf_commanded')} | "
-                     f"{rat(ratio['tikf_rmse_over_zoh'])} | {rat(ratio['tikf_rmse_over_dr'])} |")
+                     f"{_rat(ratio['tikf_rmse_over_zoh'])} | {_rat(ratio['tikf_rmse_over_dr'])} |")
     return "\n".join(lines)
+
+
+def pose_table(doc: dict, side: str) -> str | None:
+    """One markdown table of instrument ``side``'s orientation and jaw (None without either): per condition, each
+    component's tikf now RMSE / max (°), ±2σ coverage (per tangent axis for orientation), dr's and zoh's RMSE, tikf
+    commanded's, and tikf's RMSE over zoh's and dr's. (``paper`` is a position filter: not here.)"""
+    comps = [k for k in ("orientation", "jaw") if k in doc["conditions"][0].get("instruments", {}).get(side, {})]
+    if not comps:
+        return None
+    head = "| jitter ms | delay ms | loss | " + " | ".join(
+        f"{k} `tikf` now RMSE / max ° | ±2σ % | `dr` ° | `zoh` ° | `tikf` commanded ° | tikf/zoh | tikf/dr"
+        for k in comps) + " |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for c in doc["conditions"]:
+        cells = []
+        for k in comps:
+            r = c["instruments"][side][k]
+            t = r["tikf"]
+            cells.append(f"{t['rmse_deg']:.2f} / {t['max_deg']:.1f} | {_pct(t.get('coverage_2sigma'))} | "
+                         f"{r['dr']['rmse_deg']:.2f} | {r['zoh']['rmse_deg']:.2f} | "
+                         f"{r['tikf_commanded']['rmse_deg']:.2f} | {_rat(r['ratios']['tikf_rmse_over_zoh'])} | "
+                         f"{_rat(r['ratios']['tikf_rmse_over_dr'])}")
+        lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _rat(x) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def _part(row: dict, side: str | None, comp: str) -> dict:
+    """A condition row's figures of one instrument's component (``side`` None: the leading instrument's position,
+    which the row's top level also holds)."""
+    if side is None:
+        return row if comp == "position" else row["instruments"][next(iter(row["instruments"]))][comp]
+    return row["instruments"][side][comp]
 
 
 def _span(values) -> str:
@@ -129,26 +192,36 @@ def _span(values) -> str:
 
 
 def overview(docs: list[dict]) -> str:
-    """One markdown table over every run: per task, arm, profile and condition set, over its lossy conditions, the
-    range of tikf's now fit % and RMSE, of its RMSE over zoh's and dr's, and of its ±2σ coverage (%)."""
-    lines = ["| task | PSM | profile | conditions | `tikf` now fit % | RMSE mm | tikf/zoh RMSE | tikf/dr RMSE | "
-             "±2σ coverage % | `tikf` commanded fit % |", "|---|---|---|---|---|---|---|---|---|---|"]
+    """One markdown table over every run: per task, instrument, profile and condition set, over its lossy conditions,
+    the range of tikf's now position fit % and RMSE, of its RMSE over zoh's and dr's and of its ±2σ coverage (%); and
+    the same ratios and coverage for orientation and jaw."""
+    lines = ["| task | PSM | profile | conditions | `tikf` now fit % | RMSE mm | tikf/zoh | tikf/dr | ±2σ % | "
+             "orientation RMSE ° | tikf/zoh | tikf/dr | ±2σ % | jaw RMSE ° | tikf/zoh | tikf/dr | ±2σ % |",
+             "|" + "---|" * 17]
     for d in docs:
         rows = [r for r in d["conditions"] if r["loss"] > 0]
-        cov = [None if r["tikf"].get("coverage_2sigma") is None else 100 * r["tikf"]["coverage_2sigma"] for r in rows]
-        lines.append(f"| {d['data']['task']} | {d['data']['arm']} | {d['profile']} | {d['conditions_set']} | "
-                     f"{_span(r['tikf']['fit_pct']['mean'] for r in rows)} | "
-                     f"{_span(r['tikf']['rmse_mm'] for r in rows)} | "
-                     f"{_span(r['ratios']['tikf_rmse_over_zoh'] for r in rows)} | "
-                     f"{_span(r['ratios']['tikf_rmse_over_dr'] for r in rows)} | {_span(cov)} | "
-                     f"{_span(r['tikf_commanded']['fit_pct']['mean'] for r in rows)} |")
+        for side in d["data"].get("instruments") or [d["data"]["arm"]]:
+            cells = []
+            for comp, unit in (("position", "mm"), ("orientation", "deg"), ("jaw", "deg")):
+                parts = [r["instruments"][side].get(comp) for r in rows]
+                if not all(parts):
+                    cells.append("– | – | – | –" if comp != "position" else "– | – | – | – | –")
+                    continue
+                t = [p["tikf"] for p in parts]
+                cov = [None if x.get("coverage_2sigma") is None else 100 * x["coverage_2sigma"] for x in t]
+                fit = f"{_span(x['fit_pct']['mean'] for x in t)} | " if comp == "position" else ""
+                cells.append(f"{fit}{_span(x[f'rmse_{unit}'] for x in t)} | "
+                             f"{_span(p['ratios']['tikf_rmse_over_zoh'] for p in parts)} | "
+                             f"{_span(p['ratios']['tikf_rmse_over_dr'] for p in parts)} | {_span(cov)}")
+            lines.append(f"| {d['data']['task']} | {side} | {d['profile']} | {d['conditions_set']} | "
+                         + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def cmd_results(args) -> int:
-    """Every task × arm × profile × condition set: one reproduce each (models identified once per task and arm),
-    and ``summary.md`` with an overview table and a table per run (``--reuse``: runs already in ``--out`` with the
-    same seeds and phases are read, not run again)."""
+    """Every task × profile × condition set, every instrument of ``--arm``: one reproduce each (models identified
+    once per task), and ``summary.md`` with an overview table and the tables of every run (``--reuse``: runs already
+    in ``--out`` with the same seeds and phases are read, not run again)."""
     from tikf.data.jigsaws import load_dataset
 
     _check(args)
@@ -162,23 +235,26 @@ def cmd_results(args) -> int:
             print(f"tikf: skipped a bad file: {err}", file=sys.stderr)
         if not res.trials:
             raise TikfError(f"--data {args.data}: no usable {task} trials")
-        for arm in args.arms.split(","):
-            args.arm = arm
-            models = info = None
-            for profile in args.profiles.split(","):
-                for conditions in args.conditions.split(","):
-                    where = out / f"{task}-{arm}" / f"{profile}-{conditions}"
-                    doc = _reused(where, args) if args.reuse else None
-                    if doc is None:
-                        if models is None:
-                            models, info = models_for(res.trials, arm, args.family)
-                        doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
-                    docs.append(doc)
-                    parts += [f"\n## {task}, PSM {arm}, {profile} profile, {conditions} ({len(res.trials)} trials, "
-                              f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
-                              f"`{where}/reproduce.json`)\n", summary_table(doc)]
-                    print(f"tikf results: {task} {arm} {profile} {conditions}: {doc['seconds']:.0f} s",
-                          file=sys.stderr, flush=True)
+        models = info = None
+        for profile in args.profiles.split(","):
+            for conditions in args.conditions.split(","):
+                where = out / task / f"{profile}-{conditions}"
+                doc = _reused(where, args) if args.reuse else None
+                if doc is None:
+                    if models is None:
+                        models, info = models_for(res.trials, args.arm, args.family)
+                    doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
+                docs.append(doc)
+                parts.append(f"\n## {task}, {profile} profile, {conditions} ({len(res.trials)} trials, "
+                             f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
+                             f"`{where}/reproduce.json`)\n")
+                for side in doc["data"]["instruments"]:
+                    parts += [f"\n### PSM {side}: position\n", summary_table(doc, side)]
+                    table = pose_table(doc, side)
+                    if table:
+                        parts += [f"\n### PSM {side}: orientation and jaw (`paper` is a position filter)\n", table]
+                print(f"tikf results: {task} {profile} {conditions}: {doc['seconds']:.0f} s", file=sys.stderr,
+                      flush=True)
     head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
             f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
             f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
@@ -195,7 +271,8 @@ def _reused(where: Path, args) -> dict | None:
     except (OSError, ValueError):
         return None
     same = all(doc.get(k) == getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase"))
-    return doc if same and doc.get("model", {}).get("family") == args.family else None
+    return doc if same and doc.get("model", {}).get("family") == args.family and \
+        doc.get("data", {}).get("arm") == args.arm else None
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
@@ -218,7 +295,7 @@ def add_reproduce_commands(sub) -> None:
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
                        "paper, zoh and the dead reckoner under network conditions, on identical draws",
                        formatter_class=Help)
-    add_data_flags(r)
+    add_data_flags(r, arms=("right", "left", "both"), arm="both")
     r.add_argument("--model", metavar="MODEL.json", help="model to use (default: identify leave-one-user-out)")
     r.add_argument("--conditions", default="table1",
                    help="table1 | table1-wan | bursty | FILE.json (a JSON list of conditions)")
@@ -234,7 +311,8 @@ def add_reproduce_commands(sub) -> None:
                        "summary (the README's results)", formatter_class=Help)
     s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root")
     s.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all three)")
-    s.add_argument("--arms", default="right,left", help="comma-separated (default: right,left)")
+    s.add_argument("--arm", default="both", choices=("right", "left", "both"), help="the instruments to estimate "
+                   "(both: every instrument the data has, in one evaluation on the same draws)")
     s.add_argument("--profiles", default="paper,two-way", help="comma-separated (default: paper,two-way)")
     s.add_argument("--conditions", default="table1,table1-wan", help="comma-separated condition sets")
     _evaluation_flags(s)
@@ -242,4 +320,4 @@ def add_reproduce_commands(sub) -> None:
                    "summary.md")
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
-    s.set_defaults(func=cmd_results, arm="right")
+    s.set_defaults(func=cmd_results)

@@ -332,7 +332,7 @@ def loo_models(trials, arm: str = "right", family: str | None = "arx", inputs=No
 
 
 def loo_full_models(trials, arms=("right", "left"), family: str | None = "ss", inputs=None,
-                    orders: dict | None = None, orientation: str = "frame", jaw: str = "monotone",
+                    orders: dict | None = None, orientation: str = "frame", jaw: str = "dynamic",
                     horizon_ticks: int = HORIZON_TICKS, pose: str = "auto") -> dict[str, Model]:
     """Leave-one-user-out ``tikf.model/2`` models: ``{user: Model fitted on all other users' trials}``.
 
