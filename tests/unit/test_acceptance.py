@@ -98,3 +98,62 @@ def test_paper_filter_follows_table1_trend(algorithm1):
         assert spearmanr(paper_table, fit).statistic > 0.6
     else:
         assert np.all(fit[1:] < 95.0)
+
+
+TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
+POSE_LIMITS = {"position": (0.5, 0.8), "orientation": (0.5, 0.8), "jaw": (0.6, 0.8)}  # tikf now / zoh, / dr
+
+
+@pytest.fixture(scope="module", params=[(t, c) for t in TASKS for c in ("table1", "table1-wan")],
+                ids=lambda p: f"{p[0]}-{p[1]}")
+def whole_instrument(request):
+    """Every task, both instruments, the two-way profile, each condition set: position, orientation and jaw of both
+    instruments in one evaluation on the same draws, models (position ss, orientation frame, jaw dynamic) identified
+    leave-one-user-out."""
+    task, conditions = request.param
+    if not (DATA / task).is_dir():
+        pytest.skip(f"real JIGSAWS {task} data not found at {DATA} (see README: getting the data)")
+    from tikf.data.jigsaws import load_dataset
+
+    trials = load_dataset(DATA, task=task).trials
+    models = _whole_models(task, trials)
+    ev = evaluate(lambda t: models[t.user], trials, load_conditions(conditions), n_seeds=SEEDS, base_seed=0,
+                  profile="two-way")
+    assert ev.sides == ("right", "left")
+    return task, conditions, ev.summary()
+
+
+_MODELS: dict = {}
+
+
+def _whole_models(task, trials):
+    """The leave-one-user-out models of a task, identified once for both condition sets."""
+    from tikf.sysid import loo_full_models
+
+    if task not in _MODELS:
+        _MODELS[task] = loo_full_models(trials, arms=("right", "left"), family="ss")
+    return _MODELS[task]
+
+
+@pytest.mark.parametrize("component", ["position", "orientation", "jaw"])
+def test_whole_instrument_now_beats_both_baselines(whole_instrument, component):
+    """Two-way, every lossy condition, both instruments, every task: tikf's ``now`` RMSE is at most 0.5 × zoh's and
+    0.8 × dr's for position and orientation, and 0.6 × zoh's and 0.8 × dr's for the jaw."""
+    task, conditions, rows = whole_instrument
+    to_zoh, to_dr = POSE_LIMITS[component]
+    for row in _lossy(rows):
+        for side in ("right", "left"):
+            r = row["instruments"][side][component]["ratios"]
+            assert r["tikf_rmse_over_zoh"] <= to_zoh and r["tikf_rmse_over_dr"] <= to_dr, \
+                (task, conditions, side, component, row["condition"], r)
+
+
+@pytest.mark.parametrize("component", ["position", "orientation", "jaw"])
+def test_whole_instrument_spread_is_calibrated(whole_instrument, component):
+    """Two-way, every lossy condition, both instruments, every task: the ±2σ band of ``now`` holds 90–99 % of the
+    per-axis errors (orientation: per tangent axis) for position, orientation and jaw."""
+    task, conditions, rows = whole_instrument
+    for row in _lossy(rows):
+        for side in ("right", "left"):
+            cov = row["instruments"][side][component]["tikf"]["coverage_2sigma"]
+            assert 0.90 <= cov <= 0.99, (task, conditions, side, component, row["condition"], cov)

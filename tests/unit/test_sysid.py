@@ -480,7 +480,7 @@ def test_loo_full_models_never_see_the_held_out_user():
         assert m.sides == ("right", "left") and not held & set(m.training_trials)
         assert m.position("right") == pos[user] and m.extra["held_out_user"] == user
         assert {m.instrument(s).orientation.family for s in m.sides} == {"frame"}
-        assert {m.instrument(s).jaw.family for s in m.sides} == {"monotone"}
+        assert {m.instrument(s).jaw.family for s in m.sides} == {"dynamic"}
     with pytest.raises(ConfigError, match="arms"):
         sysid.loo_full_models(trials, arms=("middle",))
 
