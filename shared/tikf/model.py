@@ -229,13 +229,17 @@ class JawMap(_Map):
     ``dynamic``: the jaw follows the grip a few ticks late, so the map is one piecewise-linear f_l per lag l
     (``lag_jaw_rad``, flat beyond the knots) and ``jaw_rad`` their sum f (the response to a grip held still):
     ``ĵ(m) = jaw_a + ũ(m) − ũ(a) + κ(m − a) Δo(a)`` with ``ũ(s) = Σ_l f_l(grip(s − l))``, the offset o = jaw − ũ
-    carried on with its velocity Δo decaying as an AR(1) of coefficient ``offset_ar`` (κ(h) = Σ_{l=1..h} ρˡ)."""
+    carried on with its velocity Δo decaying as an AR(1) of coefficient ``offset_ar`` (κ(h) = Σ_{l=1..h} ρˡ).
+    Every prediction is clipped to the jaw's mechanical range ``jaw_range_rad`` (the training data's extremes): a
+    grip that closes and opens again while the jaw does not follow (the master's grip flicked, the jaw wide open)
+    otherwise anchors predictions beyond what the jaw can reach."""
 
     family: Literal["affine", "monotone", "dynamic"]
     grip_rad: list[float] = Field(min_length=2)  # knots: the master's grip angle, strictly increasing
     jaw_rad: list[float]  # f at the knots
     lag_jaw_rad: list[list[float]] = []  # dynamic: f_l at the knots, lag l = 0, 1, …
     offset_ar: float = Field(0.0, ge=-0.99, le=0.99, allow_inf_nan=False)  # dynamic: ρ of the offset's increments
+    jaw_range_rad: list[float] = []  # [lo, hi]: the jaw's mechanical range (predictions are clipped to it); [] none
 
     @field_validator("grip_rad", "jaw_rad")
     @classmethod
@@ -248,6 +252,9 @@ class JawMap(_Map):
 
     @model_validator(mode="after")
     def _values(self):
+        r = self.jaw_range_rad
+        if r and (len(r) != 2 or not np.all(np.isfinite(r)) or not r[0] < r[1]):
+            raise ValueError(f"jaw_range_rad must be [lo, hi] with lo < hi, finite, or empty; got {r}")
         n = len(self.grip_rad)
         if len(self.jaw_rad) != n:
             raise ValueError(f"jaw_rad has {len(self.jaw_rad)} values for {n} knots in grip_rad")
@@ -287,10 +294,15 @@ class JawMap(_Map):
             out += np.interp(shifted, self.grip_rad, vals)
         return out
 
+    def clip(self, jaw) -> np.ndarray:
+        """``jaw`` within the mechanical range (unchanged without one)."""
+        j = np.asarray(jaw, dtype=np.float64)
+        return np.clip(j, *self.jaw_range_rad) if self.jaw_range_rad else j
+
     def predict(self, grip_m, grip_a, jaw_a) -> np.ndarray:
         """The jaw (rad) under master grip ``grip_m``, anchored at grip ``grip_a`` in force when it was ``jaw_a``,
-        through the static map."""
-        return np.asarray(jaw_a, dtype=np.float64) + self.f(grip_m) - self.f(grip_a)
+        through the static map, within the mechanical range."""
+        return self.clip(np.asarray(jaw_a, dtype=np.float64) + self.f(grip_m) - self.f(grip_a))
 
     def predict_series(self, grip, jaw, h: int) -> np.ndarray:
         """ĵ(k) for k = h … N−1 from anchors k − h of one recorded series, as the estimator predicts: through ũ and,
@@ -303,7 +315,7 @@ class JawMap(_Map):
             do = np.concatenate([[0.0], np.diff(o)])[:-h]
             rho = self.offset_ar
             pred = pred + rho * (1.0 - rho**h) / (1.0 - rho) * do
-        return pred
+        return self.clip(pred)
 
 
 class InstrumentModel(BaseModel):

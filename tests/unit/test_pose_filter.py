@@ -32,7 +32,8 @@ def _maps(lags=3, rho=0.4, family="frame"):
     rot = NS(family=family, F=F, E=Rotation.from_euler("z", 40, degrees=True).as_matrix(), q_rad2_per_tick=2e-6,
              r_rad2=1e-6)
     jaw = NS(family="monotone", grip_rad=list(KNOTS), jaw_rad=list(np.sum(lag, axis=0)),
-             lag_jaw_rad=[list(v) for v in lag], offset_ar=rho, q_rad2_per_tick=3e-5, r_rad2=2e-5)
+             lag_jaw_rad=[list(v) for v in lag], offset_ar=rho, q_rad2_per_tick=3e-5, r_rad2=2e-5,
+             jaw_range_rad=[-0.8, 0.3])
     return rot, jaw
 
 
@@ -132,7 +133,8 @@ def _reference(kin, run, H, rot, jaw, memory):
                 phi = pose.log(Rbar.T @ hyp[m])
                 cov += w[m] * (np.outer(phi, phi) + (rot.r_rad2 + rot.q_rad2_per_tick * max(m - ac, 0)) * np.eye(3))
             kap = lambda h: 0.0 if h <= 0 else jaw.offset_ar * (1 - jaw.offset_ar**h) / (1 - jaw.offset_ar)  # noqa
-            jh = {m: jw[i][ac] - u(i, ac) + u(i, m) + kap(m - ac) * dvel[i] for m in w}
+            lo_j, hi_j = jaw.jaw_range_rad
+            jh = {m: np.clip(jw[i][ac] - u(i, ac) + u(i, m) + kap(m - ac) * dvel[i], lo_j, hi_j) for m in w}
             jm = sum(w[m] * jh[m] for m in w)
             jv = sum(w[m] * (jaw.r_rad2 + jaw.q_rad2_per_tick * max(m - ac, 0) + (jh[m] - jm) ** 2) for m in w)
             pub[k].append((qbar, np.diag(cov), jm, jv))
@@ -145,10 +147,10 @@ def _reference(kin, run, H, rot, jaw, memory):
             o[PK.O_ZOH_Q:PK.O_ZOH_Q + 4] = q(Rp[i][ac])
             o[PK.O_DR_Q:PK.O_DR_Q + 4] = q(F @ Rm[i][k] @ Rm[i][aj].T @ F.T @ Rp[i][ac])
             o[PK.O_JAW], o[PK.O_JAW_VAR] = jm, np.exp(log_lam[i, 1]) * jv
-            o[PK.O_JAW_CMD] = jw[i][ac] - u(i, ac) + u(i, k) + kap(k - ac) * dvel[i]
+            o[PK.O_JAW_CMD] = np.clip(jw[i][ac] - u(i, ac) + u(i, k) + kap(k - ac) * dvel[i], lo_j, hi_j)
             o[PK.O_JAW_CMD_VAR] = jaw.r_rad2 + jaw.q_rad2_per_tick * (k - ac)
             o[PK.O_JAW_ZOH] = jw[i][ac]
-            o[PK.O_JAW_DR] = jw[i][ac] + f0(i, k) - f0(i, aj)
+            o[PK.O_JAW_DR] = np.clip(jw[i][ac] + f0(i, k) - f0(i, aj), lo_j, hi_j)
     return out
 
 
@@ -156,7 +158,8 @@ def _reference(kin, run, H, rot, jaw, memory):
                                   Condition(delay_ms=5, jitter_ms=4, loss=0.2, reorder=0.1)])
 def test_pose_mixture_matches_a_plain_python_reference(cond):
     """Both instruments, both links impaired: at every tick the orientation (quaternion mean of the hypotheses, its
-    tangent covariance, calibrated), the jaw (lagged maps, offset velocity, calibrated variance), commanded, zoh and
+    tangent covariance, calibrated), the jaw (lagged maps, offset velocity, the mechanical range, calibrated variance),
+    commanded, zoh and
     dr equal a numpy/scipy reference with the forward law learnt in plain Python — to 1e-9."""
     kin = _trial()
     run = simulate(len(kin), DT_NS, cond, (5, 6), profile="two-way")

@@ -513,6 +513,8 @@ class PoseArrays:
                 self.par[i, [PS.P_JAW, PS.P_KNOTS, PS.P_FLAT, PS.P_QJ, PS.P_RJ, PS.P_LAGS, PS.P_RHO]] = \
                     1.0, n, 0.0 if jaw.family == "affine" else 1.0, jaw.q_rad2_per_tick, jaw.r_rad2, len(lags), \
                     getattr(jaw, "offset_ar", 0.0)
+                rng = list(getattr(jaw, "jaw_range_rad", None) or [-np.inf, np.inf])
+                self.par[i, [PS.P_JLO, PS.P_JHI]] = rng
                 self.knots[i, :n] = jaw.grip_rad
                 self.knots[i, n:] = self.knots[i, n - 1]
                 for r, v in enumerate([jaw.jaw_rad, *lags]):

@@ -9,7 +9,7 @@ f = Σ_l f_l the static map — the jaw's response to a grip held still):
 
     R̂(m) = F · Rm(m) · Rm(c*)ᵀ · Fᵀ · Rp*        (anchored families; ``fixed``: R̂(m) = F · Rm(m) · E)
     ĵ(m) = j* + ũ(m) − ũ(c*),   ũ(s) = Σ_l f_l(g(s − l))   (one lag: a static map)
-    each with a variance per tangent axis / of the jaw  v(m) = r + q · (m − c*)
+    each with a variance per tangent axis / of the jaw  v(m) = r + q · (m − c*); ĵ(m) within the jaw's range
 
 and ``now`` is the mixture over the command in force, weighted by w_m = P(c_k = m) from the forward law G learnt
 from the echoes (:func:`tikf.filters.twoway.in_force_weights`, the same law and weights as the position):
@@ -56,9 +56,10 @@ ROW = 10  # a row's values per instrument as the kernels read them: 9 rotation (
 SLOT = 6  # a ring slot per instrument: a master's P = q_F ⊗ q(Rm), its grip g and ũ = Σ_l f_l(g(· − l)); the
 # anchor's: q(Rp), its jaw and the jaw offset's velocity Δo (per command)
 # the parameters of each instrument's maps, ``par`` (I × NPAR)
-P_ROT, P_FIXED, P_QR, P_RR, P_JAW, P_KNOTS, P_FLAT, P_QJ, P_RJ, P_LAGS, P_RHO = range(11)  # knots K, lags L
+P_ROT, P_FIXED, P_QR, P_RR, P_JAW, P_KNOTS, P_FLAT, P_QJ, P_RJ, P_LAGS, P_RHO, P_JLO, P_JHI = range(13)  # K, L knots
+# and lags; the jaw's mechanical range [P_JLO, P_JHI] (±inf: none)
 # the jaw map's values ``vals`` (I × (1 + L) × K): row 0 the static map f at the knots, row 1 + l the map f_l of lag l
-NPAR = 11
+NPAR = 13
 OFFSET_GAP = 3  # the jaw offset's velocity is measured between anchors at most this many commands apart
 # the outputs of each instrument per tick, ``out`` (I × OUT)
 O_NOW_Q, O_NOW_COV, O_CMD_Q, O_CMD_COV, O_ZOH_Q, O_DR_Q = 0, 4, 13, 17, 26, 30
@@ -435,6 +436,12 @@ def _orientation(i, lo, n, w, qfe, par, mr, fl, ps, an, am, aj, k, cal, pub, qs,
 
 
 @njit(cache=True, inline="always")
+def _within(x, lo, hi):
+    """x clipped to the jaw's mechanical range."""
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@njit(cache=True, inline="always")
 def _kappa(rho, h):
     """Σ_{l=1..h} ρˡ = ρ (1 − ρʰ) / (1 − ρ): how much of the offset's velocity the next h commands carry."""
     if h <= 0 or rho == 0.0:
@@ -450,15 +457,17 @@ def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out
     H = mr.shape[0]
     ac = ps[PS_AC]
     d0 = an[i, 4] - am[i, 5]  # ĵ(m) = j* + ũ(m) − ũ(c*) + κ(m − c*) Δo: the ring holds ũ
-    rho = par[i, P_RHO]
+    rho, jlo, jhi = par[i, P_RHO], par[i, P_JLO], par[i, P_JHI]
     mean = 0.0
     for e in range(n):
         if w[e] >= W_MIN:
-            mean += w[e] * (d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5])
+            mean += w[e] * _within(d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5],
+                                   jlo, jhi)
     var = 0.0
     for e in range(n):
         if w[e] >= W_MIN:
-            d = d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5] - mean
+            d = _within(d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5], jlo,
+                        jhi) - mean
             h = lo + e - ac
             var += w[e] * (par[i, P_RJ] + par[i, P_QJ] * (h if h > 0 else 0) + d * d)
     s = k % H
@@ -468,12 +477,12 @@ def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out
     out[i, O_JAW_VAR] = var * np.exp(cal[i, 2])
     fk = master_at(mr, fl, k, k, am, i)[5]
     h = k - ac
-    out[i, O_JAW_CMD] = d0 + fk + _kappa(rho, h) * an[i, 5]
+    out[i, O_JAW_CMD] = _within(d0 + fk + _kappa(rho, h) * an[i, 5], jlo, jhi)
     out[i, O_JAW_CMD_VAR] = par[i, P_RJ] + par[i, P_QJ] * (h if h > 0 else 0)
     out[i, O_JAW_ZOH] = an[i, 4]
     # dr through the static map (as the position's dr goes through the model's static gain, without dynamics)
-    out[i, O_JAW_DR] = an[i, 4] + jaw_map(par, knots, vals, i, 0, master_at(mr, fl, k, k, am, i)[4]) - \
-        jaw_map(par, knots, vals, i, 0, aj[i, 4])
+    out[i, O_JAW_DR] = _within(an[i, 4] + jaw_map(par, knots, vals, i, 0, master_at(mr, fl, k, k, am, i)[4]) -
+                               jaw_map(par, knots, vals, i, 0, aj[i, 4]), jlo, jhi)
 
 
 @njit(cache=True)

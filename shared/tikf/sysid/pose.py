@@ -25,6 +25,8 @@ intercept per trial, i.e. on the per-trial demeaned data, so that per-trial jaw 
               offset o = jaw − ũ's increments, by least squares on the training data
 ``hold``      ĵ = jaw_a (the reference)
 
+Every jaw map carries the jaw's mechanical range (the training jaw's extremes): its predictions are clipped to it.
+
 The exported family of each is the one with the best residual at ``horizon_ticks`` (default 5). Its variance
 ``r + q·h`` (rad², per tangent axis for orientation) is the non-negative least-squares line through the mean squared
 error (per axis) of its anchored predictions on the training data at h = 1 … 12; r is floored.
@@ -253,19 +255,22 @@ def fit_jaw_dynamic(train: list[Track], n_knots: int = JAW_KNOTS, lags: int = JA
 
 
 def jaw_map(family: str, knots: np.ndarray, values: np.ndarray, h: int = HORIZON_TICKS, q: float = 0.0,
-            r: float = JAW_R_FLOOR, residual_deg: dict | None = None, **dynamic) -> JawMap:
-    """The validated map (monotone values made exactly nondecreasing against rounding; ``dynamic`` carries
-    ``lag_jaw_rad`` and ``offset_ar``)."""
+            r: float = JAW_R_FLOOR, residual_deg: dict | None = None, **extra) -> JawMap:
+    """The validated map (monotone values made exactly nondecreasing against rounding; ``extra``: the mechanical
+    range, and for ``dynamic`` ``lag_jaw_rad`` and ``offset_ar``)."""
     values = np.maximum.accumulate(values) if family == "monotone" else values
     return JawMap(family=family, grip_rad=np.asarray(knots).tolist(), jaw_rad=np.asarray(values).tolist(),
-                  q_rad2_per_tick=q, r_rad2=r, horizon_ticks=h, residual_deg=residual_deg or {}, **dynamic)
+                  q_rad2_per_tick=q, r_rad2=r, horizon_ticks=h, residual_deg=residual_deg or {}, **extra)
 
 
 def _fit_jaw_map(train: list[Track], family: str, h: int = HORIZON_TICKS) -> JawMap:
+    """The map of ``family`` fitted on ``train``, with the jaw's mechanical range (its extremes there)."""
+    jaw = np.concatenate([t.jaw for t in train])
+    rng = [float(jaw.min()), float(jaw.max())] if np.ptp(jaw) > 0 else []
     if family == "dynamic":
         d = fit_jaw_dynamic(train)
-        return jaw_map(family, d.pop("grip_rad"), d.pop("jaw_rad"), h, **d)
-    return jaw_map(family, *fit_jaw_shape(train, family), h)
+        return jaw_map(family, d.pop("grip_rad"), d.pop("jaw_rad"), h, jaw_range_rad=rng, **d)
+    return jaw_map(family, *fit_jaw_shape(train, family), h, jaw_range_rad=rng)
 
 
 def jaw_predict(jmap: JawMap | None, t: Track, h: int) -> np.ndarray:
