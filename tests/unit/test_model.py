@@ -121,6 +121,14 @@ def _bad(doc: dict, what: str) -> dict:
         right["position"]["rate_hz"] = 60.0
     elif what == "position arm":
         right["position"]["outputs"] = [f"psm_left.pos.{a}" for a in "xyz"]
+    elif what == "lags missing":
+        right["jaw"]["family"] = "dynamic"
+    elif what == "lags sum":
+        right["jaw"].update(family="dynamic", lag_jaw_rad=[[0.0, 0.0, 0.0, 0.0], [-1.0, -1.0, -0.4, 0.3]])
+    elif what == "lags static":
+        right["jaw"]["lag_jaw_rad"] = [[-1.0, -1.0, -0.4, 0.2]]
+    elif what == "range":
+        right["jaw"]["jaw_range_rad"] = [0.5, -0.5]
     elif what == "none":
         doc["instruments"] = {}
     elif what == "schema":
@@ -141,6 +149,10 @@ def _bad(doc: dict, what: str) -> dict:
     ("key", "instruments: key 'left' holds the instrument of arm 'right'"),
     ("rate", "instruments.right.position.rate_hz is 60 Hz"),
     ("position arm", "instruments.right: position: outputs"),
+    ("lags missing", "instruments.right.jaw: lag_jaw_rad needs 1 to 16 maps for family 'dynamic'"),
+    ("lags sum", "instruments.right.jaw: jaw_rad must be the sum of the lag maps"),
+    ("lags static", "instruments.right.jaw: lag_jaw_rad and offset_ar belong to family 'dynamic'"),
+    ("range", "instruments.right.jaw: jaw_range_rad must be [lo, hi] with lo < hi"),
     ("none", "instruments: at least one instrument"),
     ("schema", "re-run `tikf sysid`"),
 ])
@@ -153,6 +165,25 @@ def test_bad_v2_files_name_the_field(tmp_path, what, needle):
         Model.load(path)
     msg = str(e.value)
     assert msg.startswith(str(path)) and needle in msg and "\n" not in msg, msg
+
+
+def test_dynamic_jaw_map_filters_the_grip_and_clips_to_its_range():
+    """A dynamic jaw map is the sum of its lag maps (ũ(s) = Σ_l f_l(g(s − l)), the series' first grip before it),
+    its h-step prediction carries the offset's velocity by ρ(1 − ρʰ)/(1 − ρ), and every prediction stays within the
+    mechanical range."""
+    knots, f0, f1 = [-1.0, 0.0, 1.0], [-0.6, 0.0, 0.3], [-0.4, 0.0, 0.2]
+    jm = JawMap(family="dynamic", grip_rad=knots, jaw_rad=list(np.add(f0, f1)), lag_jaw_rad=[f0, f1], offset_ar=0.5,
+                jaw_range_rad=[-0.9, 0.4], q_rad2_per_tick=0.0, r_rad2=1e-6, horizon_ticks=1)
+    g = np.array([-1.0, 0.0, 1.0, 1.0, -1.0])
+    u = jm.filtered(g)
+    want = np.interp(g, knots, f0) + np.interp(np.concatenate([g[:1], g[:-1]]), knots, f1)
+    np.testing.assert_allclose(u, want)
+    jaw = np.array([-0.5, -0.2, 0.1, 0.35, -0.3])
+    p = jm.predict_series(g, jaw, 2)
+    o = jaw - u
+    do = np.concatenate([[0.0], np.diff(o)])[:-2]
+    np.testing.assert_allclose(p, np.clip(jaw[:-2] + u[2:] - u[:-2] + 0.5 * 0.75 / 0.5 * do, -0.9, 0.4))
+    assert np.all((p >= -0.9) & (p <= 0.4)) and jm.predict(5.0, -1.0, 0.3) == 0.4
 
 
 def test_orientation_predict_recovers_a_fixed_rotation_chain():
