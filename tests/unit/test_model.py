@@ -93,46 +93,37 @@ def test_state_space_load_points_v2_files_to_the_v2_reader(tmp_path):
         StateSpaceModel.load(path)
 
 
+def _left_as_right(doc: dict) -> None:
+    doc["instruments"]["left"]["arm"] = "right"
+    doc["instruments"]["left"]["position"]["outputs"] = [f"psm_right.pos.{a}" for a in "xyz"]
+
+
+# each fault: what it does to a model document (r: the right instrument, d: the document)
+_FAULTS = {
+    "F scaled": lambda d, r: r["orientation"].update(F=(1.01 * np.asarray(r["orientation"]["F"])).tolist()),
+    "F reflection": lambda d, r: r["orientation"].update(F=np.diag([1.0, 1.0, -1.0]).tolist()),
+    "E NaN": lambda d, r: r["orientation"]["E"][1].__setitem__(2, float("nan")),
+    "world F": lambda d, r: d["instruments"]["left"]["orientation"].update(F=_rot(0, 0, 5)),
+    "knots": lambda d, r: r["jaw"].update(grip_rad=[-1.0, 0.0, -0.5, 0.5]),
+    "not monotone": lambda d, r: r["jaw"].update(jaw_rad=[-1.0, -0.4, -1.0, 0.2]),
+    "jaw length": lambda d, r: r["jaw"].update(jaw_rad=[-1.0, 0.2]),
+    "r zero": lambda d, r: r["jaw"].update(r_rad2=0.0),
+    "q negative": lambda d, r: r["orientation"].update(q_rad2_per_tick=-1e-6),
+    "key": lambda d, r: _left_as_right(d),
+    "rate": lambda d, r: r["position"].update(rate_hz=60.0),
+    "position arm": lambda d, r: r["position"].update(outputs=[f"psm_left.pos.{a}" for a in "xyz"]),
+    "lags missing": lambda d, r: r["jaw"].update(family="dynamic"),
+    "lags sum": lambda d, r: r["jaw"].update(family="dynamic", lag_jaw_rad=[[0.0] * 4, [-1.0, -1.0, -0.4, 0.3]]),
+    "lags static": lambda d, r: r["jaw"].update(lag_jaw_rad=[[-1.0, -1.0, -0.4, 0.2]]),
+    "range": lambda d, r: r["jaw"].update(jaw_range_rad=[0.5, -0.5]),
+    "none": lambda d, r: d.update(instruments={}),
+    "schema": lambda d, r: d.update(schema="tikf.model/3"),
+}
+
+
 def _bad(doc: dict, what: str) -> dict:
     """``doc`` with one fault injected (``what`` names it)."""
-    right = doc["instruments"]["right"]
-    if what == "F scaled":
-        right["orientation"]["F"] = (1.01 * np.asarray(right["orientation"]["F"])).tolist()
-    elif what == "F reflection":
-        right["orientation"]["F"] = np.diag([1.0, 1.0, -1.0]).tolist()
-    elif what == "E NaN":
-        right["orientation"]["E"][1][2] = float("nan")
-    elif what == "world F":
-        doc["instruments"]["left"]["orientation"]["F"] = _rot(0, 0, 5)
-    elif what == "knots":
-        right["jaw"]["grip_rad"] = [-1.0, 0.0, -0.5, 0.5]
-    elif what == "not monotone":
-        right["jaw"]["jaw_rad"] = [-1.0, -0.4, -1.0, 0.2]
-    elif what == "jaw length":
-        right["jaw"]["jaw_rad"] = [-1.0, 0.2]
-    elif what == "r zero":
-        right["jaw"]["r_rad2"] = 0.0
-    elif what == "q negative":
-        right["orientation"]["q_rad2_per_tick"] = -1e-6
-    elif what == "key":
-        doc["instruments"]["left"]["arm"] = "right"
-        doc["instruments"]["left"]["position"]["outputs"] = [f"psm_right.pos.{a}" for a in "xyz"]
-    elif what == "rate":
-        right["position"]["rate_hz"] = 60.0
-    elif what == "position arm":
-        right["position"]["outputs"] = [f"psm_left.pos.{a}" for a in "xyz"]
-    elif what == "lags missing":
-        right["jaw"]["family"] = "dynamic"
-    elif what == "lags sum":
-        right["jaw"].update(family="dynamic", lag_jaw_rad=[[0.0, 0.0, 0.0, 0.0], [-1.0, -1.0, -0.4, 0.3]])
-    elif what == "lags static":
-        right["jaw"]["lag_jaw_rad"] = [[-1.0, -1.0, -0.4, 0.2]]
-    elif what == "range":
-        right["jaw"]["jaw_range_rad"] = [0.5, -0.5]
-    elif what == "none":
-        doc["instruments"] = {}
-    elif what == "schema":
-        doc["schema"] = "tikf.model/3"
+    _FAULTS[what](doc, doc["instruments"]["right"])
     return doc
 
 
