@@ -13,9 +13,9 @@ import math
 from typing import Annotated, ClassVar, Literal
 
 import msgpack
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-VERSION = 2
+VERSION = 3
 PREFIX = "tikf"
 
 # streams under tikf/<session>/ — the two-way loop: surgeon side (console, estimator), patient side (robot)
@@ -40,7 +40,7 @@ MAX_SAMPLE_TIME_NS = 10**15
 MIN_WALL_NS = 1_577_836_800 * 10**9
 MAX_WALL_NS = 4_102_444_800 * 10**9
 
-REASONS = ("too_large", "not_msgpack", "not_a_map", "version", "schema", "non_finite", "timestamp",
+REASONS = ("too_large", "not_msgpack", "not_a_map", "version", "schema", "non_finite", "timestamp", "rotation",
            "session", "duplicate", "stale", "future")
 
 
@@ -67,7 +67,7 @@ Session = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
     STREAM: ClassVar[str] = ""
-    v: Literal[2] = VERSION
+    v: Literal[3] = VERSION
     session: Session
 
 
@@ -114,13 +114,54 @@ NO_DATA = 2  # no trial running / no measurement yet
 
 
 Pos = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Cov3 = Annotated[list[Finite], Field(min_length=9, max_length=9)]  # a 3×3 covariance, row-major
+QUAT_NORM_TOL = 1e-6  # a quaternion further than this from unit norm is refused
+
+
+def _unit(q: list[float]) -> list[float]:
+    if abs(math.sqrt(sum(x * x for x in q)) - 1.0) > QUAT_NORM_TOL:
+        raise ValueError(f"quaternion of norm {math.sqrt(sum(x * x for x in q)):.9g}, not 1")
+    return q
+
+
+Quat = Annotated[list[Finite], Field(min_length=4, max_length=4), AfterValidator(_unit)]  # (w, x, y, z), unit
+
+
+class InstrumentEstimate(BaseModel):
+    """One instrument's estimates at a tick (the surgeon side): ``now`` — where it is, the commands sent since still
+    in flight — with its calibrated spread, ``commanded`` — where it will be once they are executed —, and what a
+    display would show without an estimator, ``zoh`` (the newest sample) and ``dr`` (it composed with the master's
+    motion since). Position in metres (variance m² per axis), orientation as a unit quaternion (w, x, y, z) with a
+    3×3 covariance on its tangent space (rad², row-major), jaw in radians (variance rad²); an instrument whose model
+    has no orientation or jaw map leaves those fields None."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    pos: Pos
+    var: Pos
+    commanded_pos: Pos
+    commanded_var: Pos
+    zoh_pos: Pos
+    dr_pos: Pos
+    quat: Quat | None = None
+    quat_cov: Cov3 | None = None
+    commanded_quat: Quat | None = None
+    commanded_quat_cov: Cov3 | None = None
+    zoh_quat: Quat | None = None
+    dr_quat: Quat | None = None
+    jaw: Finite | None = None
+    jaw_var: Finite | None = None
+    commanded_jaw: Finite | None = None
+    commanded_jaw_var: Finite | None = None
+    zoh_jaw: Finite | None = None
+    dr_jaw: Finite | None = None
+
+
+SIDES = ("right", "left")  # the instruments, in the order reports list them
 
 
 class Estimate(_Msg):
-    """The estimator's output for tick ``step`` (the surgeon side): ``pos`` — where the instrument is now (the
-    commands sent since still in flight) — and ``commanded_pos``, where it will be once they are executed; beside
-    them what a display would show without an estimator: ``zoh_pos`` (the newest sample) and ``dr_pos`` (it plus the
-    master's motion since)."""
+    """The estimator's output for tick ``step`` (the surgeon side): every instrument's estimates by side
+    (``right``/``left``, one or both)."""
 
     STREAM: ClassVar[str] = ESTIMATE
     seq: SeqNo  # tick counter
@@ -128,12 +169,7 @@ class Estimate(_Msg):
     sample_time_ns: SampleTime
     publish_time_ns: WallTime
     filter: Literal["tikf", "paper", "zoh"]
-    pos: Pos  # metres: now
-    var: Pos  # m²: its variance per axis (calibrated)
-    commanded_pos: Pos  # metres
-    commanded_var: Pos  # m²
-    zoh_pos: Pos  # metres
-    dr_pos: Pos  # metres
+    instruments: dict[Literal["right", "left"], InstrumentEstimate] = Field(min_length=1, max_length=2)
     age_ms: Finite  # age of the newest measurement at this tick
     flags: int = Field(0, ge=0)
     late_ns: int = Field(0, ge=-10**12, le=10**12)  # tick start minus its schedule
@@ -151,7 +187,7 @@ class TrialControl(_Msg):
     n_samples: int = Field(ge=1, lt=2**40)
     start_time_ns: WallTime  # wall-clock time at which sample 0 is (was) published
     publish_time_ns: WallTime
-    arm: Literal["left", "right"] = "right"
+    arm: Literal["left", "right", "both"] = "both"  # the instruments to estimate
     seed: int = 0
     source: str = ""
     run: int = Field(0, ge=0)  # increases with each trial of a --loop run
@@ -250,6 +286,8 @@ def decode(cls: type[_Msg], payload: bytes, session: str | None = None):
             raise WireError("non_finite", loc) from None
         if "time_ns" in loc and typ in ("greater_than_equal", "less_than_equal"):
             raise WireError("timestamp", f"{loc}: {err['msg']}") from None
+        if loc.endswith("quat") and typ == "value_error":  # a quaternion that is not a unit one
+            raise WireError("rotation", f"{loc}: {err['msg']}") from None
         raise WireError("schema", f"{loc}: {err['msg']}") from None
     if session is not None and msg.session != session:
         raise WireError("session", f"message of session {msg.session!r}")
