@@ -31,12 +31,18 @@ def ctl(event="start", n=100, rate=100.0, arm="right", trial="t1", run_=0, start
                              publish_time_ns=start, arm=arm, run=run_)
 
 
+def row(pos=None, arm="right", k=0) -> list[float]:
+    """38 values of both arms: identity rotations, grip 0.1 rad, ``pos`` (default truth_pos(k)) in ``arm``'s block."""
+    vals = [9.0, 9.0, 9.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1] * 2
+    sl = slice(0, 3) if arm == "left" else slice(19, 22)
+    vals[sl] = truth_pos(k) if pos is None else pos
+    return vals
+
+
 def psm(k, pub, pos=None, arm="right", cls=wire.Truth):
     """Sample k as ``cls``: the truth (default; the command in force is k, as on a perfect forward link), a PSM
     sample or a master sample."""
-    vals = [9.0] * 38
-    sl = slice(0, 3) if arm == "left" else slice(19, 22)
-    vals[sl] = truth_pos(k) if pos is None else pos
+    vals = row(pos, arm, k)
     common = dict(session=S, seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub)
     if cls is wire.MtmSample:
         return cls(**common, mtm=vals)
@@ -45,14 +51,16 @@ def psm(k, pub, pos=None, arm="right", cls=wire.Truth):
     return cls(**common, command_seq=k, psm=vals)
 
 
-def est(k, pos, flags=0, late_ns=0, trial="t1", var=(0.0,) * 3, zoh=None, pub_ns=None):
-    """The estimate of tick k: ``pos`` now and commanded, ``zoh`` (default: pos) as zoh and dr, published at
-    ``pub_ns`` (default: sample k's time on the T0 clock)."""
+def est(k, pos, flags=0, late_ns=0, trial="t1", var=(0.0,) * 3, zoh=None, pub_ns=None, side="right", **pose):
+    """The estimate of tick k of instrument ``side``: ``pos`` now and commanded, ``zoh`` (default: pos) as zoh and
+    dr, ``pose`` the orientation and jaw fields (default none), published at ``pub_ns`` (default: sample k's time on
+    the T0 clock)."""
     z = pos if zoh is None else zoh
+    ie = wire.InstrumentEstimate(pos=pos, var=list(var), commanded_pos=pos, commanded_var=list(var), zoh_pos=z,
+                                 dr_pos=z, **pose)
     return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS,
                          publish_time_ns=T0 + k * 10 * MS if pub_ns is None else pub_ns,
-                         filter="tikf", pos=pos, var=list(var), commanded_pos=pos, commanded_var=list(var), zoh_pos=z,
-                         dr_pos=z, age_ms=0.0, flags=flags, late_ns=late_ns, trial=trial)
+                         filter="tikf", instruments={side: ie}, age_ms=0.0, flags=flags, late_ns=late_ns, trial=trial)
 
 
 def pub(k):
@@ -64,7 +72,7 @@ def trial_core(n=100, offset=(0.0, 0.0, 0.0), arm="right", window_s=5.0, est_del
     core.on_control(ctl(n=n, arm=arm), T0)
     for k in range(n):
         core.on_truth(psm(k, pub(k), arm=arm), pub(k))
-        core.on_estimate(est(k, list(np.add(truth_pos(k), offset))), pub(k) + est_delay_ms * MS)
+        core.on_estimate(est(k, list(np.add(truth_pos(k), offset)), side=arm), pub(k) + est_delay_ms * MS)
     return core
 
 
@@ -107,6 +115,185 @@ def test_live_figures_agree_with_the_report():
 def test_left_arm_uses_the_first_three_psm_values():
     """With arm "left" the truth is taken from PSM values 0:3, so perfect left-arm estimates fit 100 %."""
     assert trial_core(arm="left").report()["accuracy"]["fit_percent"] == 100.0
+
+
+# --- both instruments: position, orientation, jaw ----------------------------------------------------------------
+def _two_arm_trial(n=120, seed=1, bad_left_rot=()):
+    """(rows, commanded rows, estimates) of a trial of both instruments: smooth rotations (blocks off orthonormal by
+    ~1e-6, as in the files), grips; estimates of both with noise, a tangent covariance and jaw variances; the left
+    one without orientation and jaw on every fifth tick; ``bad_left_rot``: ticks whose left rotation block is none."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    rows, cmds, ests = [], [], []
+    for k in range(n):
+        r, c = row(k=k), row(k=k)
+        for b in (19, 0):
+            base = Rotation.from_rotvec([0.3 * math.sin(k / 20 + b), 0.2 * math.cos(k / 15), 0.01 * k])
+            for vals, lag in ((r, 0), (c, 0.05)):
+                m = (base * Rotation.from_rotvec([lag, 0, 0])).as_matrix() + rng.normal(0, 1e-6, (3, 3))
+                vals[b + 3:b + 12] = m.reshape(9).tolist()
+                vals[b + 18] = 0.5 * math.sin(k / 9 + b) + (lag if vals is c else 0.0)
+                vals[b:b + 3] = (np.array(truth_pos(k)) + (b / 100 + lag)).tolist()
+        rows.append(r)
+        cmds.append(c)
+    good = [list(r) for r in rows]  # what the estimates are made from
+    for k in bad_left_rot:
+        rows[k][3:12] = [0.0] * 9 if k % 2 else (2 * np.eye(3)).reshape(9).tolist()
+    for k in range(n):
+        inst = {}
+        for b, side in ((19, "right"), (0, "left")):
+            def q_near(vals, sd, b=b):
+                rot = Rotation.from_matrix(np.reshape(vals[b + 3:b + 12], (3, 3))) * Rotation.from_rotvec(
+                    rng.normal(0, sd, 3))
+                x, y, z, w = rot.as_quat()
+                return list(np.array([w, x, y, z]) / np.linalg.norm([w, x, y, z]))
+
+            def p(vals, sd=0.002, b=b):
+                return (np.array(vals[b:b + 3]) + rng.normal(0, sd, 3)).tolist()
+
+            prev, now = good[max(0, k - 3)], good[k]
+            fields = dict(pos=p(now), var=[4e-6] * 3, commanded_pos=p(cmds[k]), commanded_var=[4e-6] * 3,
+                          zoh_pos=p(prev, 0.0), dr_pos=p(now, 0.004))
+            if not (side == "left" and k % 5 == 0):
+                cov = np.diag([1e-4, 4e-4, 2e-4]) + 2e-5
+                fields.update(quat=q_near(now, 0.015), quat_cov=cov.reshape(9).tolist(),
+                              commanded_quat=q_near(cmds[k], 0.02), commanded_quat_cov=(2 * cov).reshape(9).tolist(),
+                              zoh_quat=q_near(prev, 0.0), dr_quat=q_near(now, 0.03),
+                              jaw=now[b + 18] + rng.normal(0, 0.02), jaw_var=4e-4,
+                              commanded_jaw=cmds[k][b + 18] + rng.normal(0, 0.03), commanded_jaw_var=4e-4,
+                              zoh_jaw=prev[b + 18], dr_jaw=now[b + 18] + rng.normal(0, 0.05))
+            inst[side] = wire.InstrumentEstimate(**fields)
+        ests.append(wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub(k),
+                                  filter="tikf", instruments=inst, age_ms=5.0, trial="t1"))
+    return rows, cmds, ests
+
+
+def _feed_two_arm(rows, cmds, ests, count=None):
+    core = MonitorCore()
+    core.count = count
+    core.on_control(ctl(n=len(rows), arm="both"), T0)
+    for k, (r, c, e) in enumerate(zip(rows, cmds, ests, strict=True)):
+        truth = wire.Truth(session=S, seq=k, command_seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub(k),
+                           psm=r, psm_commanded=c)
+        for m in ((truth, e) if k % 3 else (e, truth)):  # either may come first
+            (core.on_truth if m is truth else core.on_estimate)(m, pub(k))
+    return core
+
+
+def _reference(rows, cmds, ests, side, skip=()):
+    """The figures of instrument ``side`` from tikf.metrics on the arrays of the messages (as tikf.evaluate scores)."""
+    from tikf import metrics as M
+    from tikf import pose
+
+    b = 19 if side == "right" else 0
+    truth = {"now": np.array(rows), "commanded": np.array(cmds)}
+    ie = [e.instruments[side] for e in ests]
+    out = {"position": {}, "orientation": {}, "jaw": {}}
+    for est, pf, vf, qf, cf, jf, jvf in (("now", "pos", "var", "quat", "quat_cov", "jaw", "jaw_var"),
+                                         ("commanded", "commanded_pos", "commanded_var", "commanded_quat",
+                                          "commanded_quat_cov", "commanded_jaw", "commanded_jaw_var"),
+                                         ("zoh", "zoh_pos", None, "zoh_quat", None, "zoh_jaw", None),
+                                         ("dr", "dr_pos", None, "dr_quat", None, "dr_jaw", None)):
+        T = truth["commanded" if est == "commanded" else "now"]
+        y, yhat = T[:, b:b + 3], np.array([getattr(i, pf) for i in ie])
+        rmse, mx = M.error_mm(y, yhat)
+        out["position"][est] = {"fit_percent": M.fit_percent(y, yhat), "rmse_mm": rmse, "max_mm": mx}
+        if vf:
+            out["position"][est]["coverage_2sigma"], out["position"][est]["nees"] = M.calibration(
+                y, yhat, np.array([getattr(i, vf) for i in ie]))
+        k = np.array([j for j, i in enumerate(ie)
+                      if getattr(i, qf) is not None and (j not in skip or est == "commanded")])
+        R = pose.project(T[k, b + 3:b + 12].reshape(-1, 3, 3))
+        q = np.array([getattr(ie[j], qf) for j in k])
+        rmse, mx = M.orientation_scores(R, q)
+        out["orientation"][est] = {"n": k.size, "rmse_deg": rmse, "max_deg": mx}
+        if cf:
+            C = np.array([getattr(ie[j], cf) for j in k]).reshape(-1, 3, 3)
+            out["orientation"][est]["coverage_2sigma"], out["orientation"][est]["nees"] = M.orientation_calibration(
+                R, q, C)
+        k = np.array([j for j, i in enumerate(ie) if getattr(i, jf) is not None])
+        yj, oj = T[k, b + 18], np.array([getattr(ie[j], jf) for j in k])
+        rmse, mx = M.scalar_scores(yj, oj, 180 / np.pi)
+        out["jaw"][est] = {"n": k.size, "rmse_deg": rmse, "max_deg": mx}
+        if jvf:
+            out["jaw"][est]["coverage_2sigma"], out["jaw"][est]["nees"] = M.calibration(
+                yj[:, None], oj[:, None], np.array([getattr(ie[j], jvf) for j in k])[:, None])
+    return out
+
+
+def _assert_figures(got: dict, want: dict, rel: float) -> None:
+    for comp, by_est in want.items():
+        for est, figs in by_est.items():
+            for key, v in figs.items():
+                assert got[comp][est][key] == pytest.approx(v, rel=rel, abs=1e-12), (comp, est, key)
+
+
+def test_every_instrument_and_component_equals_tikf_metrics():
+    """The report's instruments.<side>.{position,orientation,jaw}.<estimate> of a two-instrument trial (truth and
+    estimates in either order, the left one without orientation and jaw on some ticks) equal tikf.metrics on the
+    messages' arrays (orientation: the projected rotation blocks, geodesic degrees, coverage per tangent axis and
+    NEES), the live snapshot's running figures equal the report's, and ``accuracy`` stays the right instrument's."""
+    rows, cmds, ests = _two_arm_trial()
+    core = _feed_two_arm(rows, cmds, ests)
+    rep, snap = core.report(), core.snapshot(pub(120))
+    assert list(rep["instruments"]) == ["right", "left"] and rep["lead"] == "right"
+    for side in ("right", "left"):
+        want = _reference(rows, cmds, ests, side)
+        _assert_figures(rep["instruments"][side], want, 1e-9)
+        _assert_figures(snap["instruments"][side], want, 1e-7)
+        assert rep["instruments"][side]["position"]["now"]["n"] == 120
+    assert rep["instruments"]["left"]["orientation"]["now"]["n"] == 96
+    assert 0 < rep["instruments"]["right"]["orientation"]["now"]["coverage_2sigma"] < 1
+    right = rep["instruments"]["right"]["position"]
+    acc = rep["accuracy"]
+    assert (acc["fit_percent"], acc["rmse_mm"], acc["max_error_mm"], acc["coverage_2sigma"]) == pytest.approx(
+        (right["now"]["fit_percent"], right["now"]["rmse_mm"], right["now"]["max_mm"], right["now"]["coverage_2sigma"]))
+    assert acc["zoh"]["rmse_mm"] == pytest.approx(right["zoh"]["rmse_mm"]) and acc["aligned"] == 120
+    assert rep["samples"]["rejected_rotation_truth"] == {"right": 0, "left": 0}
+    assert json.loads(json.dumps(rep, allow_nan=False)) == rep
+
+
+def test_a_truth_row_whose_rotation_is_not_one_is_counted_and_its_orientation_not_scored():
+    """Truth rows whose left rotation block is no rotation (zeros, twice the identity) are counted
+    (rejected_rotation_truth, the service's counter by core.count) and their ticks' left orientation is not scored;
+    the position and jaw of those ticks, and the right instrument, are scored as usual; nothing raises."""
+    bad = (11, 12, 40)
+    rows, cmds, ests = _two_arm_trial(bad_left_rot=bad)
+    counted = []
+    rep = _feed_two_arm(rows, cmds, ests, counted.append).report()
+    assert rep["samples"]["rejected_rotation_truth"] == {"right": 0, "left": 3}
+    assert counted == ["rotation_truth"] * 3 and rep["samples"]["rejected"] == {}
+    left = rep["instruments"]["left"]
+    assert left["orientation"]["now"]["n"] == 96 - 2 and left["orientation"]["commanded"]["n"] == 96  # 40 % 5 == 0
+    _assert_figures(left, _reference(rows, cmds, ests, "left", skip=bad), 1e-9)
+    assert left["position"]["now"]["n"] == left["jaw"]["dr"]["n"] + 24 == 120
+
+
+def test_hostile_spreads_and_unknown_instruments_are_counted_never_a_crash():
+    """A singular or negative orientation covariance and a zero jaw variance (well-formed, absurd) are scored by
+    tikf.metrics' rule (an axis is within ±2σ only if e² ≤ 4σ²: here the two axes without error under the zero
+    covariance) with an infinite NEES (null in the report, never NaN), and an estimate of an instrument the trial's
+    arm does not name is ignored and counted."""
+    core = MonitorCore()
+    core.on_control(ctl(n=10, arm="right"), T0)
+    for k in range(10):
+        core.on_truth(psm(k, pub(k)), pub(k))
+        cov = [0.0] * 9 if k % 2 else [-1e-4, 0, 0, 0, -1e-4, 0, 0, 0, -1e-4]
+        e = est(k, truth_pos(k), quat=[math.cos(0.05), math.sin(0.05), 0.0, 0.0], quat_cov=cov,
+                jaw=0.2, jaw_var=0.0)
+        e = e.model_copy(update={"instruments": {**e.instruments, "left": e.instruments["right"]}})
+        core.on_estimate(e, pub(k))
+    rep = core.report()
+    o, j = rep["instruments"]["right"]["orientation"]["now"], rep["instruments"]["right"]["jaw"]["now"]
+    assert o["n"] == 10 and o["rmse_deg"] == pytest.approx(5.729578, rel=1e-6)
+    assert o["coverage_2sigma"] == pytest.approx(1 / 3)
+    assert o["nees"] is None and j["coverage_2sigma"] == 0.0 and j["rmse_deg"] == pytest.approx(5.729578, rel=1e-6)
+    assert rep["samples"]["ignored"] == {"estimate_instrument_not_in_trial": 10} and list(rep["instruments"]) == [
+        "right"]
+    snap = core.snapshot(pub(10))
+    assert snap["instruments"]["right"]["orientation"]["now"]["nees"] is None
+    json.dumps(snap, allow_nan=False)
 
 
 def test_windowed_fit_sees_only_the_last_window():
@@ -308,7 +495,7 @@ def test_a_huge_announced_trial_allocates_as_its_clock_advances():
 
     core = MonitorCore(limits=MonitorLimits(max_trial_samples=5500))
     core.on_control(ctl(n=2**39), T0)
-    assert core.cap == 0 and core.truth_pos.nbytes == 0
+    assert core.cap == 0 and core.truth_has.nbytes == 0 and core.ins["right"].truth["now"].nbytes == 0
     core.on_truth(psm(10**7, T0), T0)  # far ahead of the clock: refused, nothing allocated
     assert core.cap == 0
     core.on_truth(psm(500, T0 + 5 * 10**9), T0 + 5 * 10**9)
@@ -423,6 +610,26 @@ def test_write_report_writes_both_files_atomically(tmp_path):
     assert j.read_text() == before
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report-0.json", "report-0.md", "report.json",
                                                                     "report.md"]
+
+
+def test_report_md_and_the_live_line_show_both_instruments(tmp_path):
+    """report.md holds one table per instrument (position, orientation and jaw of every estimate, the rotation
+    rows refused) and the terminal line each instrument's RMSE of position, orientation and jaw."""
+    from tikf_services.monitor.service import _live_line
+
+    rows, cmds, ests = _two_arm_trial(bad_left_rot=(11,))
+    core = _feed_two_arm(rows, cmds, ests)
+    r = core.report()
+    md = write_report(r, tmp_path)[1].read_text()
+    assert "### right instrument (120 ticks; orientation 120, jaw 120)" in md
+    assert "### left instrument (120 ticks; orientation 95, jaw 96)" in md
+    now = r["instruments"]["left"]["orientation"]["now"]
+    assert f"| {now['rmse_deg']:.2f}° | {now['max_deg']:.2f}° | {100 * now['coverage_2sigma']:.1f} % |" in md
+    assert "not a rotation (orientation not scored): {'right': 0, 'left': 1}" in md
+    line = _live_line(core.snapshot(pub(120)))
+    ins = core.snapshot(pub(120))["instruments"]
+    assert f"rmse R {ins['right']['position']['now']['rmse_mm']:.2f} mm " \
+           f"{ins['right']['orientation']['now']['rmse_deg']:.1f}° jaw " in line and ", L " in line
 
 
 def test_main_print_config_and_bad_value(capsys):

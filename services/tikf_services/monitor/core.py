@@ -13,7 +13,6 @@ heartbeat stands (or whose stats stop) for ``stuck_after_s`` while its livelines
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 import time
@@ -22,9 +21,20 @@ from collections import Counter
 import numpy as np
 from pydantic import Field
 
-from tikf.metrics import error_mm, fit_from_sums, fit_percent
+from tikf.metrics import error_mm, fit_percent
 from tikf_services import wire
 from tikf_services.config import Window
+from tikf_services.monitor.instruments import (
+    ERROR_BUCKETS_M,
+    Hist,
+    Instrument,
+    PositionScore,
+    grown,
+    truth_of,
+    truth_quaternions,
+)
+
+__all__ = ["ERROR_BUCKETS_M", "Hist", "Instrument", "MonitorCore", "MonitorLimits"]
 
 log = logging.getLogger("tikf.monitor")
 
@@ -35,11 +45,9 @@ MAX_LIST = 1000  # STALE intervals / liveliness gaps kept (all are counted)
 MAX_SERVICES = 256  # services followed (stats, tokens); names beyond are counted, never kept
 LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many steps
 LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
-ARM_POS = {"left": slice(0, 3), "right": slice(19, 22)}  # instrument position in the 38 PSM values
 EXPECT = [s for s in wire.SERVICES if s != "router"]
-# the histograms' bucket bounds (Prometheus ``le``): delays, latencies and measurement ages (s); position errors (m)
+# the histograms' bucket bounds (Prometheus ``le``): delays, latencies and measurement ages (s)
 DELAY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
-ERROR_BUCKETS_M = (0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05)
 
 
 class MonitorLimits(Window):
@@ -56,13 +64,6 @@ class MonitorLimits(Window):
 def limits_of(cfg) -> MonitorLimits:
     """The :class:`MonitorLimits` of a configuration that has their fields (MonitorConfig, ReportConfig)."""
     return MonitorLimits(**{k: getattr(cfg, k) for k in MonitorLimits.model_fields})
-
-
-def _grown(a: np.ndarray, n: int) -> np.ndarray:
-    """``a`` with its first axis grown to ``n`` (zeros appended)."""
-    out = np.zeros((n, *a.shape[1:]), a.dtype)
-    out[:a.shape[0]] = a
-    return out
 
 
 def _num(x) -> float | None:
@@ -99,30 +100,6 @@ def _dist(v: np.ndarray) -> dict:
             "std": _num(v.std())}
 
 
-class Hist:
-    """A histogram kept as observations come, O(log buckets) each: counts per bucket (upper bounds ``edges``,
-    inclusive; the last bucket lies above them), their number and sum. Non-finite values are not counted."""
-
-    def __init__(self, edges: tuple[float, ...]):
-        self.edges = tuple(edges)
-        self.counts = [0] * (len(self.edges) + 1)
-        self.n, self.sum = 0, 0.0
-
-    def add(self, v: float) -> None:
-        if math.isfinite(v):
-            self.counts[bisect.bisect_left(self.edges, v)] += 1
-            self.n += 1
-            self.sum += v
-
-    def cumulative(self) -> list[tuple[float, int]]:
-        """(upper bound, observations ≤ it) per bound, as Prometheus' buckets (``+Inf`` is ``n``)."""
-        out, c = [], 0
-        for edge, k in zip(self.edges, self.counts, strict=False):
-            c += k
-            out.append((edge, c))
-        return out
-
-
 class _Stream:
     """What arrived of one impaired stream: which seqs, first-arrival delay, reorders, duplicates."""
 
@@ -135,7 +112,7 @@ class _Stream:
         self.delay_hist = Hist(DELAY_BUCKETS_S)  # first-arrival delays (s)
 
     def grow(self, n: int) -> None:
-        self.seen, self.delay_ms = _grown(self.seen, n), _grown(self.delay_ms, n)
+        self.seen, self.delay_ms = grown(self.seen, n), grown(self.delay_ms, n)
 
     def add(self, seq: int, publish_ns: int, recv_ns: int) -> bool:
         """Count one arrival; False for a duplicate."""
@@ -170,53 +147,15 @@ class _Stream:
         return out
 
 
-class _Scored:
-    """One estimate's error against its truth over the trial: per tick the estimate (first one wins), and running
-    sums over the ticks where both are known, so the live figures cost O(1)."""
-
-    def __init__(self, n: int):
-        self.pos = np.zeros((n, 3))
-        self.has = np.zeros(n, bool)
-        self.n, self.sum, self.sum2, self.sse, self.emax = 0, np.zeros(3), np.zeros(3), np.zeros(3), 0.0
-        self.hits = self.axes = 0  # per-axis errors within ±2σ, axes scored (estimates with a variance)
-        self.nees_sum = 0.0
-        self.hist = Hist(ERROR_BUCKETS_M)  # distances to the truth (m)
-
-    def add(self, y: np.ndarray, yhat: np.ndarray, var=None) -> None:
-        d2 = (y - yhat) ** 2
-        self.n += 1
-        self.sum += y
-        self.sum2 += y * y
-        self.sse += d2
-        err = float(np.sqrt(d2.sum()))
-        self.emax = max(self.emax, err)
-        self.hist.add(err)
-        if var is not None:
-            v = np.asarray(var)
-            self.hits += int(np.count_nonzero(d2 <= 4.0 * v))
-            self.axes += 3
-            pos = v > 0
-            self.nees_sum += float((d2[pos] / v[pos]).sum()) + (np.inf if np.any(d2[~pos] > 0) else 0.0)
-
-    def live(self) -> dict:
-        """fit %, RMSE and max error (mm) from the running sums."""
-        if not self.n:
-            return {"fit_percent": None, "rmse_mm": None, "max_error_mm": None}
-        return {"fit_percent": fit_from_sums(self.n, self.sum, self.sum2, self.sse) if self.n >= 2 else None,
-                "rmse_mm": 1000.0 * math.sqrt(self.sse.sum() / self.n), "max_error_mm": 1000.0 * self.emax}
-
-    def calibration(self) -> dict:
-        return {"coverage_2sigma": self.hits / self.axes if self.axes else None,
-                "nees": self.nees_sum / (self.axes / 3) if self.axes else None}
-
-
-BASELINES = ("commanded", "zoh", "dr")  # scored beside ``now``: (estimate field, truth)
+BASELINES = ("commanded", "zoh", "dr")  # scored beside ``now``
 
 
 class MonitorCore:
     """The monitor's state and figures for the current trial (pure logic: feed it decoded messages).
 
-    ``count(reason)``, when set, is called for every message the core refuses (the service counts it too)."""
+    ``count(reason)``, when set, is called for every message the core refuses (the service counts it too, as
+    ``rejected_<reason>``), and with ``rotation_truth`` for every instrument of a truth message whose rotation
+    block (``psm`` or ``psm_commanded``) is not a rotation: the message is used, that orientation is not scored."""
 
     def __init__(self, window_s: float = 5.0, expect_services=EXPECT, settle_s: float = 1.0,
                  limits: MonitorLimits | None = None):
@@ -252,9 +191,9 @@ class MonitorCore:
             self.ahead = int(lim.max_ahead_ms * 1e-3 * rate) + 1
             self.behind = int(lim.max_behind_ms * 1e-3 * rate) + 1
             self.last_sample_ns = trial.start_time_ns + int((trial.n_samples - 1) * 1e9 / rate)
-        self.pos = ARM_POS[trial.arm] if trial else ARM_POS["right"]
-        self.truth_pos = np.zeros((0, 3))  # where the instrument is (the command in force)
-        self.truth_cmd = np.zeros((0, 3))  # where it would be with every command executed
+        sides = () if trial is None else wire.SIDES if trial.arm == "both" else (trial.arm,)
+        self.ins = {s: Instrument(s) for s in sides}  # every instrument's truth, estimates and scores
+        self.lead = sides[0] if sides else "right"  # the instrument of ``accuracy``: the right one if there
         self.truth_echo = np.zeros(0, np.int64)
         self.truth_pub = np.zeros(0, np.int64)
         self.truth_recv = np.zeros(0, np.int64)
@@ -263,16 +202,12 @@ class MonitorCore:
         self.truth_max = -1
         self.psm_net = _Stream(0)
         self.mtm_net = _Stream(0)
-        self.est_pos = np.zeros((0, 3))  # now
-        self.est_var = np.zeros((0, 3))
         self.est_recv = np.zeros(0, np.int64)
         self.est_has = np.zeros(0, bool)
         self.est_age_ms = np.zeros(0)  # the age of the estimator's newest measurement at each tick
         self.age_hist = Hist(DELAY_BUCKETS_S)  # those ages (s), per estimate
         self.latency_hist = Hist(DELAY_BUCKETS_S)  # robot's sample published → its estimate received (s)
         self.est_max = -1
-        self.other = {b: np.zeros((0, 3)) for b in BASELINES}  # the commanded estimate, zoh and dr per tick
-        self.scored = {b: _Scored(0) for b in ("now", *BASELINES)}  # running sums (their arrays are the ones above)
         self.al_max = -1
         self.ticks = self.late = self.stale = self.no_data = 0
         self.late_ns = np.zeros(0, np.int64)  # per estimate received (grown as they come)
@@ -286,8 +221,7 @@ class MonitorCore:
         self.refused: Counter = Counter()  # this trial's messages refused, by "stream:reason"
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
 
-    _PER_SAMPLE = ("truth_pos", "truth_cmd", "truth_echo", "truth_pub", "truth_recv", "truth_has", "est_pos",
-                   "est_var", "est_recv", "est_has", "est_age_ms")
+    _PER_SAMPLE = ("truth_echo", "truth_pub", "truth_recv", "truth_has", "est_recv", "est_has", "est_age_ms")
 
     def _ensure(self, seq: int) -> None:
         """Room for sample ``seq`` (< ``limit``): the arrays double, so growing costs O(1) per sample."""
@@ -295,8 +229,9 @@ class MonitorCore:
             return
         n = min(self.limit, max(seq + 1, 2 * self.cap, MIN_CAPACITY))
         for name in self._PER_SAMPLE:
-            setattr(self, name, _grown(getattr(self, name), n))
-        self.other = {b: _grown(v, n) for b, v in self.other.items()}
+            setattr(self, name, grown(getattr(self, name), n))
+        for ins in self.ins.values():
+            ins.grow(n)
         self.psm_net.grow(n)
         self.mtm_net.grow(n)
         self.cap = n
@@ -373,8 +308,7 @@ class MonitorCore:
             self.truth_dup += 1
             self._refuse(wire.TRUTH, "duplicate")
             return
-        self.truth_pos[m.seq] = m.psm[self.pos]
-        self.truth_cmd[m.seq] = m.psm_commanded[self.pos]
+        self._truth_rows(m)
         self.truth_echo[m.seq] = m.command_seq
         self.truth_pub[m.seq] = m.publish_time_ns
         self.truth_recv[m.seq] = recv_ns
@@ -383,6 +317,19 @@ class MonitorCore:
         self.truth_max = max(self.truth_max, m.seq)
         if self.est_has[m.seq]:
             self._align(m.seq)
+
+    def _truth_rows(self, m: wire.Truth) -> None:
+        """Every instrument's truth of the tick; a rotation block that is not a rotation is counted
+        (``rotation_truth``) and leaves that orientation unscored."""
+        if not self.ins:
+            return
+        blocks = np.array([row[i.rot_sl] for i in self.ins.values() for row in (m.psm, m.psm_commanded)],
+                          np.float64).reshape(-1, 3, 3)
+        quats, oks = truth_quaternions(blocks)
+        for j, ins in enumerate(self.ins.values()):
+            ins.on_truth(m.seq, m.psm, m.psm_commanded, quats[2 * j:2 * j + 2], oks[2 * j:2 * j + 2])
+            if not (oks[2 * j] and oks[2 * j + 1]) and self.count is not None:
+                self.count("rotation_truth")
 
     def _on_net(self, stream: str, link: _Stream, m, recv_ns: int) -> None:
         if self._plausible(stream, stream.replace("/", "_"), m.seq, m.publish_time_ns, recv_ns) and \
@@ -413,15 +360,17 @@ class MonitorCore:
         if i < self.limit + 10_000:
             if i >= self.late_ns.size:
                 n = min(self.limit + 10_000, max(2 * self.late_ns.size, MIN_CAPACITY))
-                self.late_ns, self.compute_ns = _grown(self.late_ns, n), _grown(self.compute_ns, n)
+                self.late_ns, self.compute_ns = grown(self.late_ns, n), grown(self.compute_ns, n)
             self.late_ns[i] = e.late_ns
             self.compute_ns[i] = e.compute_ns
         self.filters[e.filter] += 1
         self._alarm(e, recv_ns)
-        self.est_pos[e.step] = e.pos
-        self.est_var[e.step] = e.var
-        for b, v in (("commanded", e.commanded_pos), ("zoh", e.zoh_pos), ("dr", e.dr_pos)):
-            self.other[b][e.step] = v
+        for side, ie in e.instruments.items():
+            ins = self.ins.get(side)
+            if ins is None:
+                self.ignored["estimate_instrument_not_in_trial"] += 1  # the trial's arm does not name it
+            else:
+                ins.on_estimate(e.step, ie)
         self.est_recv[e.step] = recv_ns
         self.est_age_ms[e.step] = e.age_ms
         self.age_hist.add(e.age_ms / 1e3)
@@ -446,14 +395,12 @@ class MonitorCore:
             self._open["end_ns"] = recv_ns
 
     def _align(self, k: int) -> None:
-        """Tick k has its truth and its estimate: score now (with its variance) and the others."""
+        """Tick k has its truth and its estimate: score every instrument's estimates of it."""
         self.al_max = max(self.al_max, k)
         self.latency_hist.add((int(self.est_recv[k]) - int(self.truth_pub[k])) / 1e9)
-        y = self.truth_pos[k]
-        self.scored["now"].add(y, self.est_pos[k], self.est_var[k])
-        self.scored["commanded"].add(self.truth_cmd[k], self.other["commanded"][k])
-        self.scored["zoh"].add(y, self.other["zoh"][k])
-        self.scored["dr"].add(y, self.other["dr"][k])
+        for ins in self.ins.values():
+            if ins.has[k]:
+                ins.align(k)
 
     def on_stats(self, s: wire.ServiceStats, recv_ns: int | None = None) -> None:
         if not self._clock_ok(wire.STATS, s.publish_time_ns, recv_ns):
@@ -535,34 +482,45 @@ class MonitorCore:
         return lo + np.flatnonzero(self.truth_has[lo:hi] & self.est_has[lo:hi])
 
     def _accuracy(self, live: bool = False) -> dict:
-        """``now`` (the headline): fit %, windowed fit %, RMSE / max error, 2σ coverage, NEES and end-to-end latency
-        over the aligned ticks; and the same for ``commanded`` (against where the instrument will be), ``zoh`` and
-        ``dr`` (against where it is). ``live``: the running figures from the running sums and the latency over the
-        newest LIVE_TAIL ticks (cheap)."""
-        now = self.scored["now"]
+        """The leading instrument's position (right if the trial has it): ``now`` (the headline): fit %, windowed
+        fit %, RMSE / max error, 2σ coverage, NEES, and the end-to-end latency over the aligned ticks; the same for
+        ``commanded`` (against where the instrument will be), ``zoh`` and ``dr`` (against where it is). ``live``: the
+        running figures from the running sums and the latency over the newest LIVE_TAIL ticks (cheap)."""
+        ins = self.ins.get(self.lead)
+        scores = ins.scores["position"] if ins is not None else {b: PositionScore() for b in ("now", *BASELINES)}
+        now = scores["now"]
         out = {"aligned": now.n, "fit_percent": None, "window_fit_percent": None, "window_s": self.window_s,
                "rmse_mm": None, "max_error_mm": None, **now.calibration(), "latency_ms": _dist([]),
-               **{b: self.scored[b].live() for b in BASELINES}}
+               **{b: scores[b].live() for b in BASELINES}}
         if not now.n:
             return out
         win = max(0, self.al_max + 1 - max(2, round(self.window_s * self.trial.rate_hz)))
-        idx = self._aligned_idx(min(win, max(0, self.al_max + 1 - LIVE_TAIL)) if live else 0)
+        ticks = self._aligned_idx(min(win, max(0, self.al_max + 1 - LIVE_TAIL)) if live else 0)
+        idx = ticks[ins.has[ticks]]
+        y, yhat = ins.truth["now"], ins.pos["now"]
         if live:
             out.update(now.live())
         else:
-            out["rmse_mm"], out["max_error_mm"] = error_mm(self.truth_pos[idx], self.est_pos[idx])
+            out["rmse_mm"], out["max_error_mm"] = error_mm(y[idx], yhat[idx])
             if idx.size >= 2:
-                out["fit_percent"] = fit_percent(self.truth_pos[idx], self.est_pos[idx])
+                out["fit_percent"] = fit_percent(y[idx], yhat[idx])
                 for b in BASELINES:
-                    truth = self.truth_cmd if b == "commanded" else self.truth_pos
-                    out[b] = {"fit_percent": fit_percent(truth[idx], self.other[b][idx]),
-                              **dict(zip(("rmse_mm", "max_error_mm"), error_mm(truth[idx], self.other[b][idx]),
-                                         strict=True))}
+                    truth, est = ins.truth[truth_of(b)], ins.pos[b]
+                    out[b] = {"fit_percent": fit_percent(truth[idx], est[idx]),
+                              **dict(zip(("rmse_mm", "max_error_mm"), error_mm(truth[idx], est[idx]), strict=True))}
         w = idx[idx >= win]
         if w.size >= 2:
-            out["window_fit_percent"] = fit_percent(self.truth_pos[w], self.est_pos[w])
-        out["latency_ms"] = _dist((self.est_recv[idx] - self.truth_pub[idx]) / 1e6)
+            out["window_fit_percent"] = fit_percent(y[w], yhat[w])
+        out["latency_ms"] = _dist((self.est_recv[ticks] - self.truth_pub[ticks]) / 1e6)
         return out
+
+    def _instruments(self, live: bool = False) -> dict:
+        """Per instrument (right first) ``{position, orientation, jaw}.<estimate>``: from the running sums (``live``)
+        or from the arrays over every aligned tick, with :mod:`tikf.metrics`."""
+        if live:
+            return {s: ins.live() for s, ins in self.ins.items()}
+        idx = self._aligned_idx()
+        return {s: ins.report(idx) for s, ins in self.ins.items()}
 
     def _eligible(self, now_ns: int | None) -> np.ndarray:
         """Truth seqs that should have arrived on psm/net by ``now_ns`` (all of them when None)."""
@@ -652,7 +610,8 @@ class MonitorCore:
         return "reported" if self.reported else "ending" if self.end_recv_ns is not None else "running"
 
     def snapshot(self, now_ns: int) -> dict:
-        """The live figures (flat)."""
+        """The live figures: flat for the leading instrument's position (``lead``), and every instrument's in
+        ``instruments`` (the report's keys, from the running sums)."""
         acc = self._accuracy(live=True)
         net = self.psm_net.figures(self._eligible(now_ns))
         t = self.trial
@@ -671,13 +630,17 @@ class MonitorCore:
             "late_1ms": self.late, "stale_fraction": self._stale()["fraction"], "stale_alarm": self.alarming,
             "alive": {s: r["alive"] for s, r in self._liveliness().items() if r["expected"]},
             "stuck": {s: r["stuck"] for s, r in self._liveliness().items() if r["expected"] or r["stuck"]},
+            "lead": self.lead if self.ins else None, "instruments": self._instruments(live=True),
         })
 
     def report(self) -> dict:
         """The figures of the current trial in plain JSON types: ``trial`` (what was run), ``samples`` (counts),
-        ``accuracy`` (of ``now``: fit %, windowed fit %, RMSE / max mm, 2σ coverage, NEES; and of ``commanded``,
-        ``zoh`` and ``dr``), ``network`` (feedback and command streams: loss, delay,
-        jitter, reorders, duplicates), ``latency`` (end to end), ``timing`` (late ticks), ``stale`` (alarm
+        ``accuracy`` (the leading instrument's position — the right one if the trial has it — as before: of
+        ``now``: fit %, windowed fit %, RMSE / max mm, 2σ coverage, NEES; and of ``commanded``, ``zoh`` and ``dr``),
+        ``instruments`` (per instrument ``{position, orientation, jaw}.<estimate>``: ``n`` ticks scored, position
+        ``fit_percent``, ``rmse_mm``, ``max_mm``, orientation (geodesic) and jaw ``rmse_deg``, ``max_deg``; ``now``
+        and ``commanded`` also ``coverage_2sigma`` and ``nees``), ``network`` (feedback and command streams: loss,
+        delay, jitter, reorders, duplicates), ``latency`` (end to end), ``timing`` (late ticks), ``stale`` (alarm
         intervals), ``liveliness`` (alive, gaps, stuck and stuck intervals), ``services`` (latest stats),
         ``accounting`` (each link's published / delivered / dropped / rejected / unaccounted / excess / duplicates
         since the start), ``rejects`` (the monitor's own since it started, garbage and implausible messages alike;
@@ -700,8 +663,11 @@ class MonitorCore:
                 "filters": dict(self.filters)},
             "samples": {"truth": self.truth_count, "truth_duplicates": self.truth_dup, "estimates": self.ticks,
                         "no_data_estimates": self.no_data, "aligned": acc["aligned"], "ignored": dict(self.ignored),
-                        "rejected": dict(self.refused)},
+                        "rejected": dict(self.refused),
+                        "rejected_rotation_truth": {s: i.rejected_rotation for s, i in self.ins.items()}},
             "accuracy": acc,
+            "lead": self.lead if self.ins else None,
+            "instruments": self._instruments(),
             "network": {"feedback": self.psm_net.figures(self._eligible(None)),
                         "command": self.mtm_net.figures(self._eligible(None))},
             "loop": self._loop(),

@@ -18,6 +18,27 @@ def fmt(x, unit: str = "", digits: int = 2) -> str:
     return f"{x}{unit}"
 
 
+def _pct(x) -> str:
+    return fmt(None if x is None else 100 * x, " %", 1)
+
+
+def _instrument(side: str, ins: dict) -> list[str]:
+    """One instrument's table: per estimate its position, orientation and jaw figures (±2σ: now and commanded)."""
+    pos, rot, jaw = ins["position"], ins["orientation"], ins["jaw"]
+    lines = [f"### {side} instrument ({pos['now']['n']} ticks; orientation {rot['now']['n']}, jaw {jaw['now']['n']})",
+             "", "| estimate | position fit % | RMSE | max | ±2σ | orientation RMSE | max | ±2σ | jaw RMSE | max "
+             "| ±2σ |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for e in pos:
+        p, o, j = pos[e], rot[e], jaw[e]
+        lines.append(f"| {e} | {fmt(p['fit_percent'])} | {fmt(p['rmse_mm'], ' mm', 3)} | {fmt(p['max_mm'], ' mm', 3)} "
+                     f"| {_pct(p.get('coverage_2sigma')) if 'coverage_2sigma' in p else ''} "
+                     f"| {fmt(o['rmse_deg'], '°')} | {fmt(o['max_deg'], '°')} "
+                     f"| {_pct(o.get('coverage_2sigma')) if 'coverage_2sigma' in o else ''} "
+                     f"| {fmt(j['rmse_deg'], '°')} | {fmt(j['max_deg'], '°')} "
+                     f"| {_pct(j.get('coverage_2sigma')) if 'coverage_2sigma' in j else ''} |")
+    return lines + [""]
+
+
 def _markdown(r: dict) -> str:
     t = r.get("trial") or {}
     acc, fb, cmd = r["accuracy"], r["network"]["feedback"], r["network"]["command"]
@@ -26,7 +47,8 @@ def _markdown(r: dict) -> str:
     lines = [f"# tikf monitor report — trial {t.get('name', '–')} (run {t.get('run', '–')})", "",
              f"arm {t.get('arm', '–')}, {fmt(t.get('rate_hz'), ' Hz', 1)}, {t.get('n_samples', '–')} samples, "
              f"ended: {fmt(t.get('ended'))}, filters: {t.get('filters', {})}", "",
-             "## Accuracy (each estimate published at a tick against the truth at that tick)", "",
+             f"## Accuracy of the {r.get('lead') or 'right'} instrument's position (each estimate published at a tick "
+             "against the truth at that tick)", "",
              "| estimate | fit % | RMSE | max error |", "|---|---|---|---|",
              f"| now (where the instrument is; {acc['aligned']} ticks) | {fmt(acc['fit_percent'])} | "
              f"{fmt(acc['rmse_mm'], ' mm', 3)} | {fmt(acc['max_error_mm'], ' mm', 3)} |",
@@ -38,6 +60,13 @@ def _markdown(r: dict) -> str:
              f"{fmt(None if acc.get('coverage_2sigma') is None else 100 * acc['coverage_2sigma'], ' %', 1)}, "
              f"mean NEES {fmt(acc.get('nees'))}; end-to-end latency p50 / p99 {fmt(lat['p50'], ' ms')} / "
              f"{fmt(lat['p99'], ' ms')}", "",
+             *(["## Every instrument (now and commanded against where the instrument is and will be; zoh and dr: a "
+                "display without estimator; ±2σ: share of per-axis errors within the estimate's ±2σ, orientation per "
+                "tangent axis)", ""] if r.get("instruments") else []),
+             *(line for side, ins in (r.get("instruments") or {}).items() for line in _instrument(side, ins)),
+             *([f"Truth rows whose rotation block is not a rotation (orientation not scored): "
+                f"{r['samples']['rejected_rotation_truth']}", ""]
+               if any((r["samples"].get("rejected_rotation_truth") or {}).values()) else []),
              "## Network", "", "| stream | received | distinct | loss | delay mean / p50 / p99 | jitter | reordered "
              "| duplicates |", "|---|---|---|---|---|---|---|---|"]
     cpct = None if cmd.get("loss") is None else 100 * cmd["loss"]

@@ -40,6 +40,18 @@ class MonitorConfig(ServiceConfig, MonitorLimits):
                                  "the tikf messages) on HOST:PORT, e.g. 127.0.0.1:8765; no authentication")
 
 
+def _instruments_line(s: dict) -> str:
+    """Each instrument's ``now`` RMSE in brief: ``R 0.52 mm 1.9° jaw 2.3°, L …`` (orientation and jaw when
+    estimated)."""
+    parts = []
+    for side, ins in (s.get("instruments") or {}).items():
+        rot, jaw = ins["orientation"]["now"]["rmse_deg"], ins["jaw"]["now"]["rmse_deg"]
+        parts.append(f"{side[0].upper()} {fmt(ins['position']['now']['rmse_mm'], ' mm')}"
+                     + ("" if rot is None else f" {fmt(rot, '°', 1)}")
+                     + ("" if jaw is None else f" jaw {fmt(jaw, '°', 1)}"))
+    return ", ".join(parts)
+
+
 def _live_line(s: dict, seen=()) -> str:
     alive = s["alive"]
     down = [k for k, v in alive.items() if not v]
@@ -50,7 +62,8 @@ def _live_line(s: dict, seen=()) -> str:
         return f"[idle] {services_line(alive, seen)}" + (f" STUCK: {', '.join(stuck)}" if stuck else "")
     return (f"[{s['trial']} run {s['run']} {s['state']}] k {s['k']}/{s['n_samples']} "
             f"fit {fmt(s['fit_percent'], '%')} (win {fmt(s['window_fit_percent'], '%')}) "
-            f"rmse {fmt(s['rmse_mm'], ' mm')} loss {fmt(None if s['loss'] is None else 100 * s['loss'], '%', 1)} "
+            f"rmse {_instruments_line(s) or fmt(s['rmse_mm'], ' mm')} "
+            f"loss {fmt(None if s['loss'] is None else 100 * s['loss'], '%', 1)} "
             f"delay {fmt(s['delay_mean_ms'], '', 1)}±{fmt(s['jitter_ms'], ' ms', 1)} "
             f"lat p50 {fmt(s['latency_p50_ms'], ' ms', 1)} STALE {'ALARM' if s['stale_alarm'] else 'ok'} {tail}")
 
