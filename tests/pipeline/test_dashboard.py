@@ -21,6 +21,7 @@ from tikf_services import wire
 from tikf_services.launch import free_port
 from tikf_services.monitor import MonitorCore
 from tikf_services.monitor.dashboard import Dashboard
+from tikf_services.monitor.instruments import ANGLE_BUCKETS_RAD
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PROMETHEUS = shutil.which("prometheus")
@@ -28,30 +29,63 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
+def _rot(angle: float, axis: int) -> list[float]:
+    """A rotation by ``angle`` about axis ``axis`` (0, 1, 2) as 9 row-major values."""
+    c, s_ = math.cos(angle), math.sin(angle)
+    i, j = [a for a in range(3) if a != axis]
+    m = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]
+    m[i][i], m[i][j], m[j][i], m[j][j] = c, -s_, s_, c
+    return [v for r in m for v in r]
+
+
+def _quat(angle: float, axis: int) -> list[float]:
+    q = [math.cos(angle / 2), 0.0, 0.0, 0.0]
+    q[1 + axis] = math.sin(angle / 2)
+    return q
+
+
+def two_arm_messages(k: int, t: int, session: str = "demo", trial: str = "T1", **extra):
+    """Tick k of a 30 Hz trial of both instruments: the truth (rotations about z, grips), and an estimate of each
+    with orientation (1.2° off the truth, zoh 3.5°, dr 2.5°) and jaw (0.6° off, zoh 4.2°, dr 2.4°)."""
+    psm = [0.0] * 38
+    inst = {}
+    for b, side in ((19, "right"), (0, "left")):
+        a = 0.5 * math.sin(k / 20 + b)
+        psm[b:b + 3] = [0.01 * math.sin(k / 10) + b / 1000, 0.01 * math.cos(k / 13), 0.001 * (k % 20)]
+        psm[b + 3:b + 12] = _rot(a, 2)
+        psm[b + 18] = 0.4 * math.sin(k / 15 + b)
+        y = [psm[b] + 1e-4, psm[b + 1], psm[b + 2]]
+        jaw = psm[b + 18]
+        inst[side] = wire.InstrumentEstimate(
+            pos=y, var=[1e-9] * 3, commanded_pos=y, commanded_var=[1e-9] * 3,
+            zoh_pos=[psm[b] - 2e-3, psm[b + 1], psm[b + 2]], dr_pos=y, quat=_quat(a + math.radians(1.2), 2),
+            quat_cov=[3e-4, 0, 0, 0, 3e-4, 0, 0, 0, 3e-4], commanded_quat=_quat(a, 2),
+            commanded_quat_cov=[3e-4, 0, 0, 0, 3e-4, 0, 0, 0, 3e-4], zoh_quat=_quat(a - math.radians(3.5), 2),
+            dr_quat=_quat(a + math.radians(2.5), 2), jaw=jaw + math.radians(0.6), jaw_var=1e-4, commanded_jaw=jaw,
+            commanded_jaw_var=1e-4, zoh_jaw=jaw - math.radians(4.2), dr_jaw=jaw + math.radians(2.4))
+    common = dict(session=session, seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t)
+    m = wire.PsmSample(**common, command_seq=k, psm=psm)
+    truth = wire.Truth(**common, command_seq=k, psm=psm, psm_commanded=psm)
+    e = wire.Estimate(**common, step=k, filter="tikf", instruments=inst, trial=trial, **{"age_ms": 7.0, **extra})
+    return m, truth, e
+
+
 @pytest.fixture()
 def live_dashboard():
-    """A dashboard on a free loopback port over a MonitorCore fed a 30 Hz trial by a thread."""
+    """A dashboard on a free loopback port over a MonitorCore fed a 30 Hz trial of both instruments by a thread."""
     core, lock = MonitorCore(), threading.RLock()
     dash = Dashboard(core, lock, "127.0.0.1", 0, session="demo").start()
     now = time.time_ns()
     with lock:
         core.on_control(wire.TrialControl(session="demo", event="start", trial="T1", rate_hz=30.0, n_samples=10**5,
-                                          start_time_ns=now, publish_time_ns=now), now)
+                                          start_time_ns=now, publish_time_ns=now, arm="both"), now)
     stop = threading.Event()
 
     def feed():
         k = 0
         while not stop.is_set():
             t = time.time_ns()
-            psm = [0.0] * 38
-            psm[19:22] = [0.01 * math.sin(k / 10), 0.01 * math.cos(k / 13), 0.001 * (k % 20)]
-            common = dict(session="demo", seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t)
-            m = wire.PsmSample(**common, command_seq=k, psm=psm)
-            truth = wire.Truth(**common, command_seq=k, psm=psm, psm_commanded=psm)
-            y = [psm[19] + 1e-4, psm[20], psm[21]]
-            e = wire.Estimate(**common, step=k, filter="tikf", pos=y, var=[1e-9] * 3, commanded_pos=y,
-                              commanded_var=[1e-9] * 3, zoh_pos=[psm[19] - 2e-3, psm[20], psm[21]], dr_pos=y,
-                              age_ms=7.0 + k % 5, trial="T1", flags=wire.STALE if 40 <= k % 200 < 60 else 0)
+            m, truth, e = two_arm_messages(k, t, age_ms=7.0 + k % 5, flags=wire.STALE if 40 <= k % 200 < 60 else 0)
             with lock:
                 core.on_truth(truth, t)
                 if k % 5:
@@ -109,33 +143,81 @@ def test_page_loads_and_plots_update_in_a_real_browser(live_dashboard, tmp_path)
     assert re.search(r'<canvas id="perr"[^>]*data-series="zoh_err err"', second)
     assert re.search(r'<canvas id="pdel"[^>]*data-series="age delay"', second)
     legend = re.findall(r'data-series="(\w+)"><svg', second)
-    assert {"truth", "est", "band", "zoh", "commanded", "err", "zoh_err", "age"} <= set(legend), legend
+    assert {"truth", "est", "band", "zoh", "commanded", "err", "zoh_err", "age", "rot_err", "rot_band", "rot_zoh_err",
+            "rot_dr_err", "jaw_truth", "jaw_est", "jaw_zoh", "jaw_dr"} <= set(legend), legend
     assert 7.0 <= float(re.search(r'<b id="age">([\d.]+)</b>', second).group(1)) <= 11.0
+    # the orientation error (now, zoh, dr with now's 2σ) and the jaw (truth, now ±2σ, zoh, dr) of the right
+    # instrument, the leading one, chosen by default; a table row per instrument
+    assert re.search(r'<canvas id="prot"[^>]*data-band="\d{2,}"[^>]*data-series="rot_dr_err rot_zoh_err rot_err"',
+                     second), re.search(r'<canvas id="prot"[^>]*>', second).group(0)
+    assert re.search(r'<canvas id="pjaw"[^>]*data-band="\d{2,}"[^>]*data-series="jaw_truth jaw_dr jaw_zoh jaw_est"',
+                     second)
+    assert re.search(r'<span id="inst"[^>]*data-names="right left"[^>]*data-shown="right"', second)
+    assert re.findall(r'<tr data-instrument="(\w+)">', second) == ["right", "left"]
     shot = tmp_path / "dashboard.png"
     p = _browser(live_dashboard, tmp_path, "--window-size=1400,1000", f"--screenshot={shot}")
     assert p.returncode == 0 and shot.stat().st_size > 20_000
 
 
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium; "
+                    ".ci/run installs it)")
+def test_the_page_plots_the_instrument_chosen(live_dashboard, tmp_path):
+    """With ``?instrument=left`` the page plots the left instrument: its button is on, and its position, orientation
+    error and jaw plots are drawn with data."""
+    dom = _browser(live_dashboard + "?instrument=left", tmp_path, "--dump-dom").stdout
+    assert re.search(r'<span id="inst"[^>]*data-shown="left"', dom) and 'class="on">left</button>' in dom
+    assert re.search(r'<canvas id="px"[^>]*data-series="truth commanded zoh est"', dom)
+    assert re.search(r'<canvas id="prot"[^>]*data-series="rot_dr_err rot_zoh_err rot_err"', dom)
+    assert re.search(r'<canvas id="pjaw"[^>]*data-series="jaw_truth jaw_dr jaw_zoh jaw_est"', dom)
+    live = json.loads(urllib.request.urlopen(live_dashboard + "api/live?instrument=left", timeout=5).read())
+    ser = live["series"]
+    assert ser["instrument"] == "left" and ser["instruments"] == ["right", "left"]
+    errs = [v for v in ser["rot_err"] if v is not None]
+    zoh = [v for v in ser["rot_zoh_err"] if v is not None]
+    jaw = [(e - t) for e, t in zip(ser["jaw"]["est"], ser["jaw"]["truth"], strict=True) if None not in (e, t)]
+    assert errs and max(abs(v - 1.2) for v in errs) < 1e-3 and max(abs(v - 3.5) for v in zoh) < 1e-3
+    assert jaw and max(abs(v - 0.6) for v in jaw) < 1e-3
+    assert all(v == pytest.approx(2 * math.degrees(math.sqrt(9e-4)), abs=1e-3) for v in ser["rot_two_sigma"]
+               if v is not None)
+
+
 def test_metrics_and_report_endpoints(live_dashboard):
-    """/metrics is Prometheus text with the live figures in base units (fit as a ratio, errors as histograms in
-    metres beside zoh's, a service's ``age_ms`` gauge in seconds, its counters ending ``_total``, the monitor's
-    process metrics) and /api/report the monitor's report as JSON."""
+    """/metrics is Prometheus text with the live figures in base units per instrument (fit as a ratio, position
+    errors as histograms in metres beside zoh's, orientation and jaw errors as histograms and RMSE in radians, the
+    ±2σ coverage per component, a service's ``age_ms`` gauge in seconds, its counters ending ``_total``, the
+    monitor's process metrics) and /api/report the monitor's report as JSON."""
     time.sleep(0.8)
     metrics = urllib.request.urlopen(live_dashboard + "metrics", timeout=5).read().decode()
     assert "# TYPE tikf_fit_ratio gauge" in metrics
-    fit = float(re.search(r'^tikf_fit_ratio\{estimate="now",session="demo",trial="T1"\} (\S+)$', metrics,
-                          re.M).group(1))
-    zoh = float(re.search(r'^tikf_fit_ratio\{estimate="zoh",session="demo",trial="T1"\} (\S+)$', metrics,
-                          re.M).group(1))
-    assert 0.9 < fit < 1 and zoh < fit
+
+    def value(name, labels, le=None):
+        lab = ",".join(f'{k}="{v}"' for k, v in sorted({**labels, "session": "demo", "trial": "T1",
+                                                         **({"le": le} if le else {})}.items()))
+        return float(re.search(rf"^{name}\{{{re.escape(lab)}\}} (\S+)$", metrics, re.M).group(1))
+
+    for side in ("right", "left"):
+        fit, zoh = (value("tikf_fit_ratio", {"estimate": e, "instrument": side}) for e in ("now", "zoh"))
+        assert 0.9 < fit < 1 and zoh < fit
+        lab = {"estimate": "zoh", "instrument": side}
+        n = value("tikf_position_error_metres_count", lab)
+        assert n > 0 and value("tikf_position_error_metres_bucket", lab, "0.003") == n  # zoh is 2 mm off
+        assert value("tikf_position_error_metres_bucket", lab, "0.0015") == 0
+        for comp, off in (("orientation", {"now": 1.2, "zoh": 3.5, "dr": 2.5}), ("jaw", {"now": 0.6, "zoh": 4.2,
+                                                                                         "dr": 2.4})):
+            for est, deg in off.items():
+                lab = {"estimate": est, "instrument": side}
+                assert value(f"tikf_{comp}_rmse_radians", lab) == pytest.approx(math.radians(deg), rel=1e-6)
+                assert value(f"tikf_{comp}_max_error_radians", lab) == pytest.approx(math.radians(deg), rel=1e-6)
+                n = value(f"tikf_{comp}_error_radians_count", lab)
+                above = next(e for e in ANGLE_BUCKETS_RAD if e > math.radians(deg))
+                below = max(e for e in ANGLE_BUCKETS_RAD if e < math.radians(deg))
+                assert n > 0 and value(f"tikf_{comp}_error_radians_bucket", lab, repr(above)) == n
+                assert value(f"tikf_{comp}_error_radians_bucket", lab, repr(below)) == 0
+            assert 0 <= value("tikf_coverage_2sigma_ratio", {"component": comp, "estimate": "now",
+                                                             "instrument": side}) <= 1
+    assert value("tikf_window_fit_ratio", {"instrument": "right"}) > 0.9
+    assert not re.search(r"^tikf_\w*_deg", metrics, re.M)
     assert re.search(r'^tikf_stale_alarm\{session="demo",trial="T1"\} [01]\.0$', metrics, re.M)
-    n = float(re.search(r'^tikf_position_error_metres_count\{estimate="zoh",session="demo",trial="T1"\} (\S+)$',
-                        metrics, re.M).group(1))
-    within = float(re.search(r'^tikf_position_error_metres_bucket\{estimate="zoh",le="0.003",session="demo",'
-                             r'trial="T1"\} (\S+)$', metrics, re.M).group(1))
-    below = float(re.search(r'^tikf_position_error_metres_bucket\{estimate="zoh",le="0.0015",session="demo",'
-                            r'trial="T1"\} (\S+)$', metrics, re.M).group(1))
-    assert n > 0 and within == n and below == 0  # zoh is 2 mm off on every sample
     assert re.search(r'^tikf_service_age_seconds\{service="patient-estimator",session="demo"\} 0\.007$', metrics,
                      re.M)
     assert re.search(r'^tikf_service_compute_seconds\{service="patient-estimator",session="demo"\} 8e-05$',
@@ -184,7 +266,7 @@ def test_prometheus_scrapes_the_dashboard_with_the_repos_config(live_dashboard, 
             return []
 
     try:
-        fit = 'tikf_fit_ratio{job="tikf-monitor",session="demo",trial="T1",estimate="%s"}'
+        fit = 'tikf_fit_ratio{job="tikf-monitor",session="demo",trial="T1",instrument="right",estimate="%s"}'
         until(lambda: query(fit % "zoh"), 60, (tmp_path / "prometheus.log").read_text()[-2000:], every_s=0.5)
         assert query('up{job="tikf-monitor"}')[0]["value"][1] == "1"
         now, zoh = (float(query(fit % e)[0]["value"][1]) for e in ("now", "zoh"))
@@ -225,8 +307,9 @@ def test_histograms_count_each_sample_once_as_it_comes():
             delay = int(rng.uniform(1e6, 60e6))
             core.on_net_psm(wire.PsmSample(**common, command_seq=k, psm=psm), t + delay)
         y = (np.array(psm[19:22]) + rng.normal(0, 0.002, 3)).tolist()
-        core.on_estimate(wire.Estimate(**common, step=k, filter="tikf", pos=y, var=[1e-6] * 3, commanded_pos=y,
-                                       commanded_var=[1e-6] * 3, zoh_pos=psm[19:22], dr_pos=y, age_ms=5.0,
+        ie = wire.InstrumentEstimate(pos=y, var=[1e-6] * 3, commanded_pos=y, commanded_var=[1e-6] * 3,
+                                     zoh_pos=psm[19:22], dr_pos=y)
+        core.on_estimate(wire.Estimate(**common, step=k, filter="tikf", instruments={"right": ie}, age_ms=5.0,
                                        trial="T"), t + 2_000_000)
     registry = CollectorRegistry()
     registry.register(Collector(core, lock, "demo"))
@@ -237,9 +320,11 @@ def test_histograms_count_each_sample_once_as_it_comes():
         return float(re.search(pat, text, re.M).group(1))
 
     idx = np.flatnonzero(core.truth_has & core.est_has)
-    err = np.linalg.norm(core.truth_pos[idx] - core.est_pos[idx], axis=1)
+    right = core.ins["right"]
+    err = np.linalg.norm(right.truth["now"][idx] - right.pos["now"][idx], axis=1)
     for le in ("0.001", "0.003", "0.005"):
-        assert bucket("tikf_position_error_metres", le, 'estimate="now",') == int((err <= float(le)).sum())
+        assert bucket("tikf_position_error_metres", le, 'estimate="now",instrument="right",') == int(
+            (err <= float(le)).sum())
     delays = core.psm_net.delay_ms[core.psm_net.seen] / 1e3
     for le in ("0.01", "0.035"):
         assert bucket("tikf_feedback_delay_seconds", le) == int((delays <= float(le)).sum())

@@ -1,7 +1,10 @@
 """The monitor's ``/metrics``: Prometheus' conventions (``promtool check metrics`` passes). Base units in names
-(seconds, metres, ratios 0..1), counters as counters ending ``_total``, latencies and errors as histograms (their
-quantiles are ``histogram_quantile`` away), no type words in names; labels ``session`` and ``trial`` on the trial's
-figures, ``session`` and ``service`` on each service's. Each service's own counters and gauges (its stats) become
+(seconds, metres, radians, ratios 0..1), counters as counters ending ``_total``, latencies and errors as histograms
+(their quantiles are ``histogram_quantile`` away), no type words in names; labels ``session`` and ``trial`` on the
+trial's figures, ``session`` and ``service`` on each service's. The accuracy families also carry ``instrument``
+(``right``, ``left``) and ``estimate`` (``now``, ``commanded``, ``zoh``, ``dr``): one family per component and unit
+(position in metres, orientation — the geodesic angle — and jaw in radians), and one ``tikf_coverage_2sigma_ratio``
+with a ``component`` label (a ratio has no unit). Each service's own counters and gauges (its stats) become
 ``tikf_service_<name>_total`` and ``tikf_service_<name>`` with their units turned into base units (``age_ms`` →
 ``tikf_service_age_seconds``); the process figures the services publish (CPU seconds, resident memory) become
 ``tikf_service_process_*``; the monitor's own process metrics are prometheus-client's ``process_*``.
@@ -18,8 +21,9 @@ import time
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
 from tikf_services.monitor.core import Hist
+from tikf_services.monitor.instruments import ESTIMATES, WITH_SPREAD
 
-ESTIMATES = ("now", "commanded", "zoh", "dr")  # the estimator's "now" and what it is compared with
+RAD = 3.141592653589793 / 180.0  # the report's degrees to radians
 UNITS = {"ms": ("seconds", 1e3), "us": ("seconds", 1e6), "ns": ("seconds", 1e9), "mm": ("metres", 1e3),
          "s": ("seconds", 1.0), "m": ("metres", 1.0), "percent": ("ratio", 1e2)}  # a unit: (base unit, divisor)
 PROCESS = {"process_cpu_seconds": "counter", "process_resident_memory_bytes": "gauge"}  # from runtime's stats
@@ -97,35 +101,58 @@ class Collector:
               snap["age_ms"], 1e-3)
         gauge("tikf_feedback_loss_ratio", "observed loss on the feedback stream (0..1)", snap["loss"])
         gauge("tikf_feedback_jitter_seconds", "feedback delay standard deviation", snap["jitter_ms"], 1e-3)
-        gauge("tikf_window_fit_ratio", "fit of the estimate over the newest window (1: perfect)",
-              snap["window_fit_percent"], 1e-2)
-        gauge("tikf_coverage_2sigma_ratio", "share of per-axis errors within the estimate's ±2σ",
-              snap["coverage_2sigma"])
+        window = GaugeMetricFamily("tikf_window_fit_ratio", "fit of the leading instrument's position estimate over "
+                                   "the newest window (1: perfect)", labels=[*lab, "instrument"])
+        if snap["window_fit_percent"] is not None:
+            window.add_metric([*values, snap["lead"]], float(snap["window_fit_percent"]) * 1e-2)
+        out.append(window)
         out += self._accuracy(snap, lab, values)
         out += self._histograms(lab, values)
         return out
 
+    # (family, help, component, key in the snapshot's instruments.<side>.<component>.<estimate>, scale to base units)
+    GAUGES = (("tikf_fit_ratio", "fit of the position estimate over the trial so far (1: perfect)", "position",
+               "fit_percent", 1e-2),
+              ("tikf_rmse_metres", "root mean square position error of the trial so far", "position", "rmse_mm", 1e-3),
+              ("tikf_max_error_metres", "largest position error of the trial so far", "position", "max_mm", 1e-3),
+              ("tikf_orientation_rmse_radians", "root mean square orientation error (geodesic angle) of the trial so "
+               "far", "orientation", "rmse_deg", RAD),
+              ("tikf_orientation_max_error_radians", "largest orientation error (geodesic angle) of the trial so far",
+               "orientation", "max_deg", RAD),
+              ("tikf_jaw_rmse_radians", "root mean square jaw error of the trial so far", "jaw", "rmse_deg", RAD),
+              ("tikf_jaw_max_error_radians", "largest jaw error of the trial so far", "jaw", "max_deg", RAD))
+
     def _accuracy(self, snap: dict, lab: list[str], values: list[str]) -> list:
-        """Fit, RMSE and max error of the estimate (``now``) and of each baseline beside it (label ``estimate``)."""
-        fams = {"fit": GaugeMetricFamily("tikf_fit_ratio", "fit of the trial so far (1: perfect)",
-                                         labels=[*lab, "estimate"]),
-                "rmse": GaugeMetricFamily("tikf_rmse_metres", "root mean square position error of the trial so far",
-                                          labels=[*lab, "estimate"]),
-                "max": GaugeMetricFamily("tikf_max_error_metres", "largest position error of the trial so far",
-                                         labels=[*lab, "estimate"])}
-        for est in ESTIMATES:
-            pre = "" if est == "now" else f"{est}_"
-            for fam, key, scale in (("fit", "fit_percent", 1e-2), ("rmse", "rmse_mm", 1e-3),
-                                    ("max", "max_error_mm", 1e-3)):
-                v = snap.get(pre + key)
-                if v is not None:
-                    fams[fam].add_metric([*values, est], float(v) * scale)
-        return list(fams.values())
+        """Per instrument and estimate: position fit, RMSE and max error, orientation and jaw RMSE and max error,
+        and the ±2σ coverage of now and commanded per component (the running figures)."""
+        labels = [*lab, "instrument", "estimate"]
+        fams = [GaugeMetricFamily(name, help_, labels=labels) for name, help_, *_ in self.GAUGES]
+        cover = GaugeMetricFamily("tikf_coverage_2sigma_ratio", "share of per-axis errors within the estimate's ±2σ "
+                                  "(orientation: per tangent axis)", labels=[*lab, "instrument", "component",
+                                                                             "estimate"])
+        for side, ins in snap["instruments"].items():
+            for est in ESTIMATES:
+                for fam, (_n, _h, comp, key, scale) in zip(fams, self.GAUGES, strict=True):
+                    v = ins[comp][est][key]
+                    if v is not None:
+                        fam.add_metric([*values, side, est], float(v) * scale)
+                if est in WITH_SPREAD:
+                    for comp in ("position", "orientation", "jaw"):
+                        v = ins[comp][est]["coverage_2sigma"]
+                        if v is not None:
+                            cover.add_metric([*values, side, comp, est], float(v))
+        return [*fams, cover]
 
     def _histograms(self, lab: list[str], values: list[str]) -> list:
-        """Feedback delay, end-to-end latency, measurement age and each estimate's position error, per sample: the
-        core's histograms, kept as samples come (a scrape costs O(buckets), whatever the trial's length)."""
+        """Feedback delay, end-to-end latency, measurement age, and each instrument's estimates' errors per sample
+        (position in metres, orientation and jaw in radians): the core's histograms, kept as samples come (a scrape
+        costs O(buckets), whatever the trial's length)."""
         core = self.core
+        per = [*lab, "instrument", "estimate"]
+
+        def rows(comp: str) -> list:
+            return [([*values, side, e], ins.scores[comp][e].hist) for side, ins in core.ins.items() for e in ESTIMATES]
+
         return [
             histogram("tikf_feedback_delay_seconds", "delay of each feedback (PSM) sample, publish to receive", lab,
                       [(values, core.psm_net.delay_hist)]),
@@ -133,8 +160,12 @@ class Collector:
                       "received", lab, [(values, core.latency_hist)]),
             histogram("tikf_tick_measurement_age_seconds", "age of the estimator's newest measurement at each tick",
                       lab, [(values, core.age_hist)]),
-            histogram("tikf_position_error_metres", "distance between where the instrument is and each estimate, "
-                      "per sample", [*lab, "estimate"], [([*values, e], core.scored[e].hist) for e in ESTIMATES])]
+            histogram("tikf_position_error_metres", "distance between each position estimate and the truth, per "
+                      "sample", per, rows("position")),
+            histogram("tikf_orientation_error_radians", "geodesic angle between each orientation estimate and the "
+                      "truth, per sample", per, rows("orientation")),
+            histogram("tikf_jaw_error_radians", "absolute difference between each jaw estimate and the truth, per "
+                      "sample", per, rows("jaw"))]
 
     # -- each service's figures ---------------------------------------------------------------------------------
     def _service_families(self, snap: dict) -> list:
