@@ -273,8 +273,9 @@ def test_a_truth_row_whose_rotation_is_not_one_is_counted_and_its_orientation_no
 def test_hostile_spreads_and_unknown_instruments_are_counted_never_a_crash():
     """A singular or negative orientation covariance and a zero jaw variance (well-formed, absurd) are scored by
     tikf.metrics' rule (an axis is within ±2σ only if e² ≤ 4σ²: here the two axes without error under the zero
-    covariance) with an infinite NEES (null in the report, never NaN), and an estimate of an instrument the trial's
-    arm does not name is ignored and counted."""
+    covariance) with an infinite NEES (null in the report, never NaN), an estimate of an instrument the trial's arm
+    does not name is ignored and counted, and absurd finite values (1e200 m, a rotation block of 1e300) give null
+    figures, never an exception."""
     core = MonitorCore()
     core.on_control(ctl(n=10, arm="right"), T0)
     for k in range(10):
@@ -294,6 +295,18 @@ def test_hostile_spreads_and_unknown_instruments_are_counted_never_a_crash():
     snap = core.snapshot(pub(10))
     assert snap["instruments"]["right"]["orientation"]["now"]["nees"] is None
     json.dumps(snap, allow_nan=False)
+    # absurd but finite: a position of 1e200 m, a rotation block of 1e300 (no OverflowError, no SVD of it)
+    core.on_control(ctl(n=10, arm="right", run_=1), T0)
+    huge = row(k=0)
+    huge[22:31] = [1e300] * 9
+    core.on_truth(wire.Truth(session=S, seq=0, command_seq=0, sample_time_ns=0, publish_time_ns=T0, psm=huge,
+                             psm_commanded=row(k=0)), T0)
+    core.on_estimate(est(0, [1e200, 0.0, 0.0], quat=[1.0, 0.0, 0.0, 0.0], jaw=1e300, jaw_var=1e300), T0)
+    r = core.report()
+    assert r["samples"]["rejected_rotation_truth"] == {"right": 1} and r["instruments"]["right"]["orientation"][
+        "now"]["n"] == 0
+    assert r["accuracy"]["rmse_mm"] is None and r["instruments"]["right"]["jaw"]["now"]["rmse_deg"] is None
+    json.dumps([r, core.snapshot(T0)], allow_nan=False)
 
 
 def test_windowed_fit_sees_only_the_last_window():

@@ -646,7 +646,8 @@ class MonitorCore:
         since the start), ``rejects`` (the monitor's own since it started, garbage and implausible messages alike;
         this trial's implausible ones by stream and reason are ``samples.rejected``)."""
         t = self.trial
-        acc = self._accuracy()
+        with np.errstate(all="ignore"):  # absurd (finite) values overflow to inf: null figures, not warnings
+            acc, instruments = self._accuracy(), self._instruments()
         lat = acc.pop("latency_ms")
         ticks = min(self.ticks, self.late_ns.size)
         late = _dist(self.late_ns[:ticks] / 1e6)
@@ -667,7 +668,7 @@ class MonitorCore:
                         "rejected_rotation_truth": {s: i.rejected_rotation for s, i in self.ins.items()}},
             "accuracy": acc,
             "lead": self.lead if self.ins else None,
-            "instruments": self._instruments(),
+            "instruments": instruments,
             "network": {"feedback": self.psm_net.figures(self._eligible(None)),
                         "command": self.mtm_net.figures(self._eligible(None))},
             "loop": self._loop(),

@@ -136,8 +136,9 @@ def nees3(e, c) -> float:
 
 def truth_quaternions(blocks: np.ndarray) -> tuple[list[tuple], list[bool]]:
     """The unit quaternions of rotation blocks (m, 3, 3) projected on SO(3), and whether each is a rotation at all
-    (finite, within :data:`tikf.pose.ORTHO_TOL` of its projection); one projection for all of them."""
-    ok = np.all(np.isfinite(blocks), axis=(1, 2))
+    (entries within ±2 — a rotation's are within ±1 —, within :data:`tikf.pose.ORTHO_TOL` of its projection); one
+    projection for all of them (absurd blocks are not given to the SVD)."""
+    ok = np.all(np.abs(blocks) <= 2.0, axis=(1, 2))
     B = np.where(ok[:, None, None], blocks, np.eye(3))
     P = pose.project(B)
     ok &= np.linalg.norm(B - P, axis=(1, 2)) <= pose.ORTHO_TOL
@@ -158,7 +159,7 @@ class PositionScore:
     def add(self, y, yhat, var=None) -> None:
         """One tick: the truth ``y`` and the estimate ``yhat`` (3 floats each), the estimate's variance per axis."""
         self.n += 1
-        d2 = [(a - b) ** 2 for a, b in zip(y, yhat, strict=True)]
+        d2 = [(a - b) * (a - b) for a, b in zip(y, yhat, strict=True)]  # inf, never OverflowError, when absurd
         for i in range(3):
             self.sum[i] += y[i]
             self.sum2[i] += y[i] * y[i]
