@@ -6,8 +6,8 @@
 - how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns);
 - after a killed router restarts, how soon two services' sessions deliver again (tikf's ``reconnect_max_ms``
   against Zenoh's default retry); alone: ``python benchmarks/micro.py reconnect``;
-- the monitor's Foxglove views of one tick (a truth and an estimate → eight Foxglove messages, with --record or
-  --foxglove); alone: ``python benchmarks/micro.py foxglove``.
+- the monitor's Foxglove views of one tick (a truth and an estimate of both instruments, position, orientation and
+  jaw → fifteen Foxglove messages, with --record or --foxglove); alone: ``python benchmarks/micro.py foxglove``.
 """
 
 from __future__ import annotations
@@ -134,7 +134,8 @@ def timer_late_us(n: int = 150) -> float:
 
 
 def foxglove_tick_us(n: int = 3000) -> float:
-    """CPU time of FoxgloveView.on for one tick's truth and estimate (poses, odometry, transforms, the error)."""
+    """CPU time of FoxgloveView.on for one tick's truth and estimate of both instruments (poses, odometry,
+    transforms, the error and the jaw of each)."""
     from tikf_services import wire
     from tikf_services.monitor.foxglove_view import FoxgloveView
 
@@ -143,12 +144,19 @@ def foxglove_tick_us(n: int = 3000) -> float:
     view.on(wire.TrialControl(session="s", event="start", trial="T", rate_hz=30.0, n_samples=n, start_time_ns=t0,
                               publish_time_ns=t0), t0)
     psm = [0.0] * 38
-    psm[22], psm[26], psm[30] = 1.0, 1.0, 1.0  # an identity rotation
+    for b in (0, 19):
+        psm[b + 3], psm[b + 7], psm[b + 11] = 1.0, 1.0, 1.0  # identity rotations
+    q, cov = [0.9998, 0.02, 0.0, 0.0], [1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4]
+    q = [c / sum(x * x for x in q) ** 0.5 for c in q]
+    ie = wire.InstrumentEstimate(pos=[0.1, 0.2, 0.3], var=[1e-8] * 3, commanded_pos=[0.1, 0.2, 0.3],
+                                 commanded_var=[1e-8] * 3, zoh_pos=[0.1, 0.2, 0.3], dr_pos=[0.1, 0.2, 0.3], quat=q,
+                                 quat_cov=cov, commanded_quat=q, commanded_quat_cov=cov, zoh_quat=q, dr_quat=q,
+                                 jaw=0.1, jaw_var=1e-4, commanded_jaw=0.1, commanded_jaw_var=1e-4, zoh_jaw=0.1,
+                                 dr_jaw=0.1)
     msgs = [(wire.Truth(session="s", seq=k, command_seq=k, sample_time_ns=k * ms, publish_time_ns=t0 + k * ms,
                         psm=psm, psm_commanded=psm),
              wire.Estimate(session="s", seq=k, step=k, sample_time_ns=k * ms, publish_time_ns=t0 + k * ms,
-                           filter="tikf", pos=[0.1, 0.2, 0.3], var=[1e-8] * 3, commanded_pos=[0.1, 0.2, 0.3],
-                           commanded_var=[1e-8] * 3, zoh_pos=[0.1, 0.2, 0.3], dr_pos=[0.1, 0.2, 0.3], age_ms=10.0))
+                           filter="tikf", instruments={"right": ie, "left": ie}, age_ms=10.0))
             for k in range(n)]
     t = time.process_time()
     for a, b in msgs:

@@ -14,6 +14,7 @@ import urllib.request
 
 import pytest
 import yaml
+from instruments import two_arm_messages
 from procs import NO_PROMTOOL, PROMTOOL, check_metrics, until
 from support import ROOT
 
@@ -27,47 +28,6 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PROMETHEUS = shutil.which("prometheus")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-
-
-def _rot(angle: float, axis: int) -> list[float]:
-    """A rotation by ``angle`` about axis ``axis`` (0, 1, 2) as 9 row-major values."""
-    c, s_ = math.cos(angle), math.sin(angle)
-    i, j = [a for a in range(3) if a != axis]
-    m = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]
-    m[i][i], m[i][j], m[j][i], m[j][j] = c, -s_, s_, c
-    return [v for r in m for v in r]
-
-
-def _quat(angle: float, axis: int) -> list[float]:
-    q = [math.cos(angle / 2), 0.0, 0.0, 0.0]
-    q[1 + axis] = math.sin(angle / 2)
-    return q
-
-
-def two_arm_messages(k: int, t: int, session: str = "demo", trial: str = "T1", **extra):
-    """Tick k of a 30 Hz trial of both instruments: the truth (rotations about z, grips), and an estimate of each
-    with orientation (1.2° off the truth, zoh 3.5°, dr 2.5°) and jaw (0.6° off, zoh 4.2°, dr 2.4°)."""
-    psm = [0.0] * 38
-    inst = {}
-    for b, side in ((19, "right"), (0, "left")):
-        a = 0.5 * math.sin(k / 20 + b)
-        psm[b:b + 3] = [0.01 * math.sin(k / 10) + b / 1000, 0.01 * math.cos(k / 13), 0.001 * (k % 20)]
-        psm[b + 3:b + 12] = _rot(a, 2)
-        psm[b + 18] = 0.4 * math.sin(k / 15 + b)
-        y = [psm[b] + 1e-4, psm[b + 1], psm[b + 2]]
-        jaw = psm[b + 18]
-        inst[side] = wire.InstrumentEstimate(
-            pos=y, var=[1e-9] * 3, commanded_pos=y, commanded_var=[1e-9] * 3,
-            zoh_pos=[psm[b] - 2e-3, psm[b + 1], psm[b + 2]], dr_pos=y, quat=_quat(a + math.radians(1.2), 2),
-            quat_cov=[3e-4, 0, 0, 0, 3e-4, 0, 0, 0, 3e-4], commanded_quat=_quat(a, 2),
-            commanded_quat_cov=[3e-4, 0, 0, 0, 3e-4, 0, 0, 0, 3e-4], zoh_quat=_quat(a - math.radians(3.5), 2),
-            dr_quat=_quat(a + math.radians(2.5), 2), jaw=jaw + math.radians(0.6), jaw_var=1e-4, commanded_jaw=jaw,
-            commanded_jaw_var=1e-4, zoh_jaw=jaw - math.radians(4.2), dr_jaw=jaw + math.radians(2.4))
-    common = dict(session=session, seq=k, sample_time_ns=k * 33_333_333, publish_time_ns=t)
-    m = wire.PsmSample(**common, command_seq=k, psm=psm)
-    truth = wire.Truth(**common, command_seq=k, psm=psm, psm_commanded=psm)
-    e = wire.Estimate(**common, step=k, filter="tikf", instruments=inst, trial=trial, **{"age_ms": 7.0, **extra})
-    return m, truth, e
 
 
 @pytest.fixture()

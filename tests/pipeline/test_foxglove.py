@@ -1,6 +1,7 @@
-"""Foxglove with its official tools: one `tikf demo --record FILE --foxglove HOST:PORT` run; its recording read with
-the official MCAP reader and protobuf decoder, a real WebSocket client subscribed to the live server during the run,
-and the layout file checked against what the recording holds.
+"""Foxglove with its official tools: a `tikf monitor --record FILE --foxglove HOST:PORT` following a trial of both
+instruments published here (position, orientation, jaw), and one `tikf demo --record FILE --foxglove HOST:PORT` run;
+their recordings read with the official MCAP reader and protobuf decoder, a real WebSocket client subscribed to the
+live server during each run, and the layout checked against what a recording holds.
 
 The SDK's server speaks Foxglove's WebSocket protocol under its current name, ``foxglove.sdk.v1`` (the protocol of
 ``foxglove.websocket.v1``, renamed; it refuses the old name with HTTP 400): the client offers both, as Foxglove's
@@ -23,30 +24,39 @@ import pytest
 from mcap.reader import make_reader
 from mcap.records import Schema as McapSchema
 from mcap_protobuf.decoder import DecoderFactory
-from procs import RT
+from procs import RT, zenoh_config
 
+from tikf import pose
+from tikf_services import wire
 from tikf_services.launch import TIKF, free_port
 from tikf_services.monitor.recorder import report_from_recording
 
 SESSION = "demo"
-POSES = [f"/tikf/{SESSION}/{n}/pose" for n in ("truth", "estimate", "zoh")]
-WANT_LIVE = {*POSES, f"/tikf/{SESSION}/log"}
+SIDES = ("right", "left")
+
+
+def poses(session: str, sides=SIDES) -> list[str]:
+    return [f"/tikf/{session}/{side}/{n}/pose" for side in sides for n in ("truth", "estimate", "zoh")]
+
+
+POSES = poses(SESSION)
 MAX_LIVE_PER_TOPIC = 5000  # what the client keeps of each topic
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # what the client offers; the server picks the first
 
 
 class LiveClient(threading.Thread):
     """A Foxglove WebSocket client: connects (retrying until the server is up or ``stop``), subscribes to the
-    advertised channels of ``WANT_LIVE``, keeps their binary message data by topic until the server goes away."""
+    advertised channels of ``want``, keeps their binary message data by topic until the server goes away."""
 
-    def __init__(self, port: int, stop: threading.Event, timeout_s: float = 240):
+    def __init__(self, port: int, stop: threading.Event, want: set[str], timeout_s: float = 240):
         super().__init__(daemon=True)
-        self.uri, self.stop, self.timeout_s = f"ws://127.0.0.1:{port}", stop, timeout_s
+        self.uri, self.stop, self.timeout_s, self.want = f"ws://127.0.0.1:{port}", stop, timeout_s, want
         self.server_info: dict | None = None
         self.subprotocol = None
         self.channels: dict[int, dict] = {}  # subscription id (= channel id) -> advertised channel
         self.got: dict[str, list[tuple[int, bytes]]] = defaultdict(list)  # topic -> [(log time ns, payload)]
         self.error: str | None = None
+        self.ops: list = []
 
     def _connect(self):
         from websockets.exceptions import InvalidHandshake
@@ -61,10 +71,11 @@ class LiveClient(threading.Thread):
         return None
 
     def _on_text(self, ws, doc: dict) -> None:
+        self.ops.append(doc)
         if doc.get("op") == "serverInfo":
             self.server_info = doc
         elif doc.get("op") == "advertise":
-            subs = [ch for ch in doc["channels"] if ch["topic"] in WANT_LIVE]
+            subs = [ch for ch in doc["channels"] if ch["topic"] in self.want]
             for ch in subs:
                 self.channels[ch["id"]] = ch
             if subs:
@@ -106,7 +117,7 @@ def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("foxglove")
     rec, port = d / "demo.mcap", free_port()
     stop = threading.Event()
-    client = LiveClient(port, stop)
+    client = LiveClient(port, stop, {*POSES, f"/tikf/{SESSION}/log"})
     client.start()
     p = subprocess.run([*TIKF, "demo", "--json", "--insecure", "--duration-s", "10", "--out", str(d / "out"),
                         "--record", str(rec), "--foxglove", f"127.0.0.1:{port}", *RT], capture_output=True,
@@ -140,37 +151,208 @@ def xyz(p) -> tuple[float, float, float]:
     return (p.position.x, p.position.y, p.position.z)
 
 
+def xyzw(q) -> list[float]:
+    return [q.x, q.y, q.z, q.w]
+
+
+def _field(msg, path: str):
+    for part in path.split("."):
+        msg = msg[part] if isinstance(msg, dict) else getattr(msg, part)
+    return msg
+
+
+def check_layout_against(rec, session: str) -> None:
+    """Every topic of the layout of ``session`` (3D view, log, plots) is a channel of recording ``rec``, and every
+    plotted field path gives a number in its first message."""
+    from tikf_services.monitor.foxglove_layout import layout
+
+    cfg = layout(session)["configById"]
+    with open(rec, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert set(cfg["3D!tikf"]["topics"]) <= topics and cfg["RosOut!tikf"]["topicToRender"] in topics
+    paths = [p["value"] for k, v in cfg.items() if k.startswith("Plot!") for p in v["paths"]]
+    assert len(paths) == 18 + 6 + 8 + 8
+    by_topic = defaultdict(list)
+    for p in paths:
+        topic, _, field = p.partition(".")
+        assert topic in topics, p
+        by_topic[topic].append(field)
+    json_topics = [t for t in by_topic if t.endswith(("/error", "/jaw"))]
+    fox = decoded(rec, [t for t in by_topic if t not in json_topics])
+    fox.update(json_messages(rec, json_topics))
+    for topic, fields in by_topic.items():
+        for f in fields:
+            assert isinstance(_field(fox[topic][0], f), float | int), (topic, f)
+
+
+# --- a monitor following a trial of both instruments published here ------------------------------------------------
+FX = "fx"
+N_FX = 60
+
+
+@pytest.fixture(scope="module")
+def fake(router_ep, tmp_path_factory):
+    """`tikf monitor --record FILE --foxglove HOST:PORT` following a 30 Hz trial of both instruments published here
+    (tests/instruments.py: orientations about all three axes, jaws), a WebSocket client subscribed throughout."""
+    import zenoh
+    from instruments import two_arm_messages
+
+    d = tmp_path_factory.mktemp("fake")
+    rec, port, report_dir = d / "fx.mcap", free_port(), d / "report"
+    stop = threading.Event()
+    client = LiveClient(port, stop, set(poses(FX)))
+    client.start()
+    proc = subprocess.Popen([*TIKF, "monitor", "--session", FX, "--connect", router_ep, "--record", str(rec),
+                             "--foxglove", f"127.0.0.1:{port}", "--report-dir", str(report_dir), "--no-display",
+                             "--grace-s", "0.3", "--exit-after-trials", "1", "--stats-period-s", "0.2",
+                             "--log-level", "warning"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sess = zenoh.open(zenoh_config("client", router_ep))
+    sent = []
+    try:
+        up = threading.Event()
+        sub = sess.declare_subscriber(wire.key(FX, f"{wire.STATS}/monitor"), lambda _s: up.set())
+        assert up.wait(60), "the monitor never published its stats"
+        deadline = time.monotonic() + 20
+        while client.server_info is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        put = lambda stream, msg: sess.put(wire.key(FX, stream), wire.encode(msg),  # noqa: E731
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        t0 = time.time_ns()
+        ctl = dict(session=FX, trial="fx-trial", rate_hz=30.0, n_samples=N_FX, start_time_ns=t0, arm="both")
+        put(wire.CONTROL, wire.TrialControl(event="start", publish_time_ns=t0, **ctl))
+        time.sleep(0.5)  # the client subscribes to the channels advertised by the first messages
+        for k in range(N_FX):
+            _psm, truth, e = two_arm_messages(k, time.time_ns(), session=FX, trial="fx-trial")
+            put(wire.TRUTH, truth)
+            put(wire.ESTIMATE, e)
+            sent.append((truth, e))
+            time.sleep(1 / 30)
+        put(wire.CONTROL, wire.TrialControl(event="end", publish_time_ns=time.time_ns(), **ctl))
+        rc = proc.wait(60)
+        sub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sess.close()
+        stop.set()
+        client.join(10)
+    err = proc.stderr.read()
+    proc.stderr.close()
+    assert rc == 0, err[-3000:]
+    report = json.loads((report_dir / "report.json").read_text())
+    return SimpleNamespace(rec=rec, client=client, sent=sent, report=report)
+
+
+def test_both_instruments_orientations_in_the_recording_are_the_tikf_messages(fake):
+    """Decoded by the official MCAP reader and protobuf decoder, the recording's estimate and zoh poses of both
+    instruments carry the tikf estimates' quaternions (in Foxglove's x, y, z, w order) and positions, the truth poses
+    the rows' rotations, the odometry the position variance and orientation covariance in its 6×6 blocks, the jaw
+    topic the jaws in degrees and the error topic the orientation errors in degrees; `tikf report` of the recording
+    gives the live monitor's instruments figures."""
+    with open(fake.rec, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schema_of = {c.topic: (summary.schemas[c.schema_id].name, c.message_encoding) for c in summary.channels.values()}
+    t = f"/tikf/{FX}"
+    want = {**{k: ("foxglove.PoseInFrame", "protobuf") for k in poses(FX)}, f"{t}/tf": ("foxglove.FrameTransforms",
+                                                                                        "protobuf"),
+            **{f"{t}/{side}/estimate/odometry": ("foxglove.Odometry", "protobuf") for side in SIDES},
+            **{f"{t}/{side}/error": ("tikf.Error", "json") for side in SIDES},
+            **{f"{t}/{side}/jaw": ("tikf.Jaw", "json") for side in SIDES}}
+    assert {k: schema_of.get(k) for k in want} == want
+    fox = decoded(fake.rec, [*poses(FX), *(f"{t}/{side}/estimate/odometry" for side in SIDES)])
+    js = json_messages(fake.rec, [f"{t}/{side}/{n}" for side in SIDES for n in ("error", "jaw")])
+    truths, ests = [m for m, _ in fake.sent], [e for _, e in fake.sent]
+    for side in SIDES:
+        b = 19 if side == "right" else 0
+        ie = [e.instruments[side] for e in ests]
+        got = {n: fox[f"{t}/{side}/{n}/pose"] for n in ("truth", "estimate", "zoh")}
+        assert len(got["estimate"]) == len(got["truth"]) == N_FX
+        assert [xyzw(m.pose.orientation) for m in got["estimate"]] == [[*i.quat[1:], i.quat[0]] for i in ie]
+        assert [xyzw(m.pose.orientation) for m in got["zoh"]] == [[*i.zoh_quat[1:], i.zoh_quat[0]] for i in ie]
+        assert [xyz(m.pose) for m in got["estimate"]] == [tuple(i.pos) for i in ie]
+        R = pose.project(np.array([m.psm[b + 3:b + 12] for m in truths]).reshape(-1, 3, 3))
+        q = pose.quat(R)[:, [1, 2, 3, 0]]
+        tq = np.array([xyzw(m.pose.orientation) for m in got["truth"]])
+        assert np.abs(np.abs(np.sum(tq * q, axis=1)) - 1).max() < 1e-9  # the same rotation (q or −q)
+        odo = fox[f"{t}/{side}/estimate/odometry"]
+        cov = [np.reshape(o.pose_covariance, (6, 6)) for o in odo]
+        assert [list(np.diag(c)[:3]) for c in cov] == [i.var for i in ie]
+        assert [list(c[3:, 3:].reshape(9)) for c in cov] == [i.quat_cov for i in ie]
+        jaws = js[f"{t}/{side}/jaw"]
+        assert [j["truth_deg"] for j in jaws] == pytest.approx([math.degrees(m.psm[b + 18]) for m in truths])
+        assert [j["estimate_deg"] for j in jaws] == pytest.approx([math.degrees(i.jaw) for i in ie])
+        errs = js[f"{t}/{side}/error"]
+        assert len(errs) == N_FX
+        for key, deg in (("orientation_deg", 1.2), ("zoh_orientation_deg", 3.5), ("dr_orientation_deg", 2.5)):
+            assert [e[key] for e in errs] == pytest.approx([deg] * N_FX, abs=1e-6), key
+        live = fake.report["instruments"][side]
+        assert live["orientation"]["now"]["rmse_deg"] == pytest.approx(1.2, abs=1e-6)
+        assert live["jaw"]["zoh"]["rmse_deg"] == pytest.approx(4.2, abs=1e-6)
+        assert live["position"]["now"]["n"] == live["orientation"]["dr"]["n"] == N_FX
+    assert report_from_recording(fake.rec, grace_s=0.3)["instruments"] == fake.report["instruments"]
+
+
+def test_a_websocket_client_receives_both_instruments_live(fake):
+    """A Foxglove WebSocket client connected to `tikf monitor --foxglove` finds both instruments' pose channels
+    advertised as protobuf foxglove.PoseInFrame and receives poses that decode to those the recording holds,
+    orientations included."""
+    c = fake.client
+    assert c.error is None and c.subprotocol == "foxglove.sdk.v1" and c.server_info["name"] == "tikf monitor"
+    adv = {ch["topic"]: ch for ch in c.channels.values()}
+    recorded = decoded(fake.rec, poses(FX))
+    for k in poses(FX):
+        assert (adv[k]["schemaName"], adv[k]["encoding"]) == ("foxglove.PoseInFrame", "protobuf")
+        schema = McapSchema(id=1, name=adv[k]["schemaName"], encoding=adv[k]["schemaEncoding"],
+                            data=base64.b64decode(adv[k]["schema"]))
+        decode = DecoderFactory().decoder_for("protobuf", schema)
+        live = [(xyz(m.pose), tuple(xyzw(m.pose.orientation))) for m in (decode(p) for _t, p in c.got[k])]
+        assert len(live) >= N_FX // 2, (k, len(live), [o for o in c.ops if o.get("op") == "status"])
+        assert set(live) <= {(xyz(m.pose), tuple(xyzw(m.pose.orientation))) for m in recorded[k]}
+
+
+def test_the_layout_names_topics_and_fields_a_recording_of_both_instruments_has(fake):
+    """Every topic of the session's layout (3D view of both tools, log, plots of position, errors and jaws) is a
+    channel of the monitor's recording of a trial of both instruments, and every plotted field gives a number."""
+    check_layout_against(fake.rec, FX)
+
+
+# --- one demo (the estimator's own estimates) ------------------------------------------------------------------------
 def test_recording_holds_foxglove_poses_decoded_by_the_official_reader(run):
-    """The recording of `tikf demo --record` has truth, estimate and zoh channels of schema foxglove.PoseInFrame
-    (and odometry, transforms, logs of Foxglove's schemas); decoded by the official reader, every pose is its tikf
-    message's position in metres, the covariance its variance, the logs name the trial's start and end, the error
-    channel gives the live report's RMSE, and `tikf report`'s figures are unchanged."""
+    """The recording of `tikf demo --record` has, per instrument estimated, truth, estimate and zoh channels of
+    schema foxglove.PoseInFrame (and odometry, transforms, logs of Foxglove's schemas); decoded by the official
+    reader, every pose is its tikf message's position in metres (the estimates' with their quaternions), the
+    covariance its variance, the logs name the trial's start and end, the leading instrument's error channel gives
+    the live report's RMSE, and `tikf report`'s figures are unchanged."""
+    tikf = json_messages(run.rec, [f"tikf/{SESSION}/truth", f"tikf/{SESSION}/estimate"])
+    truths, ests = tikf[f"tikf/{SESSION}/truth"], tikf[f"tikf/{SESSION}/estimate"]
+    sides = [s for s in SIDES if s in ests[0]["instruments"]]
     with open(run.rec, "rb") as f:
         summary = make_reader(f).get_summary()
     schema_of = {c.topic: (summary.schemas[c.schema_id].name, c.message_encoding) for c in summary.channels.values()}
     t = f"/tikf/{SESSION}"
-    assert {k: schema_of.get(k) for k in (*POSES, f"{t}/estimate/odometry", f"{t}/tf", f"{t}/log")} == {
-        **{k: ("foxglove.PoseInFrame", "protobuf") for k in POSES},
-        f"{t}/estimate/odometry": ("foxglove.Odometry", "protobuf"),
-        f"{t}/tf": ("foxglove.FrameTransforms", "protobuf"),
-        f"{t}/log": ("foxglove.Log", "protobuf")}
+    assert {k: schema_of.get(k) for k in (*poses(SESSION, sides), f"{t}/tf", f"{t}/log")} == {
+        **{k: ("foxglove.PoseInFrame", "protobuf") for k in poses(SESSION, sides)},
+        f"{t}/tf": ("foxglove.FrameTransforms", "protobuf"), f"{t}/log": ("foxglove.Log", "protobuf")}
     assert schema_of[f"tikf/{SESSION}/estimate"] == ("tikf.Estimate", "json")  # the tikf messages themselves
-
-    fox = decoded(run.rec, [*POSES, f"{t}/estimate/odometry", f"{t}/log"])
-    tikf = json_messages(run.rec, [f"tikf/{SESSION}/truth", f"tikf/{SESSION}/estimate", f"{t}/error"])
-    truths, ests = tikf[f"tikf/{SESSION}/truth"], tikf[f"tikf/{SESSION}/estimate"]
     assert len(truths) == run.doc["samples"] and len(ests) >= run.doc["samples"] - 2
-    assert [xyz(m.pose) for m in fox[POSES[0]]] == [tuple(m["psm"][19:22]) for m in truths]  # the right arm, metres
-    assert [xyz(m.pose) for m in fox[POSES[1]]] == [tuple(e["pos"]) for e in ests]
-    assert [xyz(m.pose) for m in fox[POSES[2]]] == [tuple(e["zoh_pos"]) for e in ests]
-    assert all(math.hypot(*xyz(m.pose)) < 1.0 for m in fox[POSES[0]])  # a hand's reach: metres, not mm
-    odo = fox[f"{t}/estimate/odometry"]
-    assert [list(np.diag(np.reshape(o.pose_covariance, (6, 6)))[:3]) for o in odo] == [e["var"] for e in ests]
+    fox = decoded(run.rec, [*poses(SESSION, sides), *(f"{t}/{s}/estimate/odometry" for s in sides), f"{t}/log"])
+    for side in sides:
+        b = 19 if side == "right" else 0
+        ie = [e["instruments"][side] for e in ests]
+        assert [xyz(m.pose) for m in fox[f"{t}/{side}/truth/pose"]] == [tuple(m["psm"][b:b + 3]) for m in truths]
+        assert [xyz(m.pose) for m in fox[f"{t}/{side}/estimate/pose"]] == [tuple(i["pos"]) for i in ie]
+        assert [xyz(m.pose) for m in fox[f"{t}/{side}/zoh/pose"]] == [tuple(i["zoh_pos"]) for i in ie]
+        assert [xyzw(m.pose.orientation) for m in fox[f"{t}/{side}/estimate/pose"]] == [
+            [0.0, 0.0, 0.0, 1.0] if i["quat"] is None else [*i["quat"][1:], i["quat"][0]] for i in ie]
+        assert all(math.hypot(*xyz(m.pose)) < 1.0 for m in fox[f"{t}/{side}/truth/pose"])  # metres, not mm
+        odo = fox[f"{t}/{side}/estimate/odometry"]
+        assert [list(np.diag(np.reshape(o.pose_covariance, (6, 6)))[:3]) for o in odo] == [i["var"] for i in ie]
     logs = [m.message for m in fox[f"{t}/log"]]
     trial = run.doc["trial"]
     assert any(s.startswith(f"trial {trial} run 0 starts") for s in logs) and f"trial {trial} run 0 ends" in logs
 
-    err = tikf[f"{t}/error"]
+    err = json_messages(run.rec, [f"{t}/{sides[0]}/error"])[f"{t}/{sides[0]}/error"]
     acc = run.doc["live"]["accuracy"]
     assert len(err) >= run.doc["samples"] - 2
     assert math.sqrt(np.mean([e["estimate_mm"] ** 2 for e in err])) == pytest.approx(acc["rmse_mm"], rel=1e-6)
@@ -185,10 +367,11 @@ def test_a_websocket_client_receives_live_poses(run):
     c = run.client
     assert c.error is None and c.subprotocol == "foxglove.sdk.v1" and c.server_info["name"] == "tikf monitor"
     adv = {ch["topic"]: ch for ch in c.channels.values()}
-    assert {k: (adv[k]["schemaName"], adv[k]["encoding"]) for k in POSES} == {
-        k: ("foxglove.PoseInFrame", "protobuf") for k in POSES}
-    recorded = decoded(run.rec, POSES)
-    for k in POSES:
+    mine = [k for k in POSES if k in adv]
+    assert mine and {k: (adv[k]["schemaName"], adv[k]["encoding"]) for k in mine} == {
+        k: ("foxglove.PoseInFrame", "protobuf") for k in mine}
+    recorded = decoded(run.rec, mine)
+    for k in mine:
         schema = McapSchema(id=1, name=adv[k]["schemaName"], encoding=adv[k]["schemaEncoding"],
                             data=base64.b64decode(adv[k]["schema"]))
         decode = DecoderFactory().decoder_for("protobuf", schema)
@@ -197,34 +380,16 @@ def test_a_websocket_client_receives_live_poses(run):
         assert set(live) <= {xyz(m.pose) for m in recorded[k]}
 
 
-def _field(msg, path: str):
-    for part in path.split("."):
-        msg = msg[part] if isinstance(msg, dict) else getattr(msg, part)
-    return msg
-
-
-def test_the_layout_names_topics_and_fields_the_recording_has(run):
+def test_the_layout_file_names_topics_and_fields_the_demos_recording_has(run):
     """Every topic of deploy/foxglove-layout.json (3D view, log, plots) is a channel of the demo's recording, and
     every plotted field path gives a number in its first message."""
     from pathlib import Path
 
-    layout = json.loads((Path(__file__).resolve().parents[2] / "deploy" / "foxglove-layout.json").read_text())
-    cfg = layout["configById"]
-    with open(run.rec, "rb") as f:
-        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
-    assert set(cfg["3D!tikf"]["topics"]) <= topics and cfg["RosOut!tikf"]["topicToRender"] in topics
-    paths = [p["value"] for k, v in cfg.items() if k.startswith("Plot!") for p in v["paths"]]
-    assert len(paths) == 12
-    by_topic = defaultdict(list)
-    for p in paths:
-        topic, _, field = p.partition(".")
-        assert topic in topics, p
-        by_topic[topic].append(field)
-    fox = decoded(run.rec, [t for t in by_topic if not t.endswith("/error")])
-    fox.update(json_messages(run.rec, [t for t in by_topic if t.endswith("/error")]))
-    for topic, fields in by_topic.items():
-        for f in fields:
-            assert isinstance(_field(fox[topic][0], f), float | int), (topic, f)
+    from tikf_services.monitor.foxglove_layout import layout
+
+    file = json.loads((Path(__file__).resolve().parents[2] / "deploy" / "foxglove-layout.json").read_text())
+    assert file == layout(SESSION)
+    check_layout_against(run.rec, SESSION)
 
 
 def test_a_busy_foxglove_port_is_a_clear_error(router_ep, tmp_path):

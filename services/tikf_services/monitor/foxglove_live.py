@@ -27,10 +27,17 @@ MESSAGE_BACKLOG = 1024  # messages buffered per client (the oldest dropped when 
 class LiveServer:
     """A Foxglove WebSocket server on ``host:port`` (port 0: any free one, see :attr:`port`), in its own SDK
     context (so that nothing else of the process is served). Not thread-safe: the monitor calls it under its
-    lock."""
+    lock. ``channels`` — (topic, schema, message encoding) — and ``wire_channels`` — (key, schema name, JSON Schema)
+    — are declared before the server starts (see :meth:`declare`)."""
 
-    def __init__(self, host: str, port: int, name: str = "tikf monitor"):
+    def __init__(self, host: str, port: int, name: str = "tikf monitor", channels=(), wire_channels=()):
         self.context = foxglove.Context()
+        self.channels: dict[str, foxglove.Channel] = {}
+        self.counters: Counter = Counter()
+        for args in channels:
+            self.declare(*args)
+        for args in wire_channels:
+            self.declare_wire(*args)
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
                                                 message_backlog_size=MESSAGE_BACKLOG)
@@ -38,32 +45,47 @@ class LiveServer:
             raise TikfError(f"--foxglove {host}:{port}: cannot serve Foxglove's WebSocket there ({e})") from None
         self.host = host
         self._port = self.server.port
-        self.channels: dict[str, foxglove.Channel] = {}
-        self.counters: Counter = Counter()
 
     @property
     def port(self) -> int:
         return self._port
 
-    def log(self, topic: str, schema: Schema, message_encoding: str, data: bytes, log_time_ns: int) -> None:
-        """Send one encoded message on ``topic`` (its channel made, with ``schema``, on first use)."""
+    def declare(self, topic: str, schema: Schema, message_encoding: str):
+        """``topic``'s channel, made with ``schema`` on first use (None beyond :data:`MAX_CHANNELS`, counted). The
+        monitor declares the topics it knows before the server starts: the SDK's server advertises those in its first
+        message to a client, while a channel made later may be advertised before it takes a subscription (the
+        client's subscribe is then refused, "Unknown channel ID", and it gets nothing of that topic)."""
         ch = self.channels.get(topic)
         if ch is None:
             if len(self.channels) >= MAX_CHANNELS:
                 self.counters["dropped_too_many_topics"] += 1
-                return
+                return None
             ch = self.channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
                                                          context=self.context)
+        return ch
+
+    def declare_wire(self, key: str, schema_name: str, json_schema: dict):
+        """The channel of a tikf wire stream (JSON on its key, ``json_schema`` its JSON Schema)."""
+        if key in self.channels:
+            return self.channels[key]
+        schema = Schema(name=schema_name, encoding="jsonschema", data=json.dumps(json_schema).encode())
+        return self.declare(key, schema, "json")
+
+    def log(self, topic: str, schema: Schema, message_encoding: str, data: bytes, log_time_ns: int) -> None:
+        """Send one encoded message on ``topic`` (its channel made, with ``schema``, on first use)."""
+        ch = self.declare(topic, schema, message_encoding)
+        if ch is None:
+            return
         ch.log(data, log_time=int(log_time_ns))
         self.counters["sent"] += 1
 
     def log_wire(self, key: str, msg, recv_ns: int, schema_name: str, json_schema: dict) -> None:
         """Send a tikf wire message as JSON on its key (``json_schema`` its channel's JSON Schema)."""
-        if key not in self.channels:
-            schema = Schema(name=schema_name, encoding="jsonschema", data=json.dumps(json_schema).encode())
-        else:
-            schema = None
-        self.log(key, schema, "json", msg.model_dump_json().encode(), recv_ns)
+        ch = self.declare_wire(key, schema_name, json_schema)
+        if ch is None:
+            return
+        ch.log(msg.model_dump_json().encode(), log_time=int(recv_ns))
+        self.counters["sent"] += 1
 
     def close(self) -> None:
         for ch in self.channels.values():

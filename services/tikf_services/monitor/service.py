@@ -101,21 +101,25 @@ class Monitor:
 
                 self.dash = Dashboard(self.core, self.lock, *parse_http(cfg.http), session=cfg.session).start()
                 log.info("monitor: dashboard on http://%s:%d/", *self.dash.address[:2])
-            if cfg.foxglove:
+            if cfg.record or cfg.foxglove:
+                from tikf_services.monitor.foxglove_view import FoxgloveView
+
+                self.view = FoxgloveView(cfg.session)
+            if cfg.foxglove:  # every topic known now declared before a client can connect (LiveServer.declare)
                 from tikf_services.monitor.dashboard import parse_http
                 from tikf_services.monitor.foxglove_live import LiveServer
+                from tikf_services.monitor.recorder import json_schema, model_for, schema_name
 
-                self.live = LiveServer(*parse_http(cfg.foxglove, "--foxglove", 8765))
+                streams = (wire.CONTROL, wire.TRUTH, wire.ESTIMATE, wire.PSM_NET, wire.MTM_NET)
+                self.live = LiveServer(*parse_http(cfg.foxglove, "--foxglove", 8765), channels=self.view.channels(),
+                                       wire_channels=[(wire.key(cfg.session, s), schema_name(model_for(s)),
+                                                       json_schema(model_for(s))) for s in streams])
                 log.info("monitor: Foxglove WebSocket on ws://%s:%d (no authentication)", self.live.host,
                          self.live.port)
             if cfg.record:  # created once connected: a failed start leaves no file behind
                 from tikf.recording import Recorder
 
                 self.recorder = Recorder(cfg.record)
-            if cfg.record or cfg.foxglove:
-                from tikf_services.monitor.foxglove_view import FoxgloveView
-
-                self.view = FoxgloveView(cfg.session)
         except BaseException:
             self.close()
             raise
