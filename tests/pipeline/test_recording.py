@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import time
 from collections import Counter
 
 import pytest
+from instruments import matrix, orientation, turned
 from procs import Pipeline, zenoh_config
 
 from tikf.errors import DataError
@@ -30,16 +32,24 @@ def pos(k: int) -> list[float]:
     return [0.01 * k, -0.002 * k, 0.05]
 
 
-def psm(k: int, pub: int, session: str = S) -> wire.PsmSample:
+def row(k: int) -> list[float]:
+    """Both arms at tick k: the right at pos(k), the left beside it; rotations (tests/instruments.py), grips."""
     vals = [0.5] * 38
-    vals[19:22] = pos(k)
+    for b in (0, 19):
+        vals[b:b + 3] = [p + (0.0 if b else 0.02) for p in pos(k)]
+        vals[b + 3:b + 12] = matrix(orientation(k, b))
+        vals[b + 18] = 0.3 * math.sin(k / 7 + b)
+    return vals
+
+
+def psm(k: int, pub: int, session: str = S) -> wire.PsmSample:
+    vals = row(k)
     return wire.PsmSample(session=session, seq=k, command_seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub,
                           psm=vals)
 
 
 def truth(k: int, pub: int) -> wire.Truth:
-    vals = [0.5] * 38
-    vals[19:22] = pos(k)
+    vals = row(k)
     return wire.Truth(session=S, seq=k, command_seq=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, psm=vals,
                       psm_commanded=vals)
 
@@ -50,10 +60,22 @@ def mtm(k: int, pub: int, delay_ns: int = 0) -> wire.MtmSample:
 
 
 def est(k: int, pub: int, flags: int = 0, trial: str = "rec-trial") -> wire.Estimate:
-    y = [p + (0.001 if i == 0 else 0.0) for i, p in enumerate(pos(k))]
+    """Tick k's estimate of both instruments: 1 mm off in x, orientation 1.5° off (zoh 4°, dr 3°), jaw 0.01 rad."""
+    inst = {}
+    for b, side in ((19, "right"), (0, "left")):
+        r = row(k)
+        p = r[b:b + 3]
+        y = [p[0] + 0.001, p[1], p[2]]
+        q, jaw = orientation(k, b), r[b + 18]
+        cov = [1e-4, 0.0, 0.0, 0.0, 2e-4, 0.0, 0.0, 0.0, 3e-4]
+        inst[side] = wire.InstrumentEstimate(pos=y, var=[1e-6] * 3, commanded_pos=y, commanded_var=[1e-6] * 3,
+                                             zoh_pos=p, dr_pos=p, quat=turned(q, 1.5), quat_cov=cov,
+                                             commanded_quat=turned(q, 1.5), commanded_quat_cov=cov,
+                                             zoh_quat=turned(q, 4.0), dr_quat=turned(q, -3.0), jaw=jaw + 0.01,
+                                             jaw_var=1e-4, commanded_jaw=jaw + 0.01, commanded_jaw_var=1e-4,
+                                             zoh_jaw=jaw - 0.02, dr_jaw=jaw)
     return wire.Estimate(session=S, seq=k, step=k, sample_time_ns=k * 10 * MS, publish_time_ns=pub, filter="tikf",
-                         pos=y, var=[1e-6] * 3, commanded_pos=y, commanded_var=[1e-6] * 3, zoh_pos=pos(k),
-                         dr_pos=pos(k), age_ms=12.5, flags=flags, late_ns=k * 1000, compute_ns=20_000, trial=trial)
+                         instruments=inst, age_ms=12.5, flags=flags, late_ns=k * 1000, compute_ns=20_000, trial=trial)
 
 
 def ctl(event: str, n: int, start: int, pub: int) -> wire.TrialControl:
@@ -432,7 +454,15 @@ def test_report_from_recording_equals_the_live_report(recorded):
     assert live["trial"]["name"] == "rec-trial" and live["accuracy"]["aligned"] == 40
     assert live["network"]["feedback"]["loss"] == pytest.approx(2 / 40)
     assert live["accounting"]["unaccounted"] == 0
-    for part in ("accuracy", "network", "accounting", "latency", "timing", "stale", "samples", "trial"):
+    for side in ("right", "left"):  # both instruments, every component, from the v3 estimates recorded
+        ins = live["instruments"][side]
+        assert ins["position"]["now"]["rmse_mm"] == pytest.approx(1.0)
+        assert ins["orientation"]["now"]["rmse_deg"] == pytest.approx(1.5, abs=1e-6)
+        assert ins["orientation"]["zoh"]["max_deg"] == pytest.approx(4.0, abs=1e-6)
+        assert ins["jaw"]["zoh"]["rmse_deg"] == pytest.approx(math.degrees(0.02), abs=1e-6)
+        assert ins["orientation"]["dr"]["n"] == ins["jaw"]["now"]["n"] == 40
+    for part in ("accuracy", "instruments", "network", "accounting", "latency", "timing", "stale", "samples",
+                 "trial"):
         assert again[part] == live[part], part
 
 
@@ -474,6 +504,7 @@ def test_tikf_report_command(recorded, tmp_path):
     live = json.loads((recorded["report_dir"] / "report.json").read_text())
     mine = json.loads((out / "report.json").read_text())
     assert (out / "report.md").is_file() and mine["accuracy"] == live["accuracy"]
+    assert mine["instruments"] == live["instruments"] and "left: position RMSE" in p.stdout
 
     cut = tmp_path / "cut.mcap"
     data = recorded["path"].read_bytes()
@@ -483,6 +514,7 @@ def test_tikf_report_command(recorded, tmp_path):
     assert p2.returncode == 0, p2.stderr
     assert "truncated" in p2.stdout
     assert json.loads((tmp_path / "cut" / "report.json").read_text())["accuracy"] == live["accuracy"]
+    assert json.loads((tmp_path / "cut" / "report.json").read_text())["instruments"] == live["instruments"]
 
     bad = tmp_path / "bad.mcap"
     bad.write_text("not a recording\n")
@@ -494,9 +526,9 @@ def test_tikf_report_command(recorded, tmp_path):
 
 def test_a_recorded_trial_replayed_into_a_live_monitor_reports_as_tikf_report(tmp_path):
     """A 10-s trial of the real pipeline, recorded by its monitor and replayed in real time by `tikf replay` into a
-    live monitor of another session, is one trial there, ended at its last sample, with the fit, RMSE, samples
-    and accounting that `tikf report` computes from the recording (the replayed announcements used to carry
-    different start times, and the live monitor ended the trial after a second)."""
+    live monitor of another session, is one trial there, ended at its last sample, with the fit, RMSE, every
+    instrument's figures, samples and accounting that `tikf report` computes from the recording (the replayed
+    announcements used to carry different start times, and the live monitor ended the trial after a second)."""
     p = Pipeline(tmp_path, "rd")
     rec, n = tmp_path / "demo.mcap", 300
     try:
@@ -533,6 +565,13 @@ def test_a_recorded_trial_replayed_into_a_live_monitor_reports_as_tikf_report(tm
     assert live["trial"]["ended"] and live["trial"]["end_step"] >= n - 1 and live["samples"]["truth"] == n
     for key in ("fit_percent", "rmse_mm", "max_error_mm", "aligned"):
         assert live["accuracy"][key] == pytest.approx(offline["accuracy"][key], abs=1e-9), key
+    assert live["instruments"].keys() == offline["instruments"].keys()
+    for side, comps in offline["instruments"].items():  # every instrument, component and estimate
+        for comp, ests in comps.items():
+            for est, figs in ests.items():
+                for key, v in figs.items():
+                    assert live["instruments"][side][comp][est][key] == pytest.approx(v, abs=1e-9), (side, comp, est,
+                                                                                                     key)
     assert live["accounting"] == offline["accounting"] and live["accounting"]["unaccounted"] == 0
     assert {k: live["samples"][k] for k in ("truth", "estimates", "rejected")} == {
         k: offline["samples"][k] for k in ("truth", "estimates", "rejected")}

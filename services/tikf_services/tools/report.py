@@ -17,6 +17,16 @@ from tikf_services.monitor.report import fmt, write_report
 DEFAULT_OUT = "tikf-out/report"
 
 
+def _instrument_line(side: str, ins: dict) -> str:
+    """``left: position RMSE 0.512 mm (zoh 1.903), orientation 1.94° (zoh 6.90°), jaw 2.31° (zoh 8.20°)``."""
+    def pair(comp: str, key: str, unit: str, digits: int) -> str:
+        c = ins[comp]
+        return f"{fmt(c['now'][key], unit, digits)} (zoh {fmt(c['zoh'][key], unit, digits)})"
+
+    return (f"{side}: position RMSE {pair('position', 'rmse_mm', ' mm', 3)}, orientation "
+            f"{pair('orientation', 'rmse_deg', '°', 2)}, jaw {pair('jaw', 'rmse_deg', '°', 2)}")
+
+
 def summary(r: dict, info: dict, paths) -> str:
     t = r.get("trial") or {}
     acc, fb, acct = r["accuracy"], r["network"]["feedback"], r["accounting"]
@@ -29,6 +39,7 @@ def summary(r: dict, info: dict, paths) -> str:
              f"fit {fmt(acc['fit_percent'], ' %')} "
              f"(last {acc['window_s']:g} s {fmt(acc['window_fit_percent'], ' %')}), "
              f"RMSE {fmt(acc['rmse_mm'], ' mm', 3)}, max {fmt(acc['max_error_mm'], ' mm', 3)}",
+             *(_instrument_line(side, ins) for side, ins in (r.get("instruments") or {}).items()),
              f"feedback: loss {fmt(loss, ' %')}, delay p50 {fmt(fb['delay_ms']['p50'], ' ms')}, "
              f"jitter {fmt(fb['jitter_ms'], ' ms')}, reordered {fb['reordered']}, duplicates {fb['duplicates']}",
              "accounting (feedback): " + ", ".join(f"{k} {fmt(v)}" for k, v in acct.items() if k != "forward"),
