@@ -161,17 +161,20 @@ def _field(msg, path: str):
     return msg
 
 
-def check_layout_against(rec, session: str) -> None:
-    """Every topic of the layout of ``session`` (3D view, log, plots) is a channel of recording ``rec``, and every
-    plotted field path gives a number in its first message."""
+def check_layout_against(rec, session: str, sides=SIDES, absent=()) -> None:
+    """Every topic of the layout of ``session`` (3D view, log, plots) of the instruments ``sides`` is a channel of
+    recording ``rec``, and every plotted field path but ``absent`` ones gives a number in its first message."""
     from tikf_services.monitor.foxglove_layout import layout
 
     cfg = layout(session)["configById"]
     with open(rec, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
-    assert set(cfg["3D!tikf"]["topics"]) <= topics and cfg["RosOut!tikf"]["topicToRender"] in topics
-    paths = [p["value"] for k, v in cfg.items() if k.startswith("Plot!") for p in v["paths"]]
-    assert len(paths) == 18 + 6 + 8 + 8
+    others = tuple(f"/tikf/{session}/{s}/" for s in SIDES if s not in sides)
+    mine = lambda ts: [t for t in ts if not t.startswith(others) or not others]  # noqa: E731
+    assert set(mine(cfg["3D!tikf"]["topics"])) <= topics and cfg["RosOut!tikf"]["topicToRender"] in topics
+    every = [p["value"] for k, v in cfg.items() if k.startswith("Plot!") for p in v["paths"]]
+    assert len(every) == 18 + 6 + 8 + 8
+    paths = mine(every)
     by_topic = defaultdict(list)
     for p in paths:
         topic, _, field = p.partition(".")
@@ -182,7 +185,8 @@ def check_layout_against(rec, session: str) -> None:
     fox.update(json_messages(rec, json_topics))
     for topic, fields in by_topic.items():
         for f in fields:
-            assert isinstance(_field(fox[topic][0], f), float | int), (topic, f)
+            if f not in absent:
+                assert isinstance(_field(fox[topic][0], f), float | int), (topic, f)
 
 
 # --- a monitor following a trial of both instruments published here ------------------------------------------------
@@ -367,9 +371,10 @@ def test_a_websocket_client_receives_live_poses(run):
     c = run.client
     assert c.error is None and c.subprotocol == "foxglove.sdk.v1" and c.server_info["name"] == "tikf monitor"
     adv = {ch["topic"]: ch for ch in c.channels.values()}
-    mine = [k for k in POSES if k in adv]
-    assert mine and {k: (adv[k]["schemaName"], adv[k]["encoding"]) for k in mine} == {
-        k: ("foxglove.PoseInFrame", "protobuf") for k in mine}
+    estimated = json_messages(run.rec, [f"tikf/{SESSION}/estimate"])[f"tikf/{SESSION}/estimate"][0]["instruments"]
+    mine = poses(SESSION, [s for s in SIDES if s in estimated])  # all are advertised, these have messages
+    assert {k: (adv[k]["schemaName"], adv[k]["encoding"]) for k in POSES} == {
+        k: ("foxglove.PoseInFrame", "protobuf") for k in POSES}
     recorded = decoded(run.rec, mine)
     for k in mine:
         schema = McapSchema(id=1, name=adv[k]["schemaName"], encoding=adv[k]["schemaEncoding"],
@@ -381,15 +386,20 @@ def test_a_websocket_client_receives_live_poses(run):
 
 
 def test_the_layout_file_names_topics_and_fields_the_demos_recording_has(run):
-    """Every topic of deploy/foxglove-layout.json (3D view, log, plots) is a channel of the demo's recording, and
-    every plotted field path gives a number in its first message."""
+    """deploy/foxglove-layout.json is the layout of session demo, and every topic it names (3D view, log, plots) of
+    the instruments the demo estimates is a channel of the demo's recording, every plotted field path a number (but
+    orientation and jaw fields where the model has no such map)."""
     from pathlib import Path
 
     from tikf_services.monitor.foxglove_layout import layout
 
     file = json.loads((Path(__file__).resolve().parents[2] / "deploy" / "foxglove-layout.json").read_text())
     assert file == layout(SESSION)
-    check_layout_against(run.rec, SESSION)
+    estimated = json_messages(run.rec, [f"tikf/{SESSION}/estimate"])[f"tikf/{SESSION}/estimate"][0]["instruments"]
+    ie = next(iter(estimated.values()))
+    absent = ((("orientation_deg", "zoh_orientation_deg", "dr_orientation_deg", "orientation_2sigma_deg")
+               if ie["quat"] is None else ()) + (("estimate_deg", "zoh_deg", "dr_deg") if ie["jaw"] is None else ()))
+    check_layout_against(run.rec, SESSION, [s for s in SIDES if s in estimated], absent)
 
 
 def test_a_busy_foxglove_port_is_a_clear_error(router_ep, tmp_path):

@@ -266,7 +266,8 @@ def test_monitor_serves_dashboard_and_metrics(pipeline):
     base = f"http://{pipeline.http}"
     deadline = time.monotonic() + 20
     metrics = ""
-    sample = re.compile(r'^tikf_fit_ratio\{estimate="now",session="h",trial="\S+"\} \S+$', re.M)  # a value line
+    # a value line
+    sample = re.compile(r'^tikf_fit_ratio\{estimate="now",instrument="\w+",session="h",trial="\S+"\} \S+$', re.M)
     while time.monotonic() < deadline and not sample.search(metrics):
         metrics = urllib.request.urlopen(base + "/metrics", timeout=5).read().decode()
         time.sleep(0.5)
