@@ -27,7 +27,7 @@ PYEOF
 done
 chromium --headless --no-sandbox --disable-gpu --no-first-run --disable-background-networking \
   --disable-component-update --disable-sync --user-data-dir="$tmp/profile" --virtual-time-budget=2500 \
-  --hide-scrollbars --window-size=1400,1240 --screenshot="$OUT" "http://127.0.0.1:$PORT/" 2>/dev/null
+  --hide-scrollbars --window-size=1400,1500 --screenshot="$OUT" "http://127.0.0.1:$PORT/" 2>/dev/null
 echo "screenshot: $OUT"
 if command -v promtool >/dev/null; then
   "$PY" -c "import sys, urllib.request; sys.stdout.write(urllib.request.urlopen('http://127.0.0.1:$PORT/metrics').read().decode())" \
