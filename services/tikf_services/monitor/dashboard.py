@@ -27,7 +27,12 @@ SERIES_N = 600  # samples of each plotted series (20 s at 30 Hz)
 
 
 def _clean(a) -> list:
-    return [None if not np.isfinite(v) else round(float(v), 4) for v in a]
+    """Values rounded to 4 decimals, None where not finite (JSON's null: a gap in the plot)."""
+    r = np.round(np.asarray(a, dtype=np.float64), 4)
+    out = r.tolist()
+    for i in np.flatnonzero(~np.isfinite(r)).tolist():
+        out[i] = None
+    return out
 
 
 def _axes(a) -> list:
