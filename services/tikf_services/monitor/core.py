@@ -1,6 +1,8 @@
 """The monitor's scoring core: :class:`MonitorCore` follows each trial from decoded messages — the truth, the
 impaired streams, the estimates, every service's stats and liveliness — and computes the live figures and the
-report. It knows nothing of Zenoh (a test feeds it messages). Times: ``recv_ns`` arguments are wall-clock
+report; each instrument of the trial (its ``arm``: right, left or both) is kept and scored — position, orientation,
+jaw of every estimate — by an :class:`~tikf_services.monitor.instruments.Instrument`. It knows nothing of Zenoh (a
+test feeds it messages). Times: ``recv_ns`` arguments are wall-clock
 receive times (``time.time_ns()``), comparable with the messages' ``publish_time_ns``.
 
 Every message is checked before it is used, in O(1) and against :class:`MonitorLimits` (bounds with their units):
@@ -24,17 +26,7 @@ from pydantic import Field
 from tikf.metrics import error_mm, fit_percent
 from tikf_services import wire
 from tikf_services.config import Window
-from tikf_services.monitor.instruments import (
-    ERROR_BUCKETS_M,
-    Hist,
-    Instrument,
-    PositionScore,
-    grown,
-    truth_of,
-    truth_quaternions,
-)
-
-__all__ = ["ERROR_BUCKETS_M", "Hist", "Instrument", "MonitorCore", "MonitorLimits"]
+from tikf_services.monitor.instruments import Hist, Instrument, PositionScore, grown, truth_of, truth_quaternions
 
 log = logging.getLogger("tikf.monitor")
 
