@@ -256,7 +256,7 @@ def test_advance_rows_equals_advance(name):
     """``advance_rows`` on whole 38-value wire rows (the live estimator's path: one buffer copy, the columns read
     inside the kernel) gives exactly ``advance`` on the model's columns — with master and PSM rows interleaved,
     several per tick, out of order, and more rows than the buffers first hold."""
-    from tikf.filters import LIVE, Arrivals
+    from tikf.filters import LIVE, Arrivals, Columns
 
     model = _model(delta=(True, False, True))
     ar, raw, Z = _trial(model, N=150)
@@ -266,10 +266,10 @@ def test_advance_rows_equals_advance(name):
     wide_in, wide_z = rng.standard_normal((len(Z), 38)), rng.standard_normal((len(Z), 38))
     wide_in[:, in_cols], wide_z[:, z_cols] = raw, Z
     zev = _events(len(Z), Condition(delay_ms=70, jitter_ms=30, loss=0.2), seed=3)
-    a, b = LIVE[name](model, history=16), LIVE[name](model, history=16)
+    a, b = LIVE[name](model, history=16, columns=Columns(in_cols, z_cols)), LIVE[name](model, history=16)
     a.start(0, raw[0], Z[0])
     b.start(0, raw[0], Z[0])
-    arr = Arrivals(in_cols, z_cols, width=38, capacity=2)
+    arr = Arrivals(capacity=2)
     for k in range(3, len(Z), 3):  # three master rows per tick, with the PSM rows between them
         js = zev[0][zev[1] == k]
         ins = np.array([k - 1, k - 2, k], np.int64)
@@ -286,16 +286,21 @@ def test_advance_rows_equals_advance(name):
         np.testing.assert_array_equal(got[1], want[1])
         assert got[2] == want[2]
     assert arr.buf.shape[0] >= 3, "the buffer did not grow past its first capacity"
+    assert a.cols.in_steps.shape[0] >= arr.buf.shape[0], "the reader's scratch did not grow with the rows"
 
 
-def test_arrivals_refuse_columns_outside_a_row():
-    """Columns beyond the wire row's width are refused when the buffers are made, not read out of bounds."""
-    from tikf.filters import Arrivals
+def test_columns_refuse_columns_outside_a_row():
+    """A reader's columns beyond the wire row's width are refused when its scratch is made, not read out of bounds;
+    a model naming no wire columns gets a filter that says so when asked to read rows."""
+    from tikf.filters import LIVE, Arrivals, Columns
 
     with pytest.raises(ValueError, match="outside a 38-value row"):
-        Arrivals([0, 38], [1])
+        Columns([0, 38], [1])
     with pytest.raises(ValueError, match="outside"):
-        Arrivals([0], [-1])
+        Columns([0], [-1])
+    f = LIVE["tikf"](_model(), history=8)  # outputs x, y, z: no instrument's position
+    with pytest.raises(ValueError, match="name no wire columns"):
+        f.advance_rows(1, Arrivals())
 
 
 def test_arrivals_pack_twice_and_add_after_pack():
@@ -303,7 +308,7 @@ def test_arrivals_pack_twice_and_add_after_pack():
     packed by the next one (the estimator packs once per reader in a tick)."""
     from tikf.filters import Arrivals
 
-    arr = Arrivals([0], [1], width=3, capacity=1)
+    arr = Arrivals(width=3, capacity=1)
     arr.add(0, 4, [1.0, 2.0, 3.0])
     arr.pack()
     first = arr.buf[:arr.n].copy()

@@ -270,8 +270,9 @@ def test_a_long_hold_does_not_bias_the_law():
 def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
     """The per-tick objects the live estimator runs on whole wire rows (SurgeonFilter, Baselines) give the offline
     run's now, commanded, variances, zoh and dr exactly — the master row anywhere among the PSM rows (which come in
-    their order of arrival, with their echoes)."""
-    from tikf.filters import Arrivals, Baselines, SurgeonFilter
+    their order of arrival, with their echoes) — two instruments' readers, each on its own columns, sharing one
+    Arrivals."""
+    from tikf.filters import Arrivals, Baselines, Columns, SurgeonFilter
 
     model = _model()
     ar, raw, Z = _trial(model, N=200)
@@ -279,24 +280,32 @@ def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
     off = run_loop(ar, raw, Z, run, history=24)
     rng = np.random.default_rng(1)
     in_cols, z_cols = np.array([30, 2, 17]), np.array([9, 0, 37])
+    in2, z2 = np.array([1, 20, 5]), np.array([3, 22, 11])  # the other instrument: the same trial mirrored
     wide_in, wide_z = rng.standard_normal((len(Z), 38)), rng.standard_normal((len(Z), 38))
     wide_in[:, in_cols], wide_z[:, z_cols] = raw, Z
-    f, b = SurgeonFilter(model, history=24), Baselines(model, history=24)
-    f.start(0, raw[0], Z[0])
-    b.start(0, raw[0], Z[0])
-    arr = Arrivals(in_cols, z_cols, width=38, capacity=2)
+    wide_in[:, in2], wide_z[:, z2] = -raw, -Z
+    readers = []
+    for ic, zc, sign in ((in_cols, z_cols, 1.0), (in2, z2, -1.0)):
+        cols = Columns(ic, zc)
+        f, b = SurgeonFilter(model, history=24, columns=cols), Baselines(model, history=24, columns=cols)
+        f.start(0, sign * raw[0], sign * Z[0])
+        b.start(0, sign * raw[0], sign * Z[0])
+        readers.append((f, b))
+    off2 = run_loop(ar, -raw, -Z, run, history=24)
+    arr = Arrivals(capacity=2)
     for k in range(1, len(Z)):
         rows = [(1, int(j), int(c), wide_z[c]) for j, c, t in zip(run.z_seq, run.z_echo, run.z_tick, strict=True)
                 if t == k]
         rows.insert(int(rng.integers(0, len(rows) + 1)), (0, k, k, wide_in[k]))
         for kind, step, echo, row in rows:
             arr.add(kind, step, row.tolist(), echo=echo)
-        out, age = f.advance_loop(k, arr)
-        zoh, dr = b.advance(k, arr)
+        for (f, b), o in zip(readers, (off, off2), strict=True):
+            out, age = f.advance_loop(k, arr)
+            zoh, dr = b.advance(k, arr)
+            for got, want in ((out[0], o["tikf"]["y"][k]), (out[1], o["tikf"]["var"][k]),
+                              (out[2], o["tikf"]["y_commanded"][k]), (out[3], o["tikf"]["var_commanded"][k]),
+                              (zoh, o["zoh"]["y"][k])):
+                np.testing.assert_array_equal(got, want)
+            np.testing.assert_allclose(dr, o["dr"]["y"][k], atol=TOL, rtol=0)
+            assert age == o["tikf"]["age"][k]
         arr.clear()
-        for got, want in ((out[0], off["tikf"]["y"][k]), (out[1], off["tikf"]["var"][k]),
-                          (out[2], off["tikf"]["y_commanded"][k]), (out[3], off["tikf"]["var_commanded"][k]),
-                          (zoh, off["zoh"]["y"][k])):
-            np.testing.assert_array_equal(got, want)
-        np.testing.assert_allclose(dr, off["dr"]["y"][k], atol=TOL, rtol=0)
-        assert age == off["tikf"]["age"][k]

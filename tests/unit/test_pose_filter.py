@@ -179,7 +179,7 @@ def test_live_pose_estimator_equals_the_offline_run():
     est = PoseEstimator(pa)
     est.start(0, kin[0, :38], kin[0, 38:])
     np.testing.assert_array_equal(est.out, off[0])
-    arr = Arrivals(np.arange(3), np.arange(3), width=38, capacity=2)  # another reader's columns: the rows are whole
+    arr = Arrivals(capacity=2)  # whole rows: the estimator reads its own columns
     rng = np.random.default_rng(1)
     for k in range(1, len(kin)):
         rows = [(1, int(j), int(c), kin[c, 38:]) for j, c, t in zip(run.z_seq, run.z_echo, run.z_tick, strict=True)
@@ -215,7 +215,7 @@ def test_rows_whose_rotation_is_not_one_are_refused_and_counted():
         bad[3:12] = 0.0
         est.start(0, bad, kin[0, 38:])
     est.start(0, kin[0, :38], kin[0, 38:])
-    arr = Arrivals(np.arange(3), np.arange(3), width=38)
+    arr = Arrivals()
     for k in range(1, 60):
         m, z = kin[k, :38].copy(), kin[k - 1, 38:].copy()
         if k % 7 == 0:

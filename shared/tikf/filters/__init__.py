@@ -13,11 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from tikf import pose
+from tikf.data.columns import column_slice
+from tikf.errors import ModelError
 from tikf.features import parse_feature
 from tikf.filters import kernels as K
 from tikf.filters import pose_kernels as PS
 from tikf.filters import twoway as TW
-from tikf.model import StateSpaceModel
+from tikf.model import JawMap, OrientationMap, StateSpaceModel, output_column
 
 FILTERS = ("tikf", "paper", "zoh")
 LOOP_FILTERS = ("tikf", "paper", "zoh", "dr")  # every estimator of the two-way loop (same draws)
@@ -83,27 +85,16 @@ class Arrivals:
     """What arrived since the last tick: whole wire rows (``width`` values) of the master (kind 0) and the PSM
     (kind 1) by sample step — a PSM row with its echo, the sequence number of the command in force when it was taken
     (a master row's echo is its step). :meth:`add` only keeps a reference; :meth:`pack` copies everything added into
-    one reused buffer (rows of kind, step, echo, values; doubled when full) in a single copy per tick, from which the
-    compiled tick reads the model's columns ``in_cols`` (master) and ``z_cols`` (PSM)."""
+    one reused buffer (rows of kind, step, echo, values; doubled when full) in a single copy per tick, from which
+    every reader (each instrument's position filter and baselines, the pose estimator) takes its own columns
+    (:class:`Columns`)."""
 
-    def __init__(self, in_cols, z_cols, width: int = 38, capacity: int = 16):
-        self.in_cols = np.ascontiguousarray(in_cols, dtype=np.int64)
-        self.z_cols = np.ascontiguousarray(z_cols, dtype=np.int64)
-        for cols in (self.in_cols, self.z_cols):
-            if cols.size and not (0 <= cols.min() and cols.max() < width):
-                raise ValueError(f"columns {cols.tolist()} outside a {width}-value row")
+    def __init__(self, width: int = 38, capacity: int = 16):
         self.width = width
         self._added: list[tuple] = []
-        self._alloc(capacity)
+        self.buf = np.zeros((capacity, K.ROW_VALUES + width))
         self.n = 0  # rows packed
         self._dirty = False  # rows added since the last pack
-
-    def _alloc(self, cap: int) -> None:
-        self.buf = np.zeros((cap, K.ROW_VALUES + self.width))
-        # the kernel's scratch: each kind's steps (and the PSM rows' echoes) and read columns
-        self.in_steps, self.in_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.in_cols.size))
-        self.z_seq, self.z_echo, self.z_tmp = np.zeros(cap, np.int64), np.zeros(cap, np.int64), \
-            np.zeros((cap, self.z_cols.size))
 
     def add(self, kind: int, step: int, row, echo: int | None = None) -> None:
         """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM (``echo``: the command in
@@ -118,7 +109,7 @@ class Arrivals:
             return
         n = len(self._added)
         if n > self.buf.shape[0]:
-            self._alloc(max(n, 2 * self.buf.shape[0]))
+            self.buf = np.zeros((max(n, 2 * self.buf.shape[0]), K.ROW_VALUES + self.width))
         if n:
             self.buf[:n] = self._added
         self.n = n
@@ -129,19 +120,67 @@ class Arrivals:
         self.n = 0
         self._dirty = False
 
-    def held(self, kind: int) -> tuple[np.ndarray, np.ndarray]:
-        """(steps, the read columns of the rows) of ``kind`` added since the last clear, as new arrays; a PSM row's
+    def held(self, kind: int, cols: Columns) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, ``cols``' columns of the rows) of ``kind`` added since the last clear, as new arrays; a PSM row's
         step is its echo (the command index it measures)."""
         self.pack()
         b = self.buf[:self.n]
         b = b[b[:, 0] == kind]
         return b[:, 2 if kind else 1].astype(np.int64), \
-            np.ascontiguousarray(b[:, K.ROW_VALUES:][:, self.z_cols if kind else self.in_cols])
+            np.ascontiguousarray(b[:, K.ROW_VALUES:][:, cols.z_cols if kind else cols.in_cols])
 
-    def kernel_args(self) -> tuple:
-        """What the compiled ticks read: the packed rows, their number, the columns and the scratch."""
-        return (self.buf, self.n, self.in_cols, self.z_cols, self.in_steps, self.in_tmp, self.z_seq, self.z_echo,
+
+class Columns:
+    """Where one reader's values sit in the whole rows an :class:`Arrivals` holds — the master's ``in_cols``, the
+    PSM's ``z_cols`` — and that reader's scratch for the compiled tick (grown with the Arrivals' buffer)."""
+
+    def __init__(self, in_cols, z_cols, width: int = 38):
+        self.in_cols = np.ascontiguousarray(in_cols, dtype=np.int64)
+        self.z_cols = np.ascontiguousarray(z_cols, dtype=np.int64)
+        for cols in (self.in_cols, self.z_cols):
+            if cols.size and not (0 <= cols.min() and cols.max() < width):
+                raise ValueError(f"columns {cols.tolist()} outside a {width}-value row")
+        self.width = width
+        self._alloc(16)
+
+    @classmethod
+    def of(cls, model: StateSpaceModel) -> Columns:
+        """A position model's columns in the 38-value wire rows: its raw master inputs and its instrument's
+        position."""
+        sl = column_slice(output_column(model))
+        return cls(Arrays.of(model).columns, np.arange(sl.start, sl.stop) - 38)
+
+    def _alloc(self, cap: int) -> None:
+        self.in_steps, self.in_tmp = np.zeros(cap, np.int64), np.zeros((cap, self.in_cols.size))
+        self.z_seq, self.z_echo, self.z_tmp = np.zeros(cap, np.int64), np.zeros(cap, np.int64), \
+            np.zeros((cap, self.z_cols.size))
+
+    def args(self, arr: Arrivals) -> tuple:
+        """What the compiled ticks read of ``arr`` (packed here): its rows and their number, these columns and
+        this reader's scratch."""
+        arr.pack()
+        if arr.buf.shape[0] > self.in_steps.shape[0]:
+            self._alloc(arr.buf.shape[0])
+        return (arr.buf, arr.n, self.in_cols, self.z_cols, self.in_steps, self.in_tmp, self.z_seq, self.z_echo,
                 self.z_tmp)
+
+
+class _NoColumns:
+    """The columns of a model whose names place nothing in the wire rows (a test's ``x, y, z``): reading rows with
+    it says so."""
+
+    def __getattr__(self, name):
+        raise ValueError("this model's inputs and outputs name no wire columns: give the filter columns=Columns(...)")
+
+
+def _columns(model: StateSpaceModel, columns: Columns | None):
+    """``columns``, else the model's own in the wire rows (:meth:`Columns.of`), else :class:`_NoColumns`."""
+    if columns is not None:
+        return columns
+    try:
+        return Columns.of(model)
+    except (ModelError, ValueError):
+        return _NoColumns()
 
 
 def _advance_loop_single(self, step: int, arr: Arrivals) -> tuple[np.ndarray, int]:
@@ -154,7 +193,7 @@ def _advance_loop_single(self, step: int, arr: Arrivals) -> tuple[np.ndarray, in
 
 def _advance_rows_via_advance(self, step: int, arr: Arrivals):
     """``advance_rows`` for the filters without a combined kernel: select the columns, then :meth:`advance`."""
-    (ins, rows), (zst, zs) = arr.held(0), arr.held(1)
+    (ins, rows), (zst, zs) = arr.held(0, self.cols), arr.held(1, self.cols)
     return self.advance(step, ins, rows, zst, zs)
 
 
@@ -222,10 +261,13 @@ def run_loop(ar: Arrays, raw: np.ndarray, Z: np.ndarray, run, history: int = 64,
 
 
 class TikfFilter:
-    """The delay-aware estimator, one tick at a time (live use). Steps are sample indices of the trial."""
+    """The delay-aware estimator, one tick at a time (live use). Steps are sample indices of the trial. ``columns``:
+    where its master inputs and measurements sit in the wire rows of an :class:`Arrivals` (default: the model's,
+    :meth:`Columns.of`)."""
 
-    def __init__(self, model: StateSpaceModel, history: int = 64):
+    def __init__(self, model: StateSpaceModel, history: int = 64, columns: Columns | None = None):
         self.ar = a = Arrays.of(model)
+        self.cols = _columns(model, columns)
         n, m, p = a.A.shape[0], a.B.shape[1], a.C.shape[0]
         self.H = H = int(history)
         if H < 2:
@@ -288,8 +330,7 @@ class TikfFilter:
     def advance_rows(self, step: int, arr: Arrivals) -> tuple[np.ndarray, np.ndarray, int]:
         """:meth:`advance` with what ``arr`` holds (it is not cleared); the position and variance returned
         are this filter's buffers, overwritten by the next call."""
-        arr.pack()
-        age = K.packed_advance_rows(self._sf, self._si, int(step), *arr.kernel_args(), self._ya, self._va)
+        age = K.packed_advance_rows(self._sf, self._si, int(step), *self.cols.args(arr), self._ya, self._va)
         return self._ya, self._va, int(age)
 
     @property
@@ -314,8 +355,9 @@ class SurgeonFilter(TikfFilter):
     :mod:`tikf.filters.twoway`). :meth:`advance_loop` gives ``now`` and ``commanded``; the same compiled tick as
     :func:`run_loop`, so live and offline give the same numbers."""
 
-    def __init__(self, model: StateSpaceModel, history: int = 64, memory: int = LAW_MEMORY):
-        super().__init__(model, history)
+    def __init__(self, model: StateSpaceModel, history: int = 64, memory: int = LAW_MEMORY,
+                 columns: Columns | None = None):
+        super().__init__(model, history, columns)
         p = self._p
         self.memory = int(memory)
         self.law = np.zeros((3, self.H))
@@ -336,9 +378,8 @@ class SurgeonFilter(TikfFilter):
         """Apply what ``arr`` holds (not cleared) and advance to ``step``; returns (rows now, var now, commanded,
         var commanded — this filter's buffer, overwritten by the next call — and the age in ticks of the newest
         sample)."""
-        arr.pack()
         age = TW.surgeon_advance_rows(self._sf, self._si, self.law, self.ls, self.cal, self.pub, int(step),
-                                      *arr.kernel_args(), self.memory, self.out, self._w, self._ym, self._vm)
+                                      *self.cols.args(arr), self.memory, self.out, self._w, self._ym, self._vm)
         return self.out, int(age)
 
     def counters(self) -> dict[str, int]:
@@ -348,10 +389,11 @@ class SurgeonFilter(TikfFilter):
 class Baselines:
     """zoh and the dead reckoner at each live tick, beside any estimator (the figures a surgeon's display would show
     without one): the newest sample received, and it plus the master's motion since its tick through the model's
-    static gain — as :func:`run_loop`'s ``zoh`` and ``dr``."""
+    static gain — as :func:`run_loop`'s ``zoh`` and ``dr``. ``columns`` as :class:`TikfFilter`'s."""
 
-    def __init__(self, model: StateSpaceModel, history: int = 64):
+    def __init__(self, model: StateSpaceModel, history: int = 64, columns: Columns | None = None):
         a = Arrays.of(model)
+        self.cols = _columns(model, columns)
         self.gain = a.static_gain(rate_hz=model.rate_hz)
         self.is_delta = a.is_delta
         self.raws = np.zeros((int(history), a.B.shape[1]))
@@ -366,9 +408,8 @@ class Baselines:
 
     def advance(self, step: int, arr: Arrivals) -> tuple[np.ndarray, np.ndarray]:
         """(zoh, dr) at ``step`` after what ``arr`` holds (packed, not cleared) — buffers overwritten next call."""
-        arr.pack()
-        TW.baselines_rows(*arr.kernel_args(), int(step), self.raws, self.state, self.z_best, self.gain, self.is_delta,
-                          self.zoh, self.dr)
+        TW.baselines_rows(*self.cols.args(arr), int(step), self.raws, self.state, self.z_best, self.gain,
+                          self.is_delta, self.zoh, self.dr)
         return self.zoh, self.dr
 
 
@@ -376,8 +417,9 @@ class PaperFilter:
     """The paper's Algorithm 1, one tick at a time: the measurement that arrived last this tick is used as
     if current; when none arrived the previous one is used again."""
 
-    def __init__(self, model: StateSpaceModel, history: int = 0):
+    def __init__(self, model: StateSpaceModel, history: int = 0, columns: Columns | None = None):
         self.ar = a = Arrays.of(model)
+        self.cols = _columns(model, columns)
         n, m, p = a.A.shape[0], a.B.shape[1], a.C.shape[0]
         self.x = np.zeros(n)
         self.P = np.zeros((n, n))
@@ -430,7 +472,8 @@ class PaperFilter:
 class ZohFilter:
     """No model: the newest measurement (by sample index) received so far."""
 
-    def __init__(self, model: StateSpaceModel, history: int = 0):
+    def __init__(self, model: StateSpaceModel, history: int = 0, columns: Columns | None = None):
+        self.cols = _columns(model, columns)
         p = len(model.outputs)
         self.z = np.zeros(p)
         self._zero = np.zeros(p)
@@ -463,23 +506,6 @@ class ZohFilter:
 LIVE = {"tikf": SurgeonFilter, "paper": PaperFilter, "zoh": ZohFilter}
 
 
-def warm_up(name: str, model: StateSpaceModel) -> None:
-    """Compile (or load from numba's cache) the kernels a live filter calls, so the first real tick does not."""
-    f = LIVE[name](model, history=8)
-    a = Arrays.of(model)
-    m, p = a.B.shape[1], a.C.shape[0]
-    f.start(0, np.zeros(m), np.zeros(p))
-    f.advance(2, np.array([1], np.int64), np.zeros((1, m)), np.array([1], np.int64), np.zeros((1, p)))
-    arr = Arrivals(np.arange(m), np.arange(p), width=max(m, p, 1))
-    arr.add(0, 3, np.zeros(arr.width))
-    arr.add(1, 3, np.zeros(arr.width), echo=2)
-    f.advance_rows(4, arr)
-    f.advance_loop(5, arr)
-    b = Baselines(model, history=8)
-    b.start(0, np.zeros(m), np.zeros(p))
-    b.advance(5, arr)
-
-
 class PoseArrays:
     """The instruments' orientation and jaw maps as the pose kernels read them (:mod:`tikf.filters.pose_kernels`),
     and where each instrument's master and PSM values sit in a 76-column trial row and in a 38-value wire row."""
@@ -487,8 +513,6 @@ class PoseArrays:
     def __init__(self, instruments, history: int = 64):
         """``instruments``: (master arm e.g. ``mtm_left``, PSM arm e.g. ``psm_right``, orientation map or None, jaw map
         or None) per instrument; a map reads as :class:`tikf.model.OrientationMap` / :class:`tikf.model.JawMap`."""
-        from tikf.data.columns import column_slice
-
         I = len(instruments)
         K = max([len(j.grip_rad) for *_, j in instruments if j is not None] or [2])
         L = max([len(_lag_maps(j)) for *_, j in instruments if j is not None] or [1])
@@ -560,12 +584,7 @@ class PoseEstimator:
         self.memory = int(memory)
         (self.mr, self.fl, self.ps, self.an, self.am, self.aj, self.law, self.ls, self.cal, self.pub, self.w, self.qs,
          self.out, self.t) = PS.pose_state(pa.I, pa.H, pa.H)
-        self._scratch(16)
-
-    def _scratch(self, cap: int) -> None:
-        w = self.pa.I * PS.ROW
-        self._in_steps, self._in_tmp = np.zeros(cap, np.int64), np.zeros((cap, w))
-        self._z_seq, self._z_echo, self._z_tmp = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, w))
+        self.cols = Columns(pa.mtm38, pa.psm38)
 
     def start(self, step: int, mtm_row, psm_row) -> None:
         """Begin at sample ``step`` from its 38-value master and PSM rows; a rotation in them that is not one is a
@@ -585,14 +604,10 @@ class PoseEstimator:
 
     def advance(self, step: int, arr: Arrivals) -> np.ndarray:
         """Apply the rows ``arr`` holds (packed here, not cleared) and advance to ``step``."""
-        arr.pack()
-        if arr.buf.shape[0] > self._in_steps.shape[0]:
-            self._scratch(arr.buf.shape[0])
         pa = self.pa
         PS.pose_advance_rows(pa.par, pa.qfe, pa.knots, pa.vals, self.mr, self.fl, self.ps, self.an, self.am, self.aj,
                              self.law, self.ls, self.cal, self.pub, self.w, self.qs, self.out, self.t, int(step),
-                             arr.buf, arr.n, pa.mtm38, pa.psm38, self._in_steps, self._in_tmp, self._z_seq,
-                             self._z_echo, self._z_tmp, self.memory)
+                             *self.cols.args(arr), self.memory)
         return self.out
 
     @property
@@ -606,3 +621,42 @@ class PoseEstimator:
             out[f"orientation_scale_milli_{side}"] = int(round(1000 * np.exp(self.cal[i, 0])))
             out[f"jaw_scale_milli_{side}"] = int(round(1000 * np.exp(self.cal[i, 2])))
         return out
+
+
+def warm_up(name: str, model) -> None:
+    """Compile (or load from numba's cache) every kernel the live estimator calls — the position filter ``name`` and
+    the baselines, one tick at a time and on whole wire rows, and the pose estimator (orientation and jaw) — so the
+    first real tick does not. ``model``: a :class:`tikf.model.Model` or a position model alone."""
+    pos = model.position() if hasattr(model, "instruments") else model
+    a = Arrays.of(pos)
+    m, p = a.B.shape[1], a.C.shape[0]
+    w = max(m, p, 1)
+    cols = Columns(np.arange(m), np.arange(p), width=w)
+    f = LIVE[name](pos, history=8, columns=cols)
+    f.start(0, np.zeros(m), np.zeros(p))
+    f.advance(2, np.array([1], np.int64), np.zeros((1, m)), np.array([1], np.int64), np.zeros((1, p)))
+    arr = Arrivals(width=w)
+    arr.add(0, 3, np.zeros(w))
+    arr.add(1, 3, np.zeros(w), echo=2)
+    f.advance_rows(4, arr)
+    f.advance_loop(5, arr)
+    b = Baselines(pos, history=8, columns=cols)
+    b.start(0, np.zeros(m), np.zeros(p))
+    b.advance(5, arr)
+    # the pose kernels, on rows whose every rotation block is the identity (the maps' values do not matter here)
+    eye = np.eye(3).ravel().tolist()
+    rot = OrientationMap(family="frame", F=np.eye(3).tolist(), E=np.eye(3).tolist(), q_rad2_per_tick=1e-6,
+                         r_rad2=1e-6, horizon_ticks=1)
+    jaw = JawMap(family="monotone", grip_rad=[0.0, 1.0], jaw_rad=[0.0, 1.0], q_rad2_per_tick=1e-6, r_rad2=1e-6,
+                 horizon_ticks=1)
+    pa = PoseArrays([("mtm_left", "psm_right", rot, jaw), ("mtm_right", "psm_left", rot, jaw)], history=8)
+    row = np.zeros(38)
+    for cols38 in (pa.mtm38, pa.psm38):
+        for blk in cols38.reshape(pa.I, PS.ROW):
+            row[blk[:9]] = eye
+    est = PoseEstimator(pa)
+    est.start(0, row, row)
+    arr = Arrivals()
+    arr.add(0, 1, row)
+    arr.add(1, 1, row, echo=1)
+    est.advance(2, arr)
