@@ -75,7 +75,7 @@ def tick_us(n: int = 3000) -> float:
     import msgpack
 
     from tikf.data.source import select_trial
-    from tikf.model import load_model
+    from tikf.model import load_full
     from tikf_services import wire
     from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane
     from tikf_services.runtime import Counters
@@ -100,7 +100,7 @@ def tick_us(n: int = 3000) -> float:
     trial = select_trial(duration_s=n / 30 + 5)
     kin, now = trial.kin, time.time_ns()
     cfg, svc = EstimatorConfig(session="s"), Svc()
-    core = EstimatorCore(cfg, load_model(None), svc.counters)
+    core = EstimatorCore(cfg, load_full(None), svc.counters)  # both instruments, position, orientation, jaw
     lane = Lane(cfg, svc, core, Pub())
     core.on_control(wire.TrialControl(session="s", event="start", trial=trial.name, rate_hz=30.0, n_samples=len(kin),
                                       start_time_ns=now, publish_time_ns=now, initial_mtm=kin[0, :38].tolist(),

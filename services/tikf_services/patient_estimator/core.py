@@ -1,19 +1,22 @@
 """The patient-estimator without Zenoh — it sits at the **surgeon side**, where the master is local: the commands
 come straight from the console (``mtm/raw``), the PSM samples, with the command they had applied, over the
-backward link (``psm/net``). :class:`EstimatorCore` takes decoded messages and ticks the filter; :class:`Lane`
-runs one session's trial schedule around it and publishes ``now``, ``commanded`` and the baselines each tick."""
+backward link (``psm/net``). :class:`EstimatorCore` takes decoded messages and ticks every instrument's estimators
+(per instrument its position filter and baselines, and one pose estimator for all orientations and jaws, each
+reading its own columns of the same rows); :class:`Lane` runs one session's trial schedule around it and publishes
+every instrument's ``now``, ``commanded`` and baselines each tick."""
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
-from tikf.data.columns import column_slice
-from tikf.filters import LIVE, Arrays, Arrivals, Baselines
-from tikf.model import StateSpaceModel, output_column
+from tikf.filters import LIVE, Arrivals, Baselines, Columns, PoseArrays, PoseEstimator
+from tikf.filters import pose_kernels as PK
+from tikf.model import Model
 from tikf_services import wire
 from tikf_services.config import WindowConfig
 from tikf_services.runtime import Seen, Service, log, ticks_to_skip
@@ -23,8 +26,9 @@ MASTER, PSM = 0, 1  # the kinds of rows the estimator takes
 
 class EstimatorConfig(WindowConfig):
     model: str | None = Field(None, description="model JSON from `tikf sysid` (default: the built-in model "
-                              "for the synthetic generator)")
-    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="estimator")
+                              "for the synthetic generator, both instruments)")
+    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="position estimator (orientation and jaw: "
+                                                    "tikf's, beside zoh and dr, whichever this is)")
     watchdog_ms: float = Field(100.0, gt=0, le=60_000, description="STALE when the newest measurement is older")
     history_s: float = Field(3.0, gt=0, le=60, description="how far back a late sample is still applied (both "
                              "links' delays: a sample comes back after the forward and the backward one)")
@@ -45,24 +49,54 @@ _FUTURE = ("rejected_future_mtm", "rejected_future_psm")
 _STALE = ("rejected_stale_mtm", "rejected_stale_psm")
 
 
-class EstimatorCore:
-    """The estimator without Zenoh: feed it decoded messages and call :meth:`tick`, both from the loop's thread."""
+class Instrument:
+    """One instrument of the trial being followed: its side, where its values sit in the wire rows, its position
+    filter and its baselines."""
 
-    def __init__(self, cfg: EstimatorConfig, model: StateSpaceModel, counters):
+    def __init__(self, side: str, ins, filt: str, history: int):
+        self.side = side
+        self.cols = Columns.of(ins.position)
+        self.filter = LIVE[filt](ins.position, history=history, columns=self.cols)
+        self.baselines = Baselines(ins.position, history=history, columns=self.cols)
+        self.has_rot, self.has_jaw = ins.orientation is not None, ins.jaw is not None
+
+    def start(self, step: int, mtm_row: np.ndarray, psm_row: np.ndarray) -> None:
+        raw, z = mtm_row[self.cols.in_cols], psm_row[self.cols.z_cols]
+        self.filter.start(step, raw, z)
+        self.baselines.start(step, raw, z)
+
+
+def _rotations_ok(model: Model, sides, mtm_row, psm_row) -> str | None:
+    """None when every rotation block the instruments' orientation maps read in these 38-value rows is one, else
+    which is not."""
+    pa = PoseArrays([(model.instruments[s].mtm, model.instruments[s].psm, model.instruments[s].orientation, None)
+                     for s in sides], history=2)
+    q = np.zeros(4)
+    for i, side in enumerate(sides):
+        if model.instruments[side].orientation is None:
+            continue
+        for row, cols, what in ((mtm_row, pa.mtm38, "master"), (psm_row, pa.psm38, "instrument")):
+            blk = np.ascontiguousarray(np.asarray(row, dtype=np.float64)[cols.reshape(pa.I, PK.ROW)[i, :9]])
+            if not PK.rot_quat(blk, q):
+                return f"the {side} {what}'s"
+    return None
+
+
+class EstimatorCore:
+    """The estimator without Zenoh: feed it decoded messages and call :meth:`tick`, both from the loop's thread.
+    ``model``: every instrument it can estimate (:class:`tikf.model.Model`); a trial's ``arm`` picks them."""
+
+    def __init__(self, cfg: EstimatorConfig, model: Model, counters):
         self.cfg = cfg
         self.model = model
-        self.ar = Arrays.of(model)
         self.counters = counters
         self.trial: wire.TrialControl | None = None
         self.pending: wire.TrialControl | None = None
-        self.filter = self.baselines = None
-        self._mtm_cols = self.ar.columns  # raw master columns, all < 38
-        out = output_column(model)  # "psm_right.pos"
-        sl = column_slice(out)
-        self._psm_cols = np.arange(sl.start, sl.stop) - 38
-        self.arm = out.split(".")[0].split("_")[1]
-        # what arrived since the last tick, as whole wire rows (the filter reads its columns)
-        self.arrivals = Arrivals(self._mtm_cols, self._psm_cols, width=38)
+        self.instruments: list[Instrument] = []
+        self.pose: PoseEstimator | None = None
+        self.rotation_refused = 0  # the pose estimator's refused rows already counted
+        # what arrived since the last tick, as whole wire rows (each reader takes its own columns)
+        self.arrivals = Arrivals(width=38)
         self.done = True
         self.counted_after_end = False
         self.k = 0  # the current tick (the window's centre for sequence numbers)
@@ -70,13 +104,18 @@ class EstimatorCore:
         self.seen = (Seen(1), Seen(1))
         self.last_mtm: tuple[int, object] | None = None
 
+    def sides_of(self, arm: str) -> tuple[str, ...]:
+        """The instruments a trial's ``arm`` asks for that the model has (``both``: all of them)."""
+        return self.model.sides if arm == "both" else tuple(s for s in self.model.sides if s == arm)
+
     # messages ---------------------------------------------------------------------------------
     def on_control(self, msg: wire.TrialControl) -> None:
         if msg.event == "start":
-            if msg.arm != self.arm:
+            sides = self.sides_of(msg.arm)
+            if not sides:
                 self.counters.inc("rejected_arm")
-                log.error("trial %s estimates the %s arm; the model is for the %s arm", msg.trial, msg.arm,
-                          self.arm)
+                log.error("trial %s estimates the %s instrument; the model has only %s", msg.trial, msg.arm,
+                          ", ".join(self.model.sides))
                 return
             if abs(msg.rate_hz - self.model.rate_hz) > 1e-6 or len(msg.initial_psm) != 38 or \
                     len(msg.initial_mtm) != 38:
@@ -87,6 +126,11 @@ class EstimatorCore:
             cur = self.pending or self.trial
             if cur is not None and (cur.trial, cur.run, cur.start_time_ns) == (msg.trial, msg.run, msg.start_time_ns):
                 return  # the console repeats its announcement during a trial (and may once more at its end)
+            bad = _rotations_ok(self.model, sides, msg.initial_mtm, msg.initial_psm)
+            if bad is not None:
+                self.counters.inc("rejected_trial")
+                log.error("trial %s: %s rotation in its initial rows is not a rotation", msg.trial, bad)
+                return
             self.pending = msg
         # an "end" changes nothing here: the loop ends the trial after its last sample's tick
 
@@ -125,60 +169,123 @@ class EstimatorCore:
     def begin(self, msg: wire.TrialControl, first_step: int = 0) -> None:
         """Start following a trial at ``first_step``: from its initial rows when that is 0, otherwise (joining a
         trial already running, e.g. after a restart) from the first PSM measurement that arrives."""
+        self.count_refused()  # the trial that ends: what its pose estimator refused
         self.trial = msg
         self.pending = None
         rate = msg.rate_hz
         H = max(8, int(np.ceil(self.cfg.history_s * rate)) + 2)
-        self.filter = LIVE[self.cfg.filter](self.model, history=H)
-        self.baselines = Baselines(self.model, history=H)
+        sides = self.sides_of(msg.arm)
+        self.instruments = [Instrument(s, self.model.instruments[s], self.cfg.filter, H) for s in sides]
+        pa = PoseArrays([(self.model.instruments[s].mtm, self.model.instruments[s].psm,
+                          self.model.instruments[s].orientation, self.model.instruments[s].jaw) for s in sides],
+                        history=H)
+        self.pose = PoseEstimator(pa) if pa.any else None
+        self.rotation_refused = 0
         self.ahead = int(self.cfg.max_ahead_ms * 1e-3 * rate) + 1
         self.window = H + self.ahead
         self.seen = (Seen(self.window), Seen(self.window))
         self.k = first_step
         self.started = first_step == 0
-        if self.started:
-            raw0 = np.asarray(msg.initial_mtm, dtype=np.float64)[self._mtm_cols]
-            z0 = np.asarray(msg.initial_psm, dtype=np.float64)[self._psm_cols]
-            self.filter.start(0, raw0, z0)
-            self.baselines.start(0, raw0, z0)
+        if self.started:  # (on_control checked the rows' rotations)
+            self._start(0, np.asarray(msg.initial_mtm, dtype=np.float64), np.asarray(msg.initial_psm,
+                                                                                      dtype=np.float64))
         self.first_step = first_step
         self.done = False
         self.arrivals.clear()
         self.last_mtm = None
 
+    def _start(self, step: int, mtm_row: np.ndarray, psm_row: np.ndarray) -> None:
+        """Every estimator from these 38-value rows at ``step`` (the pose estimator first: a ValueError when a
+        rotation in them is not one, nothing started)."""
+        if self.pose is not None:
+            self.pose.start(step, mtm_row, psm_row)
+        for ins in self.instruments:
+            ins.start(step, mtm_row, psm_row)
+
     def _join(self) -> bool:
-        """Start the filter from the newest measurement when joining a running trial (at its echo: the command
-        index it measures)."""
-        (in_s, in_v), (z_s, z_v) = self.arrivals.held(MASTER), self.arrivals.held(PSM)
-        if not z_s.size:
+        """Start every estimator from the newest measurement when joining a running trial (at its echo: the command
+        index it measures), with the newest master row not after it. A sample whose rotation is not one is refused
+        (counted): the next one may do."""
+        arr = self.arrivals
+        arr.pack()
+        b = arr.buf[:arr.n]
+        z, m = b[b[:, 0] == PSM], b[b[:, 0] == MASTER]
+        if not z.shape[0]:
             return False
-        j = int(np.argmax(z_s))
-        step = int(z_s[j])
-        older = np.flatnonzero(in_s <= step)
-        if older.size:
-            raw = in_v[older[np.argmax(in_s[older])]]
+        zrow = z[int(np.argmax(z[:, 2]))]
+        step = int(zrow[2])
+        older = m[m[:, 1] <= step]
+        if older.shape[0]:
+            mrow = older[int(np.argmax(older[:, 1])), 3:]
         elif self.last_mtm is not None:
-            raw = np.asarray(self.last_mtm[1], dtype=np.float64)[self._mtm_cols]
+            mrow = np.asarray(self.last_mtm[1], dtype=np.float64)
         else:
             return False
-        self.filter.start(step, raw, z_v[j])
-        self.baselines.start(step, raw, z_v[j])
+        try:
+            self._start(step, np.ascontiguousarray(mrow), np.ascontiguousarray(zrow[3:]))
+        except ValueError as e:
+            self.counters.inc("rejected_rotation")
+            log.warning("not joining the trial at step %d yet: %s", step, e)
+            return False
         self.started = True
         self.counters.inc("joined_mid_trial")
         return True
 
+    def count_refused(self) -> None:
+        """Count the rows the pose estimator refused since the last count (``rejected_rotation``)."""
+        if self.pose is not None:
+            n = int(self.pose.ps[PK.PS_BAD])
+            if n > self.rotation_refused:
+                self.counters.inc("rejected_rotation", n - self.rotation_refused)
+                self.rotation_refused = n
+
     def tick(self, k: int):
-        """Apply what arrived and advance to tick k; returns (rows now, var now, commanded, var commanded — the
-        filter's buffer —, zoh, dr, age in ticks, compute ns), or None for the estimates before the first sample."""
+        """Apply what arrived and advance to tick k; returns (per instrument (rows now, var now, commanded, var
+        commanded — the filter's buffer —, zoh, dr), the pose outputs (I × OUT, the pose estimator's buffer; None
+        without maps), age in ticks, compute ns), or Nones for the estimates before the first sample."""
         t = time.thread_time_ns()  # CPU time: the work itself, not preemption by others
         self.k = k
         if not self.started and not self._join():
             self.arrivals.clear()
-            return None, None, None, None, time.thread_time_ns() - t
-        out, age = self.filter.advance_loop(max(k, self.filter.k), self.arrivals)
-        zoh, dr = self.baselines.advance(k, self.arrivals)
-        self.arrivals.clear()
-        return out, zoh, dr, age, time.thread_time_ns() - t
+            return None, None, None, time.thread_time_ns() - t
+        arr, outs, age = self.arrivals, [], 0
+        for ins in self.instruments:
+            out, age = ins.filter.advance_loop(max(k, ins.filter.k), arr)
+            zoh, dr = ins.baselines.advance(k, arr)
+            outs.append((out, zoh, dr))
+        pose = self.pose.advance(k, arr) if self.pose is not None else None
+        arr.clear()
+        return outs, pose, age, time.thread_time_ns() - t
+
+
+def _finite(rows) -> bool:
+    """Whether every number in the lists ``rows`` is finite: their sums first (finite only if every term is), then,
+    when a sum is not (an overflow, or a NaN or infinity in it), each number."""
+    s = 0.0
+    for r in rows:
+        s += sum(r)
+    return math.isfinite(s) or all(math.isfinite(x) for r in rows for x in r)
+
+
+FIELDS = tuple(wire.InstrumentEstimate.model_fields)  # in the order wire.encode writes them
+# the pose outputs' layout (tikf.filters.pose_kernels), as the literal slices below read it
+assert (PK.O_NOW_Q, PK.O_NOW_COV, PK.O_CMD_Q, PK.O_CMD_COV, PK.O_ZOH_Q, PK.O_DR_Q, PK.O_JAW, PK.O_JAW_VAR,
+        PK.O_JAW_CMD, PK.O_JAW_CMD_VAR, PK.O_JAW_ZOH, PK.O_JAW_DR, PK.OUT) == (0, 4, 13, 17, 26, 30, *range(34, 41))
+_ZERO = [0.0, 0.0, 0.0]
+
+
+def instrument_fields(ins: Instrument, p, r) -> dict:
+    """One instrument's :class:`wire.InstrumentEstimate` fields, in the order :func:`wire.encode` writes them, from
+    its position rows ``p`` (now, var, commanded, var, zoh, dr as lists) and its pose outputs ``r`` (a list of OUT,
+    or None)."""
+    rot, jaw = r is not None and ins.has_rot, r is not None and ins.has_jaw
+    return {"pos": p[0], "var": p[1], "commanded_pos": p[2], "commanded_var": p[3], "zoh_pos": p[4], "dr_pos": p[5],
+            "quat": r[0:4] if rot else None, "quat_cov": r[4:13] if rot else None,
+            "commanded_quat": r[13:17] if rot else None, "commanded_quat_cov": r[17:26] if rot else None,
+            "zoh_quat": r[26:30] if rot else None, "dr_quat": r[30:34] if rot else None,
+            "jaw": r[34] if jaw else None, "jaw_var": r[35] if jaw else None, "commanded_jaw": r[36] if jaw else None,
+            "commanded_jaw_var": r[37] if jaw else None, "zoh_jaw": r[38] if jaw else None,
+            "dr_jaw": r[39] if jaw else None}
 
 
 class Lane:
@@ -210,24 +317,30 @@ class Lane:
         return self.t0 + self.k * self.period_ns
 
     def _payload(self, k: int, late: int) -> tuple[bytes | None, float, int, int]:
-        """Tick k's estimate as bytes (None when not finite), its age (ms), flags and compute time (ns)."""
-        cfg, trial = self.cfg, self.trial
-        out, zoh, dr, age, compute = self.core.tick(k)
-        if out is None:  # joined mid-trial, no measurement yet
-            zero = [0.0, 0.0, 0.0]
-            rows, age_ms, flags = (zero, zero, zero, zero, zero, zero), 0.0, wire.NO_DATA | wire.STALE
+        """Tick k's estimate of every instrument as bytes (None when a number is not finite), its age (ms), flags and
+        compute time (ns)."""
+        cfg, trial, core = self.cfg, self.trial, self.core
+        outs, pose, age, compute = core.tick(k)
+        instruments = {}
+        if outs is None:  # joined mid-trial, no measurement yet: zeros and no pose, flagged
+            age_ms, flags = 0.0, wire.NO_DATA | wire.STALE
+            for ins in core.instruments:
+                instruments[ins.side] = instrument_fields(ins, (_ZERO,) * 6, None)
         else:
             age_ms = age * 1e3 / trial.rate_hz
             flags = wire.STALE if age_ms > cfg.watchdog_ms else 0
-            rows = (*out.tolist(), zoh.tolist(), dr.tolist())
-        if not all(wire.finite(r) for r in rows):
-            return None, age_ms, flags, compute
-        pos, var, cpos, cvar, zpos, dpos = rows
+            prows = pose.tolist() if pose is not None else None
+            if prows is not None and not _finite(prows):
+                return None, age_ms, flags, compute
+            for i, (ins, (out, zoh, dr)) in enumerate(zip(core.instruments, outs, strict=True)):
+                rows = (*out.tolist(), zoh.tolist(), dr.tolist())
+                if not _finite(rows):
+                    return None, age_ms, flags, compute
+                instruments[ins.side] = instrument_fields(ins, rows, prows[i] if prows is not None else None)
         payload = wire.encode_fields(wire.Estimate, cfg.session, seq=next(self.counter), step=k,
                                      sample_time_ns=k * self.period_ns, publish_time_ns=time.time_ns(),
-                                     filter=cfg.filter, pos=pos, var=var, commanded_pos=cpos, commanded_var=cvar,
-                                     zoh_pos=zpos, dr_pos=dpos, age_ms=age_ms, flags=flags, late_ns=late,
-                                     compute_ns=compute, trial=trial.trial)
+                                     filter=cfg.filter, instruments=instruments, age_ms=age_ms, flags=flags,
+                                     late_ns=late, compute_ns=compute, trial=trial.trial)
         return payload, age_ms, flags, compute
 
     def tick(self, now_mono: int, outbox: list | None = None) -> int | None:
@@ -260,8 +373,14 @@ class Lane:
         if svc.stats_due():
             svc.gauges["age_ms"] = age_ms
             svc.gauges["compute_us"] = compute / 1e3
-            for name, v in core.filter.counters().items():
-                svc.gauges[f"filter_{name}"] = float(v)
+            for ins in core.instruments:
+                for name, v in ins.filter.counters().items():
+                    svc.gauges[f"filter_{ins.side}_{name}"] = float(v)
+            if core.pose is not None:
+                core.count_refused()
+                for name, v in core.pose.counters().items():
+                    if name != "rejected_rotation":  # a counter (above), not a gauge
+                        svc.gauges[f"pose_{name}"] = float(v)
         svc.maybe_publish_stats()
         self.k += 1
         if self.k >= trial.n_samples:
@@ -271,6 +390,7 @@ class Lane:
     def finish(self) -> None:
         trial = self.trial
         self.core.done = True  # what arrives from now on is only counted
+        self.core.count_refused()
         self.svc.maybe_publish_stats(force=True)
         log.info("%s: trial %s run %d done at sample %d, %d ticks skipped", self.cfg.session, trial.trial,
                  trial.run, self.k, self.skipped)

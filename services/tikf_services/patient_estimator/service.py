@@ -1,10 +1,12 @@
 """patient-estimator: the estimator of the two-way loop, at the surgeon side (the master is local; the PSM samples
 come back over the backward link with the command they had applied). A fixed-rate loop (the trial's sample rate,
-monotonic clock, no drift) runs the ``tikf`` filter (or ``paper``/``zoh``) on whatever master rows and PSM samples
-have arrived and publishes every tick: ``now`` (where the instrument is, the commands sent since still in flight)
-with its calibrated variance, ``commanded`` (where it will be once they are executed), the baselines beside them
-(``zoh``: the newest sample; ``dr``: it plus the master's motion since), the age of the newest sample, STALE when
-that age exceeds ``watchdog_ms``, timestamps, lateness and compute time.
+monotonic clock, no drift) estimates every instrument of the model the trial asks for (``arm``: left, right or
+both) on whatever master rows and PSM samples have arrived — the position with the ``tikf`` filter (or
+``paper``/``zoh``), the orientation and the jaw with tikf's pose estimator — and publishes every tick, per
+instrument: ``now`` (where it is, the commands sent since still in flight) with its calibrated spread,
+``commanded`` (where it will be once they are executed), the baselines beside them (``zoh``: the newest sample;
+``dr``: it composed with the master's motion since); and the age of the newest sample, STALE when that age exceeds
+``watchdog_ms``, timestamps, lateness and compute time.
 
 Tick k runs at the trial's start time + (k + ``tick_phase``) sample periods and estimates tick k, as the offline
 evaluation does with the same phases, so both give the same numbers."""
@@ -19,7 +21,7 @@ from collections import deque
 import zenoh
 
 from tikf.filters import warm_up
-from tikf.model import load_model
+from tikf.model import load_full
 from tikf_services import wire
 from tikf_services.patient_estimator.core import MASTER, PSM, EstimatorConfig, EstimatorCore, Lane
 from tikf_services.runtime import Service, Stopper, log, open_session, set_realtime
@@ -145,10 +147,10 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
     The subscriptions are FIFO channels that this one thread drains before each tick — no Python callbacks,
     so no thread ever waits for the interpreter lock (with hundreds of sessions, callbacks spent most of the
     time handing the lock around). Several sessions share one wildcard subscription per stream."""
-    model = load_model(cfg.model)
+    model = load_full(cfg.model)
     t0 = time.perf_counter()
     log.info("patient-estimator: %s (filter %s; from numba's cache after the first run)", COMPILING, cfg.filter)
-    warm_up(cfg.filter, model)  # before the first trial, not during its first tick
+    warm_up(cfg.filter, model)  # before the first trial (and the liveliness token), not during its first tick
     log.info("patient-estimator: kernels ready in %.1f s", time.perf_counter() - t0)
     stop = stop or Stopper()
     zs = session if session is not None else open_session(cfg, stop)
@@ -157,9 +159,11 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
         est = Estimator(cfg, model, zs, stop)
         sched = set_realtime(cfg.rt_priority)  # this thread only: the Zenoh threads exist already
         gc.freeze()  # what exists now (modules, lanes, models) lives on: keep it out of every collection
-        log.info("patient-estimator (surgeon side): %d session(s), filter %s, model %s (%s, %d states), watchdog "
-                 "%g ms, %s", len(est.lanes), cfg.filter, cfg.model or "built-in", model.family, model.n_states,
-                 cfg.watchdog_ms, sched)
+        what = "; ".join(f"{s}: position {i.position.family} ({i.position.n_states} states), orientation "
+                         f"{i.orientation.family if i.orientation else 'none'}, jaw {i.jaw.family if i.jaw else 'none'}"
+                         for s, i in ((s, model.instruments[s]) for s in model.sides))
+        log.info("patient-estimator (surgeon side): %d session(s), filter %s, model %s (%s), watchdog %g ms, %s",
+                 len(est.lanes), cfg.filter, cfg.model or "built-in", what, cfg.watchdog_ms, sched)
         est.loop()
         return 0
     finally:
