@@ -271,7 +271,7 @@ def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
     """The per-tick objects the live estimator runs on whole wire rows (SurgeonFilter, Baselines) give the offline
     run's now, commanded, variances, zoh and dr exactly — the master row anywhere among the PSM rows (which come in
     their order of arrival, with their echoes) — two instruments' readers, each on its own columns, sharing one
-    Arrivals."""
+    Arrivals, the baselines advanced apart or in the filter's compiled call."""
     from tikf.filters import Arrivals, Baselines, Columns, SurgeonFilter
 
     model = _model()
@@ -299,9 +299,13 @@ def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
         rows.insert(int(rng.integers(0, len(rows) + 1)), (0, k, k, wide_in[k]))
         for kind, step, echo, row in rows:
             arr.add(kind, step, row.tolist(), echo=echo)
-        for (f, b), o in zip(readers, (off, off2), strict=True):
-            out, age = f.advance_loop(k, arr)
-            zoh, dr = b.advance(k, arr)
+        for i, ((f, b), o) in enumerate(zip(readers, (off, off2), strict=True)):
+            if i == 0:  # the baselines apart, and in the filter's compiled call
+                out, age = f.advance_loop(k, arr)
+                zoh, dr = b.advance(k, arr)
+            else:
+                out, age = f.advance_loop(k, arr, b)
+                zoh, dr = b.zoh, b.dr
             for got, want in ((out[0], o["tikf"]["y"][k]), (out[1], o["tikf"]["var"][k]),
                               (out[2], o["tikf"]["y_commanded"][k]), (out[3], o["tikf"]["var_commanded"][k]),
                               (zoh, o["zoh"]["y"][k])):

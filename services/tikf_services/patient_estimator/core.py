@@ -249,10 +249,10 @@ class EstimatorCore:
             self.arrivals.clear()
             return None, None, None, time.thread_time_ns() - t
         arr, outs, age = self.arrivals, [], 0
-        for ins in self.instruments:
-            out, age = ins.filter.advance_loop(max(k, ins.filter.k), arr)
-            zoh, dr = ins.baselines.advance(k, arr)
-            outs.append((out, zoh, dr))
+        for ins in self.instruments:  # the baselines in the position filter's compiled call
+            b = ins.baselines
+            out, age = ins.filter.advance_loop(max(k, ins.filter.k), arr, b, k)
+            outs.append((out, b.zoh, b.dr))
         pose = self.pose.advance(k, arr) if self.pose is not None else None
         arr.clear()
         return outs, pose, age, time.thread_time_ns() - t

@@ -30,7 +30,8 @@ class ConsoleConfig(ServiceConfig):
     task: str = Field("Suturing", description="task of --trial")
     trial: str | None = Field(None, description="trial name, e.g. Suturing_B001 (default: the first)")
     seed: int = Field(DEFAULT_SYNTH_SEED, description="seed of the synthetic trial")
-    arm: Literal["left", "right"] = Field("right", description="instrument being estimated")
+    arm: Literal["left", "right", "both"] = Field("both", description="the instruments to estimate, announced with "
+                                                  "the trial (both: every one the estimator's model has)")
     rate_hz: float | None = Field(None, gt=0, le=20_000, description="replay rate (default: the trial's)")
     duration_s: float | None = Field(None, gt=0, description="replay only the first S seconds")
     loop: bool = Field(False, description="replay again and again (soak runs)")

@@ -183,8 +183,11 @@ def _columns(model: StateSpaceModel, columns: Columns | None):
         return _NoColumns()
 
 
-def _advance_loop_single(self, step: int, arr: Arrivals) -> tuple[np.ndarray, int]:
+def _advance_loop_single(self, step: int, arr: Arrivals, baselines: Baselines | None = None,
+                         base_step: int | None = None) -> tuple[np.ndarray, int]:
     """``advance_loop`` for the filters with one estimate: ``commanded`` is their estimate too."""
+    if baselines is not None:
+        baselines.advance(step if base_step is None else base_step, arr)
     y, v, age = self.advance_rows(step, arr)
     out = np.empty((4, y.size))
     out[0], out[1], out[2], out[3] = y, v, y, v
@@ -374,12 +377,21 @@ class SurgeonFilter(TikfFilter):
         self.cal[:] = 0.0
         self.pub[:] = 0.0
 
-    def advance_loop(self, step: int, arr: Arrivals) -> tuple[np.ndarray, int]:
+    def advance_loop(self, step: int, arr: Arrivals, baselines: Baselines | None = None,
+                     base_step: int | None = None) -> tuple[np.ndarray, int]:
         """Apply what ``arr`` holds (not cleared) and advance to ``step``; returns (rows now, var now, commanded,
         var commanded — this filter's buffer, overwritten by the next call — and the age in ticks of the newest
-        sample)."""
-        age = TW.surgeon_advance_rows(self._sf, self._si, self.law, self.ls, self.cal, self.pub, int(step),
-                                      *self.cols.args(arr), self.memory, self.out, self._w, self._ym, self._vm)
+        sample). ``baselines`` (on the same columns): advanced too, to ``base_step`` (default ``step``), in the same
+        compiled call — what :meth:`Baselines.advance` would give."""
+        if baselines is None:
+            age = TW.surgeon_advance_rows(self._sf, self._si, self.law, self.ls, self.cal, self.pub, int(step),
+                                          *self.cols.args(arr), self.memory, self.out, self._w, self._ym, self._vm)
+        else:
+            b = baselines
+            age = TW.surgeon_baselines_rows(self._sf, self._si, self.law, self.ls, self.cal, self.pub, int(step),
+                                            *self.cols.args(arr), self.memory, self.out, self._w, self._ym, self._vm,
+                                            int(step if base_step is None else base_step), b.raws, b.state, b.z_best,
+                                            b.gain, b.is_delta, b.zoh, b.dr)
         return self.out, int(age)
 
     def counters(self) -> dict[str, int]:
@@ -643,6 +655,7 @@ def warm_up(name: str, model) -> None:
     b = Baselines(pos, history=8, columns=cols)
     b.start(0, np.zeros(m), np.zeros(p))
     b.advance(5, arr)
+    f.advance_loop(6, arr, b)
     # the pose kernels, on rows whose every rotation block is the identity (the maps' values do not matter here)
     eye = np.eye(3).ravel().tolist()
     rot = OrientationMap(family="frame", F=np.eye(3).tolist(), E=np.eye(3).tolist(), q_rad2_per_tick=1e-6,

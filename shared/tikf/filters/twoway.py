@@ -366,10 +366,31 @@ def surgeon_advance_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_co
 def baselines_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain,
                    is_delta, zoh, dr):
     """zoh (the newest sample received, by its own tick) and dr (it plus the model's static gain × the master's
-    motion since that tick) at tick ``k``, from the rows that arrived. ``raws`` (H × m) rings the master rows by step;
-    ``state`` holds the newest sample's tick and the newest master step; ``z_best`` its value."""
-    H = raws.shape[0]
+    motion since that tick) at tick ``k``, from the rows that arrived (:func:`_baselines`)."""
     n_in, n_z = gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
+    _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain, is_delta, zoh, dr)
+
+
+@njit(cache=True)
+def surgeon_baselines_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo,
+                           z_tmp, memory, out, w, ym, vm, k, raws, state, z_best, gain, is_delta, zoh, dr):
+    """:func:`surgeon_advance_rows` and :func:`baselines_rows` (at tick ``k``) on the same rows, gathered once, in
+    one compiled call (the live estimator's tick of one instrument's position). Returns the age in ticks of the
+    newest sample."""
+    A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
+    n_in, n_z = gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
+    age = loop_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps[:n_in],
+                    in_tmp[:n_in], z_seq[:n_z], z_echo[:n_z], z_tmp[:n_z], memory, True, u, AP, Pc, out[0], out[1],
+                    out[2], out[3], w, ym, vm)
+    _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain, is_delta, zoh, dr)
+    return age
+
+
+@njit(cache=True)
+def _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain, is_delta, zoh, dr):
+    """The baselines' tick on gathered rows: ``raws`` (H × m) rings the master rows by step; ``state`` holds the
+    newest sample's tick and the newest master step; ``z_best`` its value."""
+    H = raws.shape[0]
     for e in range(n_in):
         s = in_steps[e]
         if k - H < s <= k:
