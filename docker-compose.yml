@@ -1,7 +1,9 @@
 # The live demo of the two-way loop: a Zenoh router and the five services from one image, configured by environment.
-# Surgeon side: surgeon-console (the commands) and patient-estimator (the master is local); patient side:
-# patient-robot; network-shaper between them (--profile two-way impairs the commands too).
+# Surgeon side: surgeon-console (the commands) and patient-estimator (the master is local; both instruments);
+# patient side: patient-robot; network-shaper between them, impairing both links (the two-way profile) unless
+# TIKF_PROFILE=paper (the feedback alone; compose's own --profile flag chooses services, hence a variable).
 #   docker compose up --build      (the monitor's report appears in ./tikf-out/compose/report.md)
+#   TIKF_PROFILE=paper docker compose up
 #   podman-compose up -d           (README "docker compose": the image built with podman first)
 # Secured: the one-shot `certs` service makes a CA, one certificate per role (SANs DNS:router, IP:127.0.0.1,
 # DNS:localhost) and each role's Zenoh file (mutual TLS; the router's with the default-deny ACL) into the `certs`
@@ -75,10 +77,11 @@ services:
 
   network-shaper:
     <<: *tikf
-    command: ["network-shaper", "--profile", "paper", "--delay-ms", "7", "--jitter-ms", "5", "--loss", "0.2", "--seed", "0"]
+    command: ["network-shaper", "--delay-ms", "7", "--jitter-ms", "5", "--loss", "0.2", "--seed", "0"]
     environment:
       <<: *env
       TIKF_ZENOH_CONFIG: /certs/network-shaper.json5
+      TIKF_PROFILE: ${TIKF_PROFILE:-two-way}  # two-way: the condition on both links; paper: the feedback alone
     healthcheck:
       <<: *health
       test: ["CMD", "tikf", "health", "network-shaper"]

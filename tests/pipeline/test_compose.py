@@ -26,10 +26,12 @@ SERVICES = ("router", "surgeon-console", "network-shaper", "patient-robot", "pat
 CLIENTS = SERVICES[1:]
 
 
-def _resolved(name: str) -> dict:
-    """Run the service's compose command with its compose environment and --print-config."""
+def _resolved(name: str, **variables) -> dict:
+    """Run the service's compose command with its compose environment (interpolated as compose would, with
+    ``variables`` set) and --print-config."""
     svc = COMPOSE["services"][name]
-    env = {"PATH": "/usr/bin:/bin", **{k: str(v) for k, v in svc.get("environment", {}).items()}}
+    env = {"PATH": "/usr/bin:/bin", **{k: _interpolate(str(v), variables) for k, v in svc.get("environment",
+                                                                                              {}).items()}}
     p = subprocess.run([*TIKF, *svc["command"], "--print-config"], capture_output=True,
                        text=True, env=env, timeout=120)
     assert p.returncode == 0, f"{name}: {p.stderr}"
@@ -103,11 +105,11 @@ def test_the_image_installs_pinned_versions_of_every_dependency():
     assert not {"pytest", "ruff", "pyyaml"} & set(pins)  # test-only dependencies stay out of the image
 
 
-def _interpolate(value: str) -> str:
-    """Compose's ``${VAR:-default}`` with no variable set: the default."""
+def _interpolate(value: str, variables: dict | None = None) -> str:
+    """Compose's ``${VAR:-default}``: the variable's value in ``variables``, else the default."""
     import re
 
-    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", value)
+    return re.sub(r"\$\{([A-Z_]+):-([^}]*)\}", lambda m: (variables or {}).get(m.group(1), m.group(2)), value)
 
 
 def test_every_service_starts_once_what_it_needs_is_healthy():
@@ -154,6 +156,14 @@ def test_each_command_is_a_valid_invocation(name):
     """Each service's command parses as a tikf invocation with its environment, in the same session."""
     cfg = _resolved(name)
     assert cfg["session"] == "demo"
+
+
+def test_the_stack_runs_the_two_way_loop_unless_told_paper():
+    """The shaper impairs both links by default and the feedback alone with ``TIKF_PROFILE=paper``; the console
+    announces both instruments."""
+    assert _resolved("network-shaper")["profile"] == "two-way"
+    assert _resolved("network-shaper", TIKF_PROFILE="paper")["profile"] == "paper"
+    assert _resolved("surgeon-console")["arm"] == "both"
 
 
 def test_endpoints_agree_and_are_tls():
@@ -385,15 +395,15 @@ def _offline_fit() -> float:
     seed, the services' tick phases."""
     from tikf.data.source import select_trial
     from tikf.evaluate import evaluate
-    from tikf.model import load_model
+    from tikf.model import load_full
     from tikf.network import Condition
     from tikf_services.patient_estimator import EstimatorConfig
     from tikf_services.patient_robot import RobotConfig
 
     robot = RobotConfig()
     trial = select_trial(None, robot.task, None, robot.seed, None, None)
-    ev = evaluate(load_model(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
-                  profile="paper", tick_phase=EstimatorConfig().tick_phase, robot_phase=robot.robot_phase)
+    ev = evaluate(load_full(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
+                  profile="two-way", tick_phase=EstimatorConfig().tick_phase, robot_phase=robot.robot_phase)
     return ev.runs[0].fit["tikf"]
 
 

@@ -1,9 +1,11 @@
 """tikf demo: the whole two-way loop on this machine — a Zenoh router and the five services (surgeon-console,
 network-shaper, patient-robot, patient-estimator at the surgeon side, monitor) as separate OS processes on loopback
-(a free port) — replaying one trial under one network condition (``--profile two-way``: on both links). Mutual TLS
-and the default-deny ACL unless ``--insecure`` (certificates made in, or reused from, ``<out>/certs``). Prints the
-monitor's final report beside the offline evaluation of the same trial, condition, seeds and tick phases; the two
-must agree within ``agree_pp`` percentage points. Ctrl-C stops every child."""
+(a free port) — replaying one trial under one network condition (on both links; ``--profile paper``: the feedback
+alone), every instrument estimated (position, orientation, jaw). Mutual TLS and the default-deny ACL unless
+``--insecure`` (certificates made in, or reused from, ``<out>/certs``). Prints the monitor's final report beside
+the offline evaluation of the same trial, condition, seeds and tick phases; per instrument the two must agree —
+position fit within ``agree_pp`` percentage points, orientation and jaw RMSE within ``agree_rel`` of the offline
+figure. Ctrl-C stops every child."""
 
 from __future__ import annotations
 
@@ -48,22 +50,27 @@ class DemoConfig(SecureTool):
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
     jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
     loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
-    profile: Literal["paper", "two-way"] = Field("paper", description="paper: a perfect forward link; "
-                         "two-way: the condition on both links (commands and feedback), independent seeds")
+    profile: Literal["paper", "two-way"] = Field("two-way", description="two-way: the condition on both links "
+                                               "(commands and feedback), independent seeds; paper: a perfect forward "
+                                               "link, the feedback alone impaired")
     forward_delay_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's delay "
                                            "(default: the condition's)")
     forward_jitter_ms: float | None = Field(None, ge=0, le=60_000, description="two-way: the forward link's jitter "
                                             "(default: the condition's)")
     forward_loss: float | None = Field(None, ge=0, le=1, description="two-way: the forward link's loss (default: "
                                        "the condition's)")
-    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="the estimator's filter")
+    filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="the estimator's position filter")
+    arm: Literal["left", "right", "both"] = Field("both", description="the instruments the console announces for "
+                                                  "estimation (both: every one the model has)")
     model: str | None = Field(None, description="the estimator's model, a `tikf sysid` file (default: the "
                               "built-in one)")
     net_seed: int = Field(0, description="base seed of the network draws")
     watchdog_ms: float = Field(100.0, gt=0, description="the estimate is STALE once the newest sample is older")
     out: str = Field("tikf-out/demo", description="folder for the logs, configurations, certificates and report")
     session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
-    agree_pp: float = Field(0.5, description="live and offline fit % must agree within this many points")
+    agree_pp: float = Field(0.5, description="live and offline position fit % must agree within this many points")
+    agree_rel: float = Field(0.05, gt=0, description="live and offline orientation and jaw RMSE must agree within "
+                             "this share of the offline figure")
     json_out: bool = Field(False, description="print the final report as one JSON document")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
     listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
@@ -80,20 +87,71 @@ class DemoConfig(SecureTool):
                              "console, shaper and estimator (0: normal scheduling; needs root or CAP_SYS_NICE)")
 
 
+# live (the monitor's report) and offline (tikf.evaluate) names of the estimates compared, per component
+LIVE_OFFLINE = {"position": "filter", "orientation": "tikf", "jaw": "tikf"}  # "filter": the estimator's --filter
+COMPONENTS = ("position", "orientation", "jaw")
+
+
 def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float) -> dict:
-    """The offline evaluation of the same trial, condition, seeds and tick phases as the live children's."""
+    """The offline evaluation of the same trial, condition, seeds, tick phases and instruments as the live
+    children's: the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
+    ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`)."""
     from tikf.evaluate import evaluate
     from tikf.network import Condition
 
     if any(v is not None for v in (cfg.forward_delay_ms, cfg.forward_jitter_ms, cfg.forward_loss)):
         return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
-                "max_error_mm": {}}
+                "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
     ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
-                  tick_phase=tick_phase, robot_phase=robot_phase)
+                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm)
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
-            "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase}
+            "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
+            "instruments": ev.summary()[0]["instruments"]}
+
+
+def _figure(comp: str, doc: dict | None, estimate: str, live: bool):
+    """The figure compared: position fit % (``fit_percent`` live, ``fit_pct``'s mean offline), else the RMSE in
+    degrees; None when absent."""
+    e = (doc or {}).get(comp, {}).get(estimate) or {}
+    if comp == "position":
+        f = e.get("fit_percent") if live else (e.get("fit_pct") or {}).get("mean")
+    else:
+        f = e.get("rmse_deg")
+    return None if f is None else float(f)
+
+
+def agreement(cfg: DemoConfig, report: dict, off: dict) -> dict:
+    """Live against offline per instrument the offline evaluation scored: position fit within ``agree_pp`` points,
+    orientation and jaw RMSE within ``agree_rel`` of offline; ``ok`` when every one holds (a figure the live report
+    lacks fails). Without an offline counterpart, ``ok`` when the live report has the leading position fit. The
+    leading instrument's position figures stay at the top (``live_fit_percent``, …)."""
+    live_fit = report["accuracy"]["fit_percent"]
+    off_fit = off["fit_percent"].get(cfg.filter)
+    doc = {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
+           "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit, "limit_pp": cfg.agree_pp,
+           "limit_relative": cfg.agree_rel, "instruments": {}}
+    oks = [live_fit is not None]
+    for side, comps in off.get("instruments", {}).items():
+        row = doc["instruments"][side] = {}
+        for comp in COMPONENTS:
+            if comp not in comps:
+                continue
+            name = cfg.filter if LIVE_OFFLINE[comp] == "filter" else LIVE_OFFLINE[comp]
+            lv = _figure(comp, report.get("instruments", {}).get(side), "now", live=True)
+            of = _figure(comp, comps, name, live=False)
+            if comp == "position":
+                d = None if None in (lv, of) else lv - of
+                ok = d is not None and abs(d) <= cfg.agree_pp
+                row[comp] = {"live_fit_percent": lv, "offline_fit_percent": of, "difference_pp": d, "ok": ok}
+            else:
+                d = None if None in (lv, of) or of == 0 else (lv - of) / of
+                ok = d is not None and abs(d) <= cfg.agree_rel
+                row[comp] = {"live_rmse_deg": lv, "offline_rmse_deg": of, "relative_difference": d, "ok": ok}
+            oks.append(ok)
+    doc["ok"] = bool(all(oks))
+    return doc
 
 
 def startup_line(missing, logs: Path) -> str:
@@ -118,7 +176,7 @@ class Demo:
 
     def __init__(self, cfg: DemoConfig):
         from tikf.data.source import select_trial
-        from tikf.model import load_model
+        from tikf.model import load_full
         from tikf.recording import check_new
 
         self.cfg = cfg
@@ -131,7 +189,9 @@ class Demo:
             except TikfError as e:
                 raise TikfError(f"--record {e}") from None
         self.trial = select_trial(cfg.data, cfg.task, cfg.trial, cfg.seed, cfg.duration_s, cfg.rate_hz)
-        self.model = load_model(cfg.model)
+        self.model = load_full(cfg.model)
+        if cfg.arm != "both":
+            self.model.instrument(cfg.arm)  # a ModelError naming what the model has, before anything starts
         self.certs = str(self.out / "certs") if cfg.secure else None
         # each service's Zenoh file (mutual TLS, the router's with the ACL), by service; none when insecure
         self.zconf: dict[str, str] = (local_configs(self.out / "certs", self.endpoint, self.connect) if cfg.secure
@@ -185,7 +245,7 @@ class Demo:
                          exit_after_trials=0 if cfg.stay else 1,
                          display=not cfg.json_out, grace_s=1.0 + 2 * (cfg.delay_ms + 4 * cfg.jitter_ms) / 1000,
                          **_given(http=cfg.http, record=self.record, foxglove=cfg.foxglove)),
-            "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, **trial),
+            "surgeon-console": c("surgeon-console", ConsoleConfig, seed=cfg.seed, arm=cfg.arm, **trial),
         }
 
     def run_pipeline(self, kids: Children) -> None:
@@ -195,7 +255,7 @@ class Demo:
         self.say(f"tikf demo: router on {self.endpoint} ({security}); trial {trial.name} ({len(trial)} samples at "
                  f"{trial.rate_hz:g} Hz, {trial.source}); network delay {cfg.delay_ms:g} ms, jitter "
                  f"{cfg.jitter_ms:g} ms, loss {cfg.loss:g}, profile {cfg.profile}, seed {cfg.net_seed}; filter "
-                 f"{cfg.filter}; logs in {self.out}/")
+                 f"{cfg.filter}, instruments {cfg.arm}; logs in {self.out}/")
         if self.foxglove:
             self.say(f"tikf demo: Foxglove WebSocket on {self.foxglove} (no authentication): in Foxglove, Open "
                      f"connection → Foxglove WebSocket → {self.foxglove}; layout deploy/foxglove-layout.json")
@@ -249,45 +309,78 @@ class Demo:
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
         off = offline(cfg, trial, self.model, *self.phases)
-        live_fit = report["accuracy"]["fit_percent"]
-        off_fit = off["fit_percent"].get(cfg.filter)
-        agree = live_fit is not None and (off_fit is None or abs(live_fit - off_fit) <= cfg.agree_pp)
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
                 "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
-                "profile": cfg.profile, "filter": cfg.filter, "net_seed": cfg.net_seed, "trial_seed": cfg.seed,
-                "live": report, "offline": off,
-                "agreement": {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
-                              "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit,
-                              "limit_pp": cfg.agree_pp, "ok": bool(agree)},
+                "profile": cfg.profile, "filter": cfg.filter, "arm": cfg.arm, "net_seed": cfg.net_seed,
+                "trial_seed": cfg.seed, "live": report, "offline": off, "agreement": agreement(cfg, report, off),
                 "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
 
 
+def _f(x, d: int = 2) -> str:
+    return "–" if x is None else f"{x:.{d}f}"
+
+
+def instrument_lines(side: str, live: dict, off: dict, filt: str) -> list[str]:
+    """One instrument's figures, a line per component: live now (with its ±2σ coverage) beside offline now, then
+    live commanded, zoh and dr — position fit % and RMSE (mm), orientation (geodesic) and jaw RMSE (degrees)."""
+    lines = [f"  {side} instrument:"]
+    for comp in COMPONENTS:
+        lv, of = live.get(comp) or {}, off.get(comp) or {}
+        if not lv and not of:
+            continue
+        now, cov = lv.get("now") or {}, (lv.get("now") or {}).get("coverage_2sigma")
+        o = of.get(filt if comp == "position" else "tikf") or {}
+        if comp == "position":
+            head = (f"live now fit {_f(now.get('fit_percent'), 3)} %  RMSE {_f(now.get('rmse_mm'), 3)} mm  max "
+                    f"{_f(now.get('max_mm'), 3)} mm")
+            offl = f"offline now fit {_f((o.get('fit_pct') or {}).get('mean'), 3)} %  RMSE {_f(o.get('rmse_mm'), 3)} mm"
+            rest = ", ".join(f"{b} {_f((lv.get(b) or {}).get('fit_percent'), 3)} %" for b in ("commanded", "zoh", "dr"))
+        else:
+            head = f"live now RMSE {_f(now.get('rmse_deg'), 3)}°  max {_f(now.get('max_deg'), 2)}°"
+            offl = f"offline now RMSE {_f(o.get('rmse_deg'), 3)}°"
+            rest = ", ".join(f"{b} {_f((lv.get(b) or {}).get('rmse_deg'), 3)}°" for b in ("commanded", "zoh", "dr"))
+        lines.append(f"    {comp + ':':<12} {head}  ±2σ holds {_f(None if cov is None else 100 * cov, 1)} % | {offl} "
+                     f"| live {rest}")
+    return lines
+
+
+def agreement_line(ag: dict) -> str:
+    """Every comparison of :func:`agreement` and the verdict."""
+    parts = []
+    for side, comps in ag["instruments"].items():
+        one = []
+        for comp, a in comps.items():
+            if comp == "position":
+                d = a["difference_pp"]
+                one.append(f"position {'–' if d is None else f'{d:+.3f}'} pp")
+            else:
+                d = a["relative_difference"]
+                one.append(f"{comp} {'–' if d is None else f'{100 * d:+.1f}'} %")
+        parts.append(f"{side} " + ", ".join(one))
+    return (f"  agreement (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
+            f"±{100 * ag['limit_relative']:g} %): {'; '.join(parts) or 'no offline counterpart'} -> "
+            f"{'OK' if ag['ok'] else 'FAIL'}")
+
+
 def print_summary(doc: dict, out: Path) -> None:
-    """The demo's result as a few lines of text."""
+    """The demo's result as a few lines of text: per instrument its position, orientation and jaw, live beside
+    offline; the agreement; the network, latency and accounting."""
     report, off, filt = doc["live"], doc["offline"], doc["filter"]
-    acc, acct = report["accuracy"], report["accounting"]
+    acct = report["accounting"]
     fb, lat = report["network"]["feedback"], report["latency"]["e2e_ms"]
-    ag = doc["agreement"]
-    f = lambda x, d=2: "–" if x is None else f"{x:.{d}f}"  # noqa: E731
+    f = _f
     print(f"\ntikf demo — {doc['trial']}, {doc['samples']} samples, {off['condition']}, profile {doc['profile']}, "
           f"seed {doc['net_seed']}, filter {filt}; the estimator at the surgeon side")
     print(summary_line(doc["secure"], doc["certs"]))
     print(f"  router: {doc['endpoint']} (session {doc['session']}; README \"The wire\" for outside clients)")
-    cov = acc.get("coverage_2sigma")
-    print(f"  live now:       fit {f(acc['fit_percent'], 3)} %   RMSE {f(acc['rmse_mm'], 3)} mm   max "
-          f"{f(acc['max_error_mm'], 3)} mm   ±2σ holds {f(None if cov is None else 100 * cov, 1)} %")
-    for b, label in (("commanded", "live commanded:"), ("dr", "live dr:       "), ("zoh", "live zoh:      ")):
-        a = acc[b]
-        print(f"  {label} fit {f(a['fit_percent'], 3)} %   RMSE {f(a['rmse_mm'], 3)} mm   max "
-              f"{f(a['max_error_mm'], 3)} mm")
-    if off["fit_percent"]:
-        print(f"  offline now:    fit {f(ag['offline_fit_percent'], 3)} %   RMSE {f(off['rmse_mm'][filt], 3)} mm   "
-              f"(zoh {f(off['fit_percent']['zoh'], 3)} %, dr {f(off['fit_percent']['dr'], 3)} %, paper "
-              f"{f(off['fit_percent']['paper'], 3)} %)")
-        print(f"  agreement: {ag['difference_pp']:+.3f} pp (limit ±{ag['limit_pp']}) -> {'OK' if ag['ok'] else 'FAIL'}")
+    live_ins, off_ins = report.get("instruments") or {}, off.get("instruments") or {}
+    for side in [s for s in ("right", "left") if s in live_ins or s in off_ins]:
+        for line in instrument_lines(side, live_ins.get(side) or {}, off_ins.get(side) or {}, filt):
+            print(line)
+    print(agreement_line(doc["agreement"]))
     print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
           f"{f(fb.get('jitter_ms'))} ms; commands: robot {f(report['loop']['ticks_behind']['mean'])} ticks behind on "
           f"average; sample publish → estimate received p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms")

@@ -1,8 +1,8 @@
 """Separate hosts on one machine: four Linux network namespaces — surgeon, network, patient, monitor —
 joined by veth links in 198.18.0.0/15 (the benchmarking range), the router and the services running
 across them on their real addresses — with mutual TLS and the default-deny ACL unless ``--insecure`` — and a second
-shaping backend: ``tc netem`` on the patient's link, exported from the same :class:`tikf.network.Condition`. Needs
-root.
+shaping backend: ``tc netem`` on the patient's link (its egress — the feedback — and, in the two-way profile, the
+network's egress towards it — the commands), exported from the same :class:`tikf.network.Condition`. Needs root.
 
 Placement (the feedback path is what the paper impairs)::
 
@@ -13,6 +13,7 @@ Placement (the feedback path is what the paper impairs)::
 
     tikf hosts up|down [--prefix tikf]       build / remove the namespaces
     tikf hosts run --backend app|netem       build, run one trial across the hosts, report, tear down
+                   [--profile two-way|paper] both links impaired (default) or the feedback alone
                    [--insecure]             plain TCP/UDP, no TLS, no access control
 """
 
@@ -108,9 +109,11 @@ class Hosts:
         out = _ip("netns", "list", check=False).stdout
         return all(self.ns(h) in out for h in ("network", *LEAVES))
 
-    def netem(self, host: str, condition: Condition | None) -> list[str]:
-        """Apply the condition with netem to the egress of ``host``'s leaf link (None: remove it)."""
-        ns, dev = self.ns(host), self.dev(host, "l")
+    def netem(self, host: str, condition: Condition | None, towards: str = "network") -> list[str]:
+        """Apply the condition with netem to ``host``'s link: its egress (``towards`` network, from the leaf) or the
+        network's egress towards it (``towards`` the host); None removes it."""
+        ns, dev = (self.ns(host), self.dev(host, "l")) if towards == "network" else \
+            (self.ns("network"), self.dev(host, "n"))
         if condition is None:
             subprocess.run(["tc", "-n", ns, "qdisc", "del", "dev", dev, "root"], capture_output=True)
             return []
@@ -166,6 +169,9 @@ class HostsConfig(SecureTool):
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network's mean one-way delay")
     jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the delay's standard deviation")
     loss: float = Field(0.2, ge=0, le=1, description="the probability that a packet is lost")
+    profile: Literal["paper", "two-way"] = Field("two-way", description="two-way: the condition on both links "
+                                               "(commands and feedback), independent seeds; paper: a perfect forward "
+                                               "link, the feedback alone impaired")
     duration_s: float = Field(30.0, gt=0, le=36_000, description="length of the trial")
     out: str = Field("tikf-out/hosts", description="folder for the logs, certificates and report (under <backend>/)")
     json_out: bool = Field(False, description="print the report as JSON")
@@ -175,8 +181,9 @@ class Topology:
     """One trial across the four hosts: where each service runs, its configuration, the report."""
 
     def __init__(self, hosts: Hosts, backend: str, condition: Condition, duration_s: float, out: Path, seed: int,
-                 trial_seed: int, session: str, secure: bool):
+                 trial_seed: int, session: str, secure: bool, profile: str = "two-way"):
         self.hosts, self.backend, self.condition, self.out = hosts, backend, condition, out
+        self.profile = profile
         self.duration_s, self.seed, self.trial_seed = duration_s, seed, trial_seed
         self.session, self.secure = session, secure
         self.listen = hosts.router_endpoints()
@@ -235,10 +242,12 @@ class Topology:
             {"delay_ms": 0, "jitter_ms": 0, "loss": 0}
         if self.backend == "netem":
             self.hosts.netem("patient", c)
+            if self.profile == "two-way":  # the commands too, on their way to the patient
+                self.hosts.netem("patient", c, towards="patient")
         trial = {"seed": self.trial_seed, "duration_s": self.duration_s}
         self._start(kids, "network", "router", RouterConfig)
         time.sleep(1.0)
-        self._start(kids, "network", "network-shaper", ShaperConfig, seed=self.seed, **shaper)
+        self._start(kids, "network", "network-shaper", ShaperConfig, seed=self.seed, profile=self.profile, **shaper)
         self._start(kids, "surgeon", "patient-estimator", EstimatorConfig)
         self._start(kids, "monitor", "monitor", MonitorConfig, display=False, report_dir=str(self.out),
                     exit_after_trials=1, expect_services=["surgeon-console", "network-shaper", "patient-robot",
@@ -266,7 +275,7 @@ class Topology:
         if code != 0 or not report_file.is_file():
             raise TikfError(f"monitor ended with {code} and no report (see {self.out}/monitor.log)")
         report = json.loads(report_file.read_text())
-        report["hosts"] = {"backend": self.backend, "secure": self.secure, "certs": self.certs,
+        report["hosts"] = {"backend": self.backend, "profile": self.profile, "secure": self.secure, "certs": self.certs,
                            "warnings": [self.warning] if self.warning else [],
                            "netem": netem_args(self.condition) if self.backend == "netem" else None,
                            "router": list(self.listen), "condition": self.condition.model_dump()}
@@ -274,14 +283,17 @@ class Topology:
 
 
 def run_topology(hosts: Hosts, backend: str, condition: Condition, duration_s: float, out: Path, seed: int = 0,
-                 trial_seed: int = 1000, session: str = "hosts", secure: bool = True) -> dict:
-    """One trial across the four hosts with the ``app`` (network-shaper) or ``netem`` backend, secured (mutual TLS,
-    the ACL, certificates in ``out/certs``) unless not ``secure``; returns the monitor's report. Every process is
-    stopped and the namespaces removed afterwards, also on failure."""
+                 trial_seed: int = 1000, session: str = "hosts", secure: bool = True, profile: str = "two-way") -> dict:
+    """One trial across the four hosts with the ``app`` (network-shaper) or ``netem`` backend, both links impaired
+    (``profile`` two-way) or the feedback alone (paper), secured (mutual TLS, the ACL, certificates in
+    ``out/certs``) unless not ``secure``; returns the monitor's report. Every process is stopped and the namespaces
+    removed afterwards, also on failure."""
     if backend not in ("app", "netem"):
         raise TikfError(f"--backend {backend!r}: app or netem")
+    if profile not in ("paper", "two-way"):
+        raise TikfError(f"--profile {profile!r}: paper or two-way")
     output_folder(out)
-    topology = Topology(hosts, backend, condition, duration_s, out, seed, trial_seed, session, secure)
+    topology = Topology(hosts, backend, condition, duration_s, out, seed, trial_seed, session, secure, profile)
     hosts.up()
     kids = Children(out)
     try:
@@ -311,13 +323,13 @@ def run(cfg: HostsConfig) -> int:
         print("hosts down")
     else:
         cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-        rep = run_topology(hosts, cfg.backend, cond, cfg.duration_s, out, secure=cfg.secure)
+        rep = run_topology(hosts, cfg.backend, cond, cfg.duration_s, out, secure=cfg.secure, profile=cfg.profile)
         if cfg.json_out:
             print(json.dumps(rep, indent=1))
         else:
             acc, fb = rep["accuracy"], rep["network"]["feedback"]
-            print(f"hosts run ({cfg.backend}, {cond.name}): fit {acc['fit_percent']:.3f} %, RMSE "
-                  f"{acc['rmse_mm']:.3f} mm, max {acc['max_error_mm']:.3f} mm; observed loss {fb['loss']:.3f}, "
+            print(f"hosts run ({cfg.backend}, {cond.name}, profile {cfg.profile}): fit {acc['fit_percent']:.3f} %, "
+                  f"RMSE {acc['rmse_mm']:.3f} mm, max {acc['max_error_mm']:.3f} mm; observed loss {fb['loss']:.3f}, "
                   f"delay p50 {fb['delay_ms']['p50']:.2f} ms; report in {out}")
             print(summary_line(rep["hosts"]["secure"], rep["hosts"]["certs"]))
     return 0

@@ -11,7 +11,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -36,6 +36,9 @@ class SoakConfig(SecureTool):
     delay_ms: float = Field(7.0, ge=0, le=60_000, description="the network-shapers' mean delay")
     jitter_ms: float = Field(5.0, ge=0, le=60_000, description="the network-shapers' jitter")
     loss: float = Field(0.2, ge=0, le=1, description="the network-shapers' loss probability")
+    profile: Literal["paper", "two-way"] = Field("two-way", description="two-way: the condition on both links "
+                                               "(commands and feedback), independent seeds; paper: a perfect forward "
+                                               "link, the feedback alone impaired")
     out: str = Field("tikf-out/soak", description="folder for the logs, certificates and soak.json")
     json_out: bool = Field(False, description="print the result as one JSON document (without the memory trace)")
 
@@ -111,8 +114,8 @@ class Soak:
         for s in self.names:
             common = {"session": s, "connect": [ep]}
             kids.start(f"{s}-network-shaper", "network-shaper", c(
-                ShaperConfig, "network-shaper", **common, delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms,
-                loss=cfg.loss))
+                ShaperConfig, "network-shaper", **common, profile=cfg.profile, delay_ms=cfg.delay_ms,
+                jitter_ms=cfg.jitter_ms, loss=cfg.loss))
             kids.start(f"{s}-patient-robot", "patient-robot", c(
                 RobotConfig, "patient-robot", **common, duration_s=cfg.trial_s))
             kids.start(f"{s}-patient-estimator", "patient-estimator", c(
@@ -156,6 +159,7 @@ class Soak:
                 "warnings": [self.warning] if self.warning else [],
                 "duration_s": cfg.duration_s, "sessions": cfg.sessions, "trial_s": cfg.trial_s, "trials": len(trials),
                 "condition": {"delay_ms": cfg.delay_ms, "jitter_ms": cfg.jitter_ms, "loss": cfg.loss},
+                "profile": cfg.profile,
                 "fit_percent": {"min": min(fits) if fits else None, "mean": float(np.mean(fits)) if fits else None},
                 "latency_p50_ms_median": float(np.median([t["latency_p50_ms"] for t in trials])) if trials else None,
                 "latency_p99_ms_max": max(lat) if lat else None,
@@ -184,7 +188,7 @@ def soak(cfg: SoakConfig) -> dict:
 
 def print_summary(res: dict, out: Path) -> None:
     print(f"tikf soak — {res['duration_s']:.0f} s, {res['sessions']} session(s), {res['trials']} trials of "
-          f"{res['trial_s']:g} s")
+          f"{res['trial_s']:g} s, profile {res['profile']}")
     print(summary_line(res["secure"], res["certs"]))
     print(f"  accuracy: fit min {res['fit_percent']['min']:.3f} %, mean {res['fit_percent']['mean']:.3f} %")
     print(f"  latency (sample publish → estimate received): p50 median {res['latency_p50_ms_median']:.2f} ms, "
