@@ -49,6 +49,19 @@ def test_the_readme_documents_every_stream_with_its_message_fields_and_the_acl()
     assert set(wire.ServiceStats.model_fields) - {"v", "session"} <= named
 
 
+def test_the_readme_names_the_schema_version_and_every_instrument_field_with_its_unit():
+    """The wire's paragraph gives the current schema version and encoding; the estimate row names every field of
+    an instrument's estimate, and each is given its unit (m, m², rad, rad², a unit quaternion or its covariance)."""
+    text = (ROOT / "README.md").read_text()
+    assert f"schema version `v` = {wire.VERSION}" in text
+    assert f"`application/msgpack;tikf.MtmSample/v{wire.VERSION}`" in text
+    cell = wire_rows()[wire.ESTIMATE][2]
+    named = set(re.findall(r"`([a-z_]+)`", cell))
+    assert set(wire.InstrumentEstimate.model_fields) <= named, set(wire.InstrumentEstimate.model_fields) - named
+    for words in ("`right`", "`left`", "m / m²", "rad / rad²", "unit quaternion w, x, y, z", "rad², row-major"):
+        assert words in cell, words
+
+
 def test_every_stream_has_an_encoding_naming_msgpack_the_message_and_the_version():
     """Each stream's message type maps to ``application/msgpack;tikf.<Message>/v<VERSION>``, stats included."""
     assert wire.encoding(wire.message_of("stats/monitor")) == f"application/msgpack;tikf.ServiceStats/v{wire.VERSION}"
