@@ -43,7 +43,7 @@ def test_kill9_and_restart_every_part_mid_trial(tmp_path):
         e = wire.decode(wire.Estimate, smp.payload.to_bytes())
         if not e.flags & wire.NO_DATA:
             with lock:
-                est_pos.setdefault(e.step, e.pos)
+                est_pos.setdefault(e.step, e.instruments["right"].pos)
 
     try:
         for name in ("router", "shaper", "est", "robot"):

@@ -70,7 +70,7 @@ class Watch:
     def _on(self, stream, model):
         def cb(smp):
             m = wire.decode(model, smp.payload.to_bytes())
-            if stream == wire.ESTIMATE and m.pos == [1.0] * 3:
+            if stream == wire.ESTIMATE and m.instruments["right"].pos == [1.0] * 3:
                 return  # one of ours
             with self.lock:
                 self.seen[stream].add(m.step if stream == wire.ESTIMATE else m.seq)
@@ -116,9 +116,10 @@ def forgeries(w: Watch) -> list[tuple[str, bytes]]:
         out += [(stream, wire.encode(sample(stream, seq, pub))) for _, seq, pub in seqs + [("repeat", rep, now)]]
     for _, step, pub in seqs + [("repeat", w.delivered(wire.ESTIMATE, 0), now)]:
         out.append((wire.ESTIMATE, wire.encode(wire.Estimate(
-            session=SESSION, seq=0, step=step, sample_time_ns=0, publish_time_ns=pub, filter="tikf", pos=[1.0] * 3,
-            var=ZERO, commanded_pos=[1.0] * 3, commanded_var=ZERO, zoh_pos=ZERO, dr_pos=ZERO, age_ms=0.0,
-            trial=t.trial))))
+            session=SESSION, seq=0, step=step, sample_time_ns=0, publish_time_ns=pub, filter="tikf",
+            instruments={"right": wire.InstrumentEstimate(pos=[1.0] * 3, var=ZERO, commanded_pos=[1.0] * 3,
+                                                          commanded_var=ZERO, zoh_pos=ZERO, dr_pos=ZERO)},
+            age_ms=0.0, trial=t.trial))))
     out.append((wire.CONTROL, wire.encode(t.model_copy(update={"event": "end", "publish_time_ns": now,
                                                                "initial_mtm": [], "initial_psm": []}))))
     for pub in (now + YEAR_NS, now - YEAR_NS):

@@ -31,17 +31,19 @@ def payloads(n: int, seed: int) -> list[bytes]:
     base = wire.PsmSample(session=SESSION, seq=1, command_seq=1, sample_time_ns=0, publish_time_ns=now,
                           psm=[0.0] * 38).model_dump()
     zero = [0.0] * 3
+    ins = wire.InstrumentEstimate(pos=zero, var=zero, commanded_pos=zero, commanded_var=zero, zoh_pos=zero,
+                                  dr_pos=zero, quat=[1.0, 0.0, 0.0, 0.0]).model_dump()
     est = wire.Estimate(session=SESSION, seq=1, step=1, sample_time_ns=0, publish_time_ns=now, filter="tikf",
-                        pos=zero, var=zero, commanded_pos=zero, commanded_var=zero, zoh_pos=zero, dr_pos=zero,
-                        age_ms=0.0).model_dump()
+                        instruments={"right": ins}, age_ms=0.0).model_dump()
+    right = lambda **kw: {**est, "instruments": {"right": {**ins, **kw}}}  # noqa: E731
     crafted = [
         {**base, "v": 1}, {**base, "v": "2"}, {**base, "session": "other"}, {**base, "psm": [math.nan] * 38},
         {**base, "psm": [math.inf] * 38}, {**base, "psm": [0.0] * 39}, {**base, "psm": "x"}, {**base, "seq": -1},
         {**base, "seq": 2**60}, {**base, "seq": 1.5}, {**base, "publish_time_ns": 0},
         {**base, "publish_time_ns": 2**62},
         {**base, "sample_time_ns": -5}, {**base, "extra": 1}, {k: v for k, v in base.items() if k != "seq"},
-        {**est, "pos": [math.nan] * 3}, {**est, "filter": "evil"}, {"v": 1}, {}, {"v": 1, "session": SESSION,
-                                                                                  "event": "start"},
+        right(pos=[math.nan] * 3), right(quat=[2.0, 0.0, 0.0, 0.0]), right(quat=[0.0] * 4), {**est, "filter": "evil"},
+        {**est, "instruments": {"middle": ins}}, {"v": 1}, {}, {"v": 1, "session": SESSION, "event": "start"},
     ]
     out = []
     for i in range(n):
@@ -239,3 +241,63 @@ def test_shaper_queue_is_bounded_under_a_flood():
         assert sh.thread.is_alive()
     finally:
         sh.close()
+
+
+def test_rows_whose_rotation_is_not_one_are_refused_and_counted_by_the_estimator(tmp_path):
+    """A hostile console and robot (this test, on the estimator's own keys) send well-formed rows — finite, so the
+    wire takes them — whose rotation blocks are zeros, scaled or not orthonormal: the running estimator refuses each
+    from the orientation and jaw and counts it (``rejected_rotation`` in its stats), and keeps publishing valid
+    estimates of both instruments (unit quaternions, finite) every tick."""
+    from tikf.data.source import select_trial
+
+    p = Pipeline(tmp_path, SESSION)
+    estimates: dict[int, wire.Estimate] = {}
+
+    def on_estimate(smp):
+        e = wire.decode(wire.Estimate, smp.payload.to_bytes(), SESSION)  # validated: unit quaternions, finite
+        estimates.setdefault(e.step, e)
+
+    rate, n = 30.0, 150
+    kin = select_trial(duration_s=n / rate).kin
+    try:
+        p.start("router", "router", rt=False)
+        p.start("patient-estimator", "patient-estimator", rt=False)
+        p.open()
+        p.subscribe(wire.ESTIMATE, on_estimate)
+        p.wait_alive(["patient-estimator"])
+        pubs = {k: p.s.declare_publisher(wire.key(SESSION, k), congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (wire.CONTROL, wire.MTM_RAW, wire.PSM_NET)}
+        start = time.time_ns() + 1_500_000_000
+        pubs[wire.CONTROL].put(wire.encode(wire.TrialControl(
+            session=SESSION, event="start", trial="hostile", rate_hz=rate, n_samples=n, start_time_ns=start,
+            publish_time_ns=time.time_ns(), initial_mtm=kin[0, :38].tolist(), initial_psm=kin[0, 38:].tolist())))
+        bad_mtm = bad_psm = 0
+        for k in range(1, n):
+            time.sleep(max(0.0, (start + k * 1e9 / rate - time.time_ns()) / 1e9))
+            m, z = kin[k, :38].copy(), kin[k, 38:].copy()
+            if k % 10 == 0:
+                m[3:12] = 0.0  # mtm_left's rotation: zeros
+                bad_mtm += 1
+            elif k % 10 == 5:
+                m[22:31] *= 1.5  # mtm_right's: scaled
+                bad_mtm += 1
+            if k % 7 == 0:
+                z[22:31] = [1.0, 0.3, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]  # psm_right's: not orthonormal
+                bad_psm += 1
+            now = time.time_ns()
+            pubs[wire.MTM_RAW].put(wire.encode(wire.MtmSample(session=SESSION, seq=k, sample_time_ns=0,
+                                                              publish_time_ns=now, mtm=m.tolist())))
+            pubs[wire.PSM_NET].put(wire.encode(wire.PsmSample(session=SESSION, seq=k, command_seq=k, sample_time_ns=0,
+                                                              publish_time_ns=now, psm=z.tolist())))
+        until(lambda: p.counters("patient-estimator").get("rejected_rotation", 0) == bad_mtm + bad_psm, 10,
+              f"rejected_rotation {p.counters('patient-estimator').get('rejected_rotation')}, sent "
+              f"{bad_mtm} + {bad_psm}")
+        until(lambda: len(estimates) >= n - 1, 5, f"{len(estimates)} estimates")
+        p.check()
+        counters = p.counters("patient-estimator")
+    finally:
+        p.close()
+    assert counters["received_psm"] == counters["received_mtm"] == n - 1 and "nonfinite_estimates" not in counters
+    assert all(set(e.instruments) == {"right", "left"} for e in estimates.values())
+    assert all(e.instruments[s].quat is not None and e.instruments[s].jaw is not None
+               for e in estimates.values() for s in ("right", "left") if not e.flags & wire.NO_DATA)

@@ -22,11 +22,21 @@ def _ps_args() -> list[str]:
     return subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
 
 
+def _agreement(doc: dict) -> str:
+    """The demo's comparisons in one line, for an assertion's message."""
+    return "; ".join(f"{side} {comp} {a.get('difference_pp', a.get('relative_difference'))}"
+                     for side, comps in doc["agreement"]["instruments"].items() for comp, a in comps.items())
+
+
 def _check_demo(doc: dict, out) -> None:
-    """What every demo run must show: live agrees with offline within 0.5 points, every PSM sample and every command
+    """What every demo run must show: live agrees with offline for every instrument the model has (position fit
+    within 0.5 points, orientation and jaw RMSE within the demo's relative limit), every PSM sample and every command
     is accounted for (published = delivered + injected losses + rejected), every tick gives an estimate or is
     counted as skipped, and no child process is left behind."""
-    assert doc["agreement"]["ok"] and abs(doc["agreement"]["difference_pp"]) <= 0.5
+    ag = doc["agreement"]
+    assert ag["ok"] and abs(ag["difference_pp"]) <= 0.5, _agreement(doc)
+    assert set(ag["instruments"]) == set(doc["offline"]["instruments"]) and all(
+        a["ok"] for comps in ag["instruments"].values() for a in comps.values())
     live = doc["live"]
     counters = {s: v["counters"] for s, v in live["services"].items()}
     acct = live["accounting"]
@@ -53,16 +63,23 @@ def _demo(out, *args) -> dict:
     rt = ["--rt-priority", "10"] if os.geteuid() == 0 else []
     p = subprocess.run([*TIKF, "demo", "--json", "--out", str(out), *rt, *args], capture_output=True, text=True,
                        timeout=240)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout)
+    assert p.stdout, p.stderr[-3000:]
+    doc = json.loads(p.stdout)
+    assert p.returncode == (0 if doc["agreement"]["ok"] and not doc["children_left"] else 1), p.stderr[-3000:]
+    return doc
+
+
+def _figures(doc: dict, side: str, comp: str, key: str) -> dict:
+    """An instrument's live figure ``key`` of a component by estimate."""
+    return {e: v.get(key) for e, v in doc["live"]["instruments"][side][comp].items()}
 
 
 def test_demo_end_to_end(tmp_path):
-    """`tikf demo --json` with no security flag (the paper profile: a perfect forward link) runs router + five
+    """`tikf demo --json --profile paper` with no security flag (a perfect forward link) runs router + five
     services as processes over mutual TLS with the ACL, certificates made in <out>/certs, and passes every check of
-    :func:`_check_demo`; tikf beats zoh and the dead reckoner is beside it."""
+    :func:`_check_demo` for both instruments; tikf beats zoh and the dead reckoner is beside it."""
     out = tmp_path / "demo"
-    doc = _demo(out, "--duration-s", "12")
+    doc = _demo(out, "--profile", "paper", "--duration-s", "12")
     _check_demo(doc, out)
     assert doc["secure"] is True and doc["endpoint"].startswith("tls/127.0.0.1:") and doc["warnings"] == []
     assert doc["certs"] == str(out / "certs") and (out / "certs" / "ca.pem").is_file()
@@ -72,16 +89,37 @@ def test_demo_end_to_end(tmp_path):
         child = json.loads((out / f"{name}.config.json").read_text())
         assert child["zenoh_config"] == str(out / "certs" / f"{name}.json5"), name
     live = doc["live"]
-    assert live["accuracy"]["fit_percent"] > 99.0
+    assert doc["profile"] == "paper" and live["accuracy"]["fit_percent"] > 99.0
     assert doc["offline"]["fit_percent"]["tikf"] > doc["offline"]["fit_percent"]["zoh"]
     assert live["loop"]["ticks_behind"]["p50"] == 0  # the robot executes each command at its own tick
     assert live["accounting"]["forward"]["dropped_by_shaper"] == 0
+    assert set(live["instruments"]) == {"right", "left"}
+
+
+def test_demo_by_default_runs_the_two_way_loop_and_agrees_for_every_instrument(tmp_path):
+    """`tikf demo` with no flags (the synthetic trial, 60 s, both links impaired) estimates both instruments, and per
+    instrument live agrees with offline: position fit within 0.5 points, orientation and jaw RMSE within 5 %; tikf's
+    orientation and jaw now beat zoh's, live as offline."""
+    out = tmp_path / "demo"
+    doc = _demo(out)
+    _check_demo(doc, out)
+    assert doc["profile"] == "two-way" and doc["arm"] == "both" and doc["agreement"]["limit_relative"] == 0.05
+    assert doc["live"]["accounting"]["forward"]["dropped_by_shaper"] > 0
+    for side in ("right", "left"):
+        comps = doc["agreement"]["instruments"][side]
+        assert set(comps) == {"position", "orientation", "jaw"}, comps
+        for comp in ("orientation", "jaw"):
+            assert abs(comps[comp]["relative_difference"]) <= 0.05, _agreement(doc)
+            rmse = _figures(doc, side, comp, "rmse_deg")
+            off = doc["offline"]["instruments"][side][comp]
+            assert rmse["now"] < rmse["zoh"] and off["tikf"]["rmse_deg"] < off["zoh"]["rmse_deg"], (side, comp)
 
 
 def test_demo_two_way(tmp_path):
     """`tikf demo --profile two-way` impairs both links (a WAN condition, independent seeds): the robot runs
-    behind the commands, live ``now`` agrees with offline within 0.5 points, every check of :func:`_check_demo`
-    holds, and live, as offline, tikf's now is at most half zoh's RMSE and 0.8 × the dead reckoner's."""
+    behind the commands, every check of :func:`_check_demo` holds for both instruments (position, orientation, jaw
+    live against offline), and live tikf's position now is at most half zoh's RMSE and 0.8 × the dead reckoner's,
+    its orientation and jaw now at most 0.8 × zoh's and below dr's, their ±2σ bands holding 85–100 %."""
     out = tmp_path / "demo"
     doc = _demo(out, "--profile", "two-way", "--duration-s", "20", "--delay-ms", "100", "--jitter-ms", "30",
                 "--loss", "0.15")
@@ -91,11 +129,17 @@ def test_demo_two_way(tmp_path):
     assert doc["live"]["accounting"]["forward"]["dropped_by_shaper"] > 0
     assert acc["rmse_mm"] <= 0.5 * acc["zoh"]["rmse_mm"] and acc["rmse_mm"] <= 0.8 * acc["dr"]["rmse_mm"], acc
     assert 0.90 <= acc["coverage_2sigma"] <= 0.99
+    for side in ("right", "left"):  # orientation and jaw: now well below what a display without tikf shows
+        for comp in ("orientation", "jaw"):
+            rmse = _figures(doc, side, comp, "rmse_deg")
+            assert rmse["now"] <= 0.8 * rmse["zoh"] and rmse["now"] <= rmse["dr"], (side, comp, rmse)
+            assert 0.85 <= doc["live"]["instruments"][side][comp]["now"]["coverage_2sigma"] <= 1.0
 
 
 def test_demo_with_a_sysid_model_on_a_real_trial(tmp_path):
     """`tikf demo --data DIR --trial NAME --model FILE --profile two-way`, the model made by `tikf sysid` on the other
-    users, runs (no collision of the `model` setting) and agrees with its offline evaluation within 0.5 points."""
+    users (both instruments, position, orientation and jaw), runs (no collision of the `model` setting) and agrees
+    with its offline evaluation for every instrument."""
     data = jigsaws_task("Suturing").parent
     model = tmp_path / "m.json"
     p = subprocess.run([*TIKF, "sysid", "--data", str(data), "--task", "Suturing", "--test-users", "F",
@@ -211,8 +255,8 @@ def test_demo_stay_keeps_the_dashboard_and_metrics_after_the_report_until_ctrl_c
     out, port = tmp_path / "demo", free_port()
     # (--agree-pp 5: live against offline is the other demo tests' matter; a 4-s trial varies more)
     p = subprocess.Popen([*TIKF, "demo", "--insecure", "--stay", "--duration-s", "4", "--http", f"127.0.0.1:{port}",
-                          "--agree-pp", "5", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                          "--agree-pp", "5", "--agree-rel", "1", "--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:  # the line that says the trial is over and the services stay
@@ -230,7 +274,8 @@ def test_demo_stay_keeps_the_dashboard_and_metrics_after_the_report_until_ctrl_c
         if p.poll() is None:
             p.kill()
     assert p.returncode == 0 and "Traceback" not in err, err
-    assert "live now:" in stdout and "agreement:" in stdout
+    assert "right instrument:" in stdout and "left instrument:" in stdout and "orientation:" in stdout
+    assert "agreement (" in stdout
     doc = json.loads((out / "demo.json").read_text())
     assert doc["agreement"]["ok"] and not doc["children_left"]
     pids = json.loads((out / "children.json").read_text())
@@ -340,7 +385,7 @@ def test_one_estimator_serves_several_sessions(tmp_path):
 
     def on_est(smp):
         e = wire.decode(wire.Estimate, smp.payload.to_bytes())
-        est[e.session].setdefault(e.step, e.pos)
+        est[e.session].setdefault(e.step, e.instruments["right"].pos)
 
     try:
         p.start("router", "router", rt=False)

@@ -41,10 +41,14 @@ def _hosts_run(tmp_path, prefix: str, *args: str) -> tuple[dict, str]:
 
 def test_pipeline_across_four_hosts_insecure(tmp_path):
     """`tikf hosts run --insecure`: router and services in four namespaces over their 198.18 addresses in plain TCP
-    (the robot's sensor over a UDP link), accurate estimates, every PSM sample accounted for, every namespace
-    removed afterwards — and the run says it is insecure on stderr and in the report."""
+    (the robot's sensor over a UDP link), the two-way loop by default (the commands impaired too), accurate
+    estimates of both instruments, every PSM sample accounted for, every namespace removed afterwards — and the run
+    says it is insecure on stderr and in the report."""
     rep, err = _hosts_run(tmp_path, f"t{os.getpid() % 10000}", "--insecure", "--duration-s", "15")
-    assert rep["accuracy"]["fit_percent"] > 99.0, (rep["accuracy"], rep["samples"], rep["network"]["feedback"])
+    assert rep["hosts"]["profile"] == "two-way" and rep["accounting"]["forward"]["dropped_by_shaper"] > 0
+    # (two-way: now lags the commands in flight — offline 96.5–97 % for this trial and condition)
+    assert rep["accuracy"]["fit_percent"] > 95.0, (rep["accuracy"], rep["samples"], rep["network"]["feedback"])
+    assert set(rep["instruments"]) == {"right", "left"}
     assert all(e.startswith(("tcp/127.0.0.1", "tcp/198.18.", "udp/198.18.")) for e in rep["hosts"]["router"])
     acct = rep["accounting"]
     assert acct["published"] == acct["delivered"] + acct["dropped_by_shaper"] + acct["rejected"]
@@ -55,9 +59,11 @@ def test_pipeline_across_four_hosts_insecure(tmp_path):
 
 
 def test_secure_by_default_across_hosts(tmp_path):
-    """`tikf hosts run` with no security flag uses mutual TLS and the default-deny ACL: certificates carry the
-    router's 198.18 addresses, every listener is TLS, every role does its job, the estimate stays accurate."""
-    rep, err = _hosts_run(tmp_path, f"s{os.getpid() % 10000}", "--duration-s", "12")
+    """`tikf hosts run --profile paper` with no security flag uses mutual TLS and the default-deny ACL: certificates
+    carry the router's 198.18 addresses, every listener is TLS, every role does its job, the commands' link stays
+    perfect and the estimate accurate."""
+    rep, err = _hosts_run(tmp_path, f"s{os.getpid() % 10000}", "--profile", "paper", "--duration-s", "12")
+    assert rep["hosts"]["profile"] == "paper" and rep["accounting"]["forward"]["dropped_by_shaper"] == 0
     assert rep["hosts"]["secure"] is True and rep["hosts"]["warnings"] == [] and "insecure" not in err
     assert all(e.startswith("tls/") for e in rep["hosts"]["router"])
     certs = tmp_path / "app" / "certs"

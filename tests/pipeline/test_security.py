@@ -40,9 +40,10 @@ def _psm(seq: int) -> bytes:
 
 def _estimate(seq: int) -> bytes:
     zero = [0.0] * 3
+    ins = wire.InstrumentEstimate(pos=zero, var=zero, commanded_pos=zero, commanded_var=zero, zoh_pos=zero,
+                                  dr_pos=zero)
     return wire.encode(wire.Estimate(session=S, seq=seq, step=seq, sample_time_ns=seq, publish_time_ns=NOW,
-                                     filter="tikf", pos=zero, var=zero, commanded_pos=zero, commanded_var=zero,
-                                     zoh_pos=zero, dr_pos=zero, age_ms=0.0))
+                                     filter="tikf", instruments={"right": ins}, age_ms=0.0))
 
 
 def _control(trial: str) -> bytes:

@@ -13,23 +13,23 @@ def _offline_fits(trial_s: float, runs: int) -> list[float]:
     condition, each run's network seeds (the shaper's, by run number) and the services' tick phases."""
     from tikf.data.source import select_trial
     from tikf.evaluate import evaluate
-    from tikf.model import load_model
+    from tikf.model import load_full
     from tikf.network import Condition
     from tikf_services.patient_estimator import EstimatorConfig
     from tikf_services.patient_robot import RobotConfig
 
     robot = RobotConfig()
     trial = select_trial(None, robot.task, None, robot.seed, trial_s, None)
-    ev = evaluate(load_model(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=runs,
-                  base_seed=0, profile="paper", tick_phase=EstimatorConfig().tick_phase,
+    ev = evaluate(load_full(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=runs,
+                  base_seed=0, profile="two-way", tick_phase=EstimatorConfig().tick_phase,
                   robot_phase=robot.robot_phase)
     return [r.fit["tikf"] for r in ev.runs]
 
 
 def test_two_minute_soak_two_sessions(tmp_path):
     """Two sessions looping trials for 2 minutes, secured by default (one CA for the run, every child over mutual
-    TLS): every trial reported, zero unexplained loss in the message accounting, accurate estimates throughout,
-    memory read over time, every child stopped."""
+    TLS), the two-way loop by default: every trial reported, zero unexplained loss in the message accounting,
+    accurate estimates throughout, memory read over time, every child stopped."""
     p = subprocess.run([*TIKF, "soak", "--duration", "120", "--sessions", "2", "--trial-s",
                         "20", "--sample-s", "10", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
                        timeout=400)
@@ -41,13 +41,15 @@ def test_two_minute_soak_two_sessions(tmp_path):
     assert len(list(tmp_path.glob("*.config.json"))) == 11  # the router and 5 children per session
     assert zenoh_files == {str(tmp_path / "certs" / f"{r}.json5") for r in (
         "router", "network-shaper", "patient-robot", "patient-estimator", "monitor", "surgeon-console")}
-    assert res["trials"] >= 8
+    assert res["trials"] >= 8 and res["profile"] == "two-way"
+    assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "two-way"
     assert res["unexplained_loss"] == 0
     a = res["accounting"]
     assert a["published"] == a["delivered"] + a["dropped_by_shaper"] + a["rejected"] > 0
-    # every trial accurate (the hour-long soak's worst trial, docs/soak-1h.json: 98.92 %), and each as accurate as
-    # the offline evaluation of the same trial, run seeds and tick phases, as the demo is
-    assert res["fit_percent"]["min"] > 98.5
+    # every trial accurate (two-way: now lags the commands in flight; the paper profile's hour-long soak's worst
+    # trial, docs/soak-1h.json: 98.92 %), and each as accurate as the offline evaluation of the same trial, run seeds
+    # and tick phases, as the demo is
+    assert res["fit_percent"]["min"] > 95.0
     offline = _offline_fits(20.0, max(t["run"] for t in res["per_trial"]) + 1)
     gaps = [t["fit_percent"] - offline[t["run"]] for t in res["per_trial"]]
     assert all(abs(g) <= 0.5 for g in gaps) and abs(sum(gaps) / len(gaps)) <= 0.25, (gaps, offline)
@@ -57,13 +59,29 @@ def test_two_minute_soak_two_sessions(tmp_path):
 
 
 def test_short_insecure_soak_says_so(tmp_path):
-    """`tikf soak --insecure` runs over plain TCP with no certificates and says it is insecure: one warning line on
-    stderr, a line in its printed summary and ``"secure": false`` with the warning in its document."""
-    p = subprocess.run([*TIKF, "soak", "--insecure", "--duration", "10", "--trial-s", "4", "--sample-s", "2",
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=200)
+    """`tikf soak --insecure --profile paper` runs over plain TCP with no certificates, the commands' link perfect,
+    and says it is insecure: one warning line on stderr, a line in its printed summary and ``"secure": false`` with
+    the warning in its document."""
+    p = subprocess.run([*TIKF, "soak", "--insecure", "--profile", "paper", "--duration", "10", "--trial-s", "4",
+                        "--sample-s", "2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=200)
     assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-2000:])
     warning = [line for line in p.stderr.splitlines() if line.startswith("tikf soak: WARNING: insecure run")]
     assert len(warning) == 1 and "security: INSECURE (--insecure)" in p.stdout
     res = json.loads((tmp_path / "soak.json").read_text())
     assert res["secure"] is False and res["endpoint"].startswith("tcp/") and res["warnings"] == warning
     assert res["trials"] >= 1 and res["unexplained_loss"] == 0 and not (tmp_path / "certs").exists()
+    assert res["profile"] == "paper" and "profile paper" in p.stdout
+    assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "paper"
+
+
+def test_soak_accepts_the_two_way_profile(tmp_path):
+    """`tikf soak --profile two-way` (the default, named) runs a short soak with the condition on both links: its
+    shapers impair the commands too, every message accounted for."""
+    p = subprocess.run([*TIKF, "soak", "--insecure", "--profile", "two-way", "--duration", "10", "--trial-s", "4",
+                        "--sample-s", "2", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
+                       timeout=200)
+    assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-2000:])
+    res = json.loads(p.stdout)
+    assert res["profile"] == "two-way" and res["trials"] >= 1 and res["unexplained_loss"] == 0
+    assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "two-way"
+    assert sum(t["accounting"]["forward"]["dropped_by_shaper"] for t in res["per_trial"]) > 0

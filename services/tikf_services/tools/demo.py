@@ -5,7 +5,7 @@ alone), every instrument estimated (position, orientation, jaw). Mutual TLS and 
 ``--insecure`` (certificates made in, or reused from, ``<out>/certs``). Prints the monitor's final report beside
 the offline evaluation of the same trial, condition, seeds and tick phases; per instrument the two must agree —
 position fit within ``agree_pp`` percentage points, orientation and jaw RMSE within ``agree_rel`` of the offline
-figure. Ctrl-C stops every child."""
+figure (or ``agree_deg`` degrees, for an offline RMSE near zero). Ctrl-C stops every child."""
 
 from __future__ import annotations
 
@@ -70,7 +70,10 @@ class DemoConfig(SecureTool):
     session: str = Field("demo", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="session name in tikf/<session>/…")
     agree_pp: float = Field(0.5, description="live and offline position fit % must agree within this many points")
     agree_rel: float = Field(0.05, gt=0, description="live and offline orientation and jaw RMSE must agree within "
-                             "this share of the offline figure")
+                             "this share of the offline figure, or within --agree-deg")
+    agree_deg: float = Field(0.05, ge=0, description="… or within this many degrees (an offline RMSE near zero — the "
+                             "paper profile's 0.005° — moves by that much when a few commands reach the live robot a "
+                             "tick late)")
     json_out: bool = Field(False, description="print the final report as one JSON document")
     http: str | None = Field(None, description="the monitor serves its dashboard on HOST:PORT, e.g. 127.0.0.1:8050")
     listen: str | None = Field(None, max_length=300, description="the router listens on HOST:PORT (or tcp/HOST:PORT, "
@@ -124,14 +127,14 @@ def _figure(comp: str, doc: dict | None, estimate: str, live: bool):
 
 def agreement(cfg: DemoConfig, report: dict, off: dict) -> dict:
     """Live against offline per instrument the offline evaluation scored: position fit within ``agree_pp`` points,
-    orientation and jaw RMSE within ``agree_rel`` of offline; ``ok`` when every one holds (a figure the live report
-    lacks fails). Without an offline counterpart, ``ok`` when the live report has the leading position fit. The
-    leading instrument's position figures stay at the top (``live_fit_percent``, …)."""
+    orientation and jaw RMSE within ``agree_rel`` of offline (or ``agree_deg``); ``ok`` when every one holds (a
+    figure the live report lacks fails). Without an offline counterpart, ``ok`` when the live report has the leading
+    position fit. The leading instrument's position figures stay at the top (``live_fit_percent``, …)."""
     live_fit = report["accuracy"]["fit_percent"]
     off_fit = off["fit_percent"].get(cfg.filter)
     doc = {"live_fit_percent": live_fit, "offline_fit_percent": off_fit,
            "difference_pp": None if None in (live_fit, off_fit) else live_fit - off_fit, "limit_pp": cfg.agree_pp,
-           "limit_relative": cfg.agree_rel, "instruments": {}}
+           "limit_relative": cfg.agree_rel, "limit_deg": cfg.agree_deg, "instruments": {}}
     oks = [live_fit is not None]
     for side, comps in off.get("instruments", {}).items():
         row = doc["instruments"][side] = {}
@@ -147,7 +150,7 @@ def agreement(cfg: DemoConfig, report: dict, off: dict) -> dict:
                 row[comp] = {"live_fit_percent": lv, "offline_fit_percent": of, "difference_pp": d, "ok": ok}
             else:
                 d = None if None in (lv, of) or of == 0 else (lv - of) / of
-                ok = d is not None and abs(d) <= cfg.agree_rel
+                ok = None not in (lv, of) and abs(lv - of) <= max(cfg.agree_rel * of, cfg.agree_deg)
                 row[comp] = {"live_rmse_deg": lv, "offline_rmse_deg": of, "relative_difference": d, "ok": ok}
             oks.append(ok)
     doc["ok"] = bool(all(oks))
@@ -361,8 +364,8 @@ def agreement_line(ag: dict) -> str:
                 one.append(f"{comp} {'–' if d is None else f'{100 * d:+.1f}'} %")
         parts.append(f"{side} " + ", ".join(one))
     return (f"  agreement (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
-            f"±{100 * ag['limit_relative']:g} %): {'; '.join(parts) or 'no offline counterpart'} -> "
-            f"{'OK' if ag['ok'] else 'FAIL'}")
+            f"±{100 * ag['limit_relative']:g} % or ±{ag['limit_deg']:g}°): "
+            f"{'; '.join(parts) or 'no offline counterpart'} -> {'OK' if ag['ok'] else 'FAIL'}")
 
 
 def print_summary(doc: dict, out: Path) -> None:
