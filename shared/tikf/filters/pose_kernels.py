@@ -443,10 +443,10 @@ def _kappa(rho, h):
 
 
 @njit(cache=True)
-def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out):
+def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out, pred):
     """Instrument i's jaw at tick k: now (the mixture), commanded, zoh and dr into ``out[i]``. The offset o = jaw − ũ
     is carried forward from the anchor with its velocity decaying as the identified AR(1) of its increments
-    (ρ): o(c* + h) = o(c*) + ρ (1 − ρʰ) / (1 − ρ) Δo."""
+    (ρ): o(c* + h) = o(c*) + ρ (1 − ρʰ) / (1 − ρ) Δo. ``pred`` (≥ n) is scratch: each hypothesis' jaw."""
     H = mr.shape[0]
     ac = ps[PS_AC]
     d0 = an[i, 4] - am[i, 5]  # ĵ(m) = j* + ũ(m) − ũ(c*) + κ(m − c*) Δo: the ring holds ũ
@@ -454,11 +454,12 @@ def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out
     mean = 0.0
     for e in range(n):
         if w[e] >= W_MIN:
-            mean += w[e] * (d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5])
+            pred[e] = d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5]
+            mean += w[e] * pred[e]
     var = 0.0
     for e in range(n):
         if w[e] >= W_MIN:
-            d = d0 + master_at(mr, fl, lo + e, k, am, i)[5] + _kappa(rho, lo + e - ac) * an[i, 5] - mean
+            d = pred[e] - mean
             h = lo + e - ac
             var += w[e] * (par[i, P_RJ] + par[i, P_QJ] * (h if h > 0 else 0) + d * d)
     s = k % H
@@ -492,7 +493,7 @@ def pose_out(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, w
         if par[i, P_ROT] != 0.0:
             _orientation(i, lo, n, w, qfe, par, mr, fl, ps, an, am, aj, k, cal, pub, qs, out, t)
         if par[i, P_JAW] != 0.0:
-            _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out)
+            _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out, qs[:, 0])
 
 
 def pose_state(I: int, H: int, M: int):
