@@ -9,6 +9,7 @@ a service can count rejects by reason and keep going.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Annotated, ClassVar, Literal
 
@@ -258,10 +259,17 @@ def encode_fields(cls: type[_Msg], session: str, **fields) -> bytes:
     real-time loops whose fields come from the service itself (tests check both give the same bytes); a field left
     out takes its default."""
     doc = {"v": VERSION, "session": session}
-    for name, f in cls.model_fields.items():
-        if name not in doc:
-            doc[name] = fields[name] if name in fields else f.get_default(call_default_factory=True)
+    for name, default in _defaults(cls):
+        doc[name] = fields[name] if name in fields else default
     return msgpack.packb(doc, use_bin_type=True)
+
+
+@functools.cache
+def _defaults(cls: type[_Msg]) -> tuple[tuple[str, object], ...]:
+    """(name, default) of every field of ``cls`` after ``v`` and ``session``, in order (made once per class: reading
+    pydantic's field table cost the 1 kHz loop more than packing the message)."""
+    return tuple((name, f.get_default(call_default_factory=True)) for name, f in cls.model_fields.items()
+                 if name not in ("v", "session"))
 
 
 def decode(cls: type[_Msg], payload: bytes, session: str | None = None):
