@@ -302,3 +302,29 @@ print({k: (before.get(k), v) for k, v in after.items() if before.get(k) != v})
                                                          "PYTHONPATH": str(ROOT / "tests")})
     assert p.returncode == 0, p.stderr[-3000:]
     assert p.stdout.strip() == "{}", p.stdout
+
+
+def test_a_tick_with_a_number_that_is_not_finite_is_skipped_and_counted():
+    """A tick whose position or pose outputs hold a NaN or an infinity publishes nothing and is counted
+    (``nonfinite_estimates``); the next finite tick is published again."""
+    trial = select_trial(duration_s=2)
+    lane, svc, pub = _lane()
+    lane.core.on_control(_control(trial))
+    lane.begin()
+    real = lane.core.tick
+    spoil = {"what": None}
+
+    def tick(k):
+        outs, pose, age, compute = real(k)
+        if spoil["what"] == "position":
+            outs[1][0][1, 2] = np.nan  # the left instrument's variance
+        elif spoil["what"] == "pose":
+            pose[0, PK.O_JAW] = np.inf
+        return outs, pose, age, compute
+
+    lane.core.tick = tick
+    for what in ("position", "pose", None):
+        spoil["what"] = what
+        lane.tick(lane.t0 + lane.k * lane.period_ns)  # on time
+    assert svc.counters["nonfinite_estimates"] == 2 and len(pub.got) == 1
+    assert all(np.isfinite(np.array(msgpack.unpackb(pub.got[0])["instruments"]["left"]["var"])))

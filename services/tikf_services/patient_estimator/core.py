@@ -66,9 +66,9 @@ class Instrument:
         self.baselines.start(step, raw, z)
 
 
-def _rotations_ok(model: Model, sides, mtm_row, psm_row) -> str | None:
-    """None when every rotation block the instruments' orientation maps read in these 38-value rows is one, else
-    which is not."""
+def _not_a_rotation(model: Model, sides, mtm_row, psm_row) -> str | None:
+    """Which rotation block the instruments' orientation maps read in these 38-value rows is not a rotation
+    (``the right master's``), or None when each is one."""
     pa = PoseArrays([(model.instruments[s].mtm, model.instruments[s].psm, model.instruments[s].orientation, None)
                      for s in sides], history=2)
     q = np.zeros(4)
@@ -126,7 +126,7 @@ class EstimatorCore:
             cur = self.pending or self.trial
             if cur is not None and (cur.trial, cur.run, cur.start_time_ns) == (msg.trial, msg.run, msg.start_time_ns):
                 return  # the console repeats its announcement during a trial (and may once more at its end)
-            bad = _rotations_ok(self.model, sides, msg.initial_mtm, msg.initial_psm)
+            bad = _not_a_rotation(self.model, sides, msg.initial_mtm, msg.initial_psm)
             if bad is not None:
                 self.counters.inc("rejected_trial")
                 log.error("trial %s: %s rotation in its initial rows is not a rotation", msg.trial, bad)
