@@ -294,15 +294,21 @@ class JawMap(_Map):
             out += np.interp(shifted, self.grip_rad, vals)
         return out
 
-    def clip(self, jaw) -> np.ndarray:
-        """``jaw`` within the mechanical range (unchanged without one)."""
+    def clip(self, jaw, anchor=None) -> np.ndarray:
+        """``jaw`` within the mechanical range (unchanged without one), widened to the ``anchor`` jaw where that lies
+        beyond it (a jaw seen is within reach)."""
         j = np.asarray(jaw, dtype=np.float64)
-        return np.clip(j, *self.jaw_range_rad) if self.jaw_range_rad else j
+        if not self.jaw_range_rad:
+            return j
+        lo, hi = self.jaw_range_rad
+        if anchor is not None:
+            lo, hi = np.minimum(lo, anchor), np.maximum(hi, anchor)
+        return np.clip(j, lo, hi)
 
     def predict(self, grip_m, grip_a, jaw_a) -> np.ndarray:
         """The jaw (rad) under master grip ``grip_m``, anchored at grip ``grip_a`` in force when it was ``jaw_a``,
         through the static map, within the mechanical range."""
-        return self.clip(np.asarray(jaw_a, dtype=np.float64) + self.f(grip_m) - self.f(grip_a))
+        return self.clip(np.asarray(jaw_a, dtype=np.float64) + self.f(grip_m) - self.f(grip_a), jaw_a)
 
     def predict_series(self, grip, jaw, h: int) -> np.ndarray:
         """ĵ(k) for k = h … N−1 from anchors k − h of one recorded series, as the estimator predicts: through ũ and,
@@ -315,7 +321,7 @@ class JawMap(_Map):
             do = np.concatenate([[0.0], np.diff(o)])[:-h]
             rho = self.offset_ar
             pred = pred + rho * (1.0 - rho**h) / (1.0 - rho) * do
-        return self.clip(pred)
+        return self.clip(pred, j[:-h])
 
 
 class InstrumentModel(BaseModel):

@@ -133,7 +133,7 @@ def _reference(kin, run, H, rot, jaw, memory):
                 phi = pose.log(Rbar.T @ hyp[m])
                 cov += w[m] * (np.outer(phi, phi) + (rot.r_rad2 + rot.q_rad2_per_tick * max(m - ac, 0)) * np.eye(3))
             kap = lambda h: 0.0 if h <= 0 else jaw.offset_ar * (1 - jaw.offset_ar**h) / (1 - jaw.offset_ar)  # noqa
-            lo_j, hi_j = jaw.jaw_range_rad
+            lo_j, hi_j = min(jaw.jaw_range_rad[0], jw[i][ac]), max(jaw.jaw_range_rad[1], jw[i][ac])
             jh = {m: np.clip(jw[i][ac] - u(i, ac) + u(i, m) + kap(m - ac) * dvel[i], lo_j, hi_j) for m in w}
             jm = sum(w[m] * jh[m] for m in w)
             jv = sum(w[m] * (jaw.r_rad2 + jaw.q_rad2_per_tick * max(m - ac, 0) + (jh[m] - jm) ** 2) for m in w)

@@ -457,7 +457,8 @@ def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out
     H = mr.shape[0]
     ac = ps[PS_AC]
     d0 = an[i, 4] - am[i, 5]  # ĵ(m) = j* + ũ(m) − ũ(c*) + κ(m − c*) Δo: the ring holds ũ
-    rho, jlo, jhi = par[i, P_RHO], par[i, P_JLO], par[i, P_JHI]
+    rho = par[i, P_RHO]
+    jlo, jhi = min(par[i, P_JLO], an[i, 4]), max(par[i, P_JHI], an[i, 4])  # a jaw seen is within reach
     mean = 0.0
     for e in range(n):
         if w[e] >= W_MIN:
