@@ -198,6 +198,7 @@ class _Setup:
     tick_phase: float
     robot_phase: float
     keep_example: str | None
+    latency_ns: tuple[int, int] = (0, 0)
 
 
 def _position_scores(ins: _Instrument, out: dict, now: np.ndarray, den_now: np.ndarray) -> tuple[dict, dict]:
@@ -240,7 +241,7 @@ def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup) -> 
     """One trial under one condition and seed pair: the loop once, every estimator of every instrument on its draws
     (positions one instrument at a time, orientations and jaws together), every score."""
     N = len(pr.trial)
-    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase)
+    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase, su.latency_ns)
     pose_out = run_pose(pr.pose, pr.trial.kin, run)["out"] if pr.pose is not None else None
     sc, example, lead = {}, {}, None
     for i, ins in enumerate(pr.instruments):
@@ -311,12 +312,14 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
              conditions: Sequence[Condition], n_seeds: int = 20, base_seed: int = 0,
              schedule: str = "packet", profile: str = "paper", history: int | None = None,
              progress: bool = False, keep_example: str | None = None, workers: int | None = None,
-             tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None) -> Evaluation:
+             tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
+             latency_ms: tuple[float, float] = (0.0, 0.0)) -> Evaluation:
     """Run every trial under every condition with ``n_seeds`` seeds.
 
     ``models`` is one model, or a function giving the model to use for a trial (leave-one-user-out): a
     :class:`tikf.model.Model` (position, orientation and jaw of each instrument) or a position model alone.
-    ``arm``: ``left``, ``right``, or ``both``/None — every instrument the model has.
+    ``arm``: ``left``, ``right``, or ``both``/None — every instrument the model has. ``latency_ms`` (backward,
+    forward): a transport latency added to every packet's drawn delay (to match a live run's own hops).
     ``schedule`` ``packet``: each sample is delayed/lost as a packet (as in the live pipeline); ``paper``: the
     paper's per-tick index draw on the feedback link. ``profile``: ``paper`` or ``two-way`` (module docstring).
     ``tick_phase`` / ``robot_phase``: when in each period the estimator and the robot tick (0: at the sample
@@ -330,7 +333,8 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     get_model = models if callable(models) else (lambda _t, m=models: m)
     t0 = time.perf_counter()
     conditions = list(conditions)
-    su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example)
+    su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example,
+                tuple(int(round(1e6 * max(0.0, float(x)))) for x in latency_ms))
     ev = Evaluation(conditions, base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,
                     tick_phase=tick_phase, robot_phase=robot_phase)
     prepared, ev.history = _prepare(get_model, trials, conditions, history, profile, arm)

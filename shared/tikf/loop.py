@@ -65,21 +65,23 @@ class LoopRun:
 
 
 def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
-             schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0) -> LoopRun:
+             schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0,
+             latency_ns: tuple[int, int] = (0, 0)) -> LoopRun:
     """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
     ``condition``; the ``paper`` profile keeps the forward link perfect). ``schedule`` ``paper`` replaces the
-    backward packet draws by Algorithm 1's per-tick index draw."""
+    backward packet draws by Algorithm 1's per-tick index draw. ``latency_ns`` (backward, forward): a transport
+    latency added to every packet's drawn delay (the live pipeline's own hops, when a live run is to be matched)."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
     if profile == "two-way":
         lost_f, delay_f = LinkModel(condition, seeds[1]).packets(N)
-        c = commands_in_force(delay_f, lost_f, dt_ns, robot_phase)
+        c = commands_in_force(delay_f + int(latency_ns[1]), lost_f, dt_ns, robot_phase)
         f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
     else:
         c, f_lost = np.arange(N, dtype=np.int64), 0.0
     if schedule == "packet":
         lost_b, delay_b = LinkModel(condition, seeds[0]).packets(N)
-        zj, zt = delivery_ticks(delay_b, lost_b, dt_ns, phase=tick_phase - robot_phase)
+        zj, zt = delivery_ticks(delay_b + int(latency_ns[0]), lost_b, dt_ns, phase=tick_phase - robot_phase)
     elif schedule == "paper":
         zj, zt = paper_index_events(N, condition, dt_ns / 1e9, seeds[0])
     else:

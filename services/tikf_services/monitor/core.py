@@ -98,6 +98,7 @@ class _Stream:
     def __init__(self, n: int):
         self.seen = np.zeros(n, bool)
         self.delay_ms = np.zeros(n, np.float64)
+        self.transport_ms = np.zeros(n, np.float64)  # the delay beyond the shaper's: the pipeline's own hops
         self.received = self.distinct = self.reordered = self.duplicates = self.out_of_range = 0
         self.max_seq = -1
         self.max_delay_ns = 0
@@ -105,9 +106,10 @@ class _Stream:
 
     def grow(self, n: int) -> None:
         self.seen, self.delay_ms = grown(self.seen, n), grown(self.delay_ms, n)
+        self.transport_ms = grown(self.transport_ms, n)
 
-    def add(self, seq: int, publish_ns: int, recv_ns: int) -> bool:
-        """Count one arrival; False for a duplicate."""
+    def add(self, seq: int, publish_ns: int, recv_ns: int, injected_ns: int = 0) -> bool:
+        """Count one arrival (``injected_ns``: the delay the shaper gave it); False for a duplicate."""
         self.received += 1
         if seq >= self.seen.size:
             self.out_of_range += 1
@@ -121,6 +123,7 @@ class _Stream:
         self.seen[seq] = True
         self.distinct += 1
         self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
+        self.transport_ms[seq] = (recv_ns - publish_ns - injected_ns) / 1e6
         self.delay_hist.add((recv_ns - publish_ns) / 1e9)
         self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
         return True
@@ -128,9 +131,11 @@ class _Stream:
     def figures(self, eligible: np.ndarray | None = None) -> dict:
         hi = self.max_seq + 1
         d = _dist(self.delay_ms[:hi][self.seen[:hi]])
+        t = _dist(self.transport_ms[:hi][self.seen[:hi]])
         out = {"received": self.received, "distinct": self.distinct, "reordered": self.reordered,
                "duplicates": self.duplicates, "out_of_range": self.out_of_range,
-               "delay_ms": {k: d[k] for k in ("mean", "p50", "p99", "max")}, "jitter_ms": d["std"]}
+               "delay_ms": {k: d[k] for k in ("mean", "p50", "p99", "max")}, "jitter_ms": d["std"],
+               "transport_ms": {k: t[k] for k in ("p50", "p99")}}
         if eligible is not None:
             n = int(eligible.sum())
             got = int((self.seen & eligible).sum())
@@ -325,7 +330,7 @@ class MonitorCore:
 
     def _on_net(self, stream: str, link: _Stream, m, recv_ns: int) -> None:
         if self._plausible(stream, stream.replace("/", "_"), m.seq, m.publish_time_ns, recv_ns) and \
-                not link.add(m.seq, m.publish_time_ns, recv_ns):
+                not link.add(m.seq, m.publish_time_ns, recv_ns, m.injected_delay_ns):
             self._refuse(stream, "duplicate")
 
     def on_net_psm(self, m: wire.PsmSample, recv_ns: int) -> None:

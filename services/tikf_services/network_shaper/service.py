@@ -7,7 +7,10 @@ condition). A condition can be changed at run time on ``tikf/<session>/shaper/se
 
 The draws are those of :class:`tikf.network.LinkDraws` with the seeds of the offline evaluation
 (:func:`tikf.loop.run_seeds`: stream 0 backward, 1 forward), indexed by sequence number, so a live trial and
-``tikf reproduce`` on the same trial, condition and seed impair the same packets by the same delays."""
+``tikf reproduce`` on the same trial, condition and seed impair the same packets by the same delays. A packet's
+delay counts from its publish time (the sender's wall clock), as a link's one-way delay does: it is released at
+publish time + delay (never before it arrives), so the hop to the shaper is inside the delay rather than added
+to it."""
 
 from __future__ import annotations
 
@@ -166,8 +169,11 @@ class Shaper:
         if lost:
             svc.counters.inc(f"dropped_{name}")
             return
+        # the link's delay counts from the packet's send time (its publish time), as a one-way delay does: the hop
+        # that brought it here is part of it, not added to it (clamped: never before now, never beyond the delay)
+        hop = min(max(time.time_ns() - msg.publish_time_ns, 0), delay)
         # encoded now, while it waits: the release itself only puts
-        self.queue.push(recv_mono + delay, self.release, d, wire.encode(msg.model_copy(
+        self.queue.push(recv_mono + delay - hop, self.release, d, wire.encode(msg.model_copy(
             update={"injected_delay_ns": delay})))
 
     def on_control(self, msg: wire.TrialControl, _recv) -> None:

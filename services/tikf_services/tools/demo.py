@@ -95,9 +95,23 @@ LIVE_OFFLINE = {"position": "filter", "orientation": "tikf", "jaw": "tikf"}  # "
 COMPONENTS = ("position", "orientation", "jaw")
 
 
-def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float) -> dict:
+def transport_ms(report: dict) -> tuple[float, float]:
+    """(backward, forward) transport latency the live run had beyond the shaper's delays: the median, over each
+    link's packets, of their arrival at the monitor minus their publish time and injected delay (0 when unknown) —
+    the hop after the shaper, which the robot and the estimator cross as the monitor does."""
+    net = report.get("network", {})
+    out = []
+    for link in ("feedback", "command"):
+        v = (net.get(link, {}).get("transport_ms") or {}).get("p50")
+        out.append(max(0.0, float(v)) if v is not None else 0.0)
+    return out[0], out[1]
+
+
+def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float,
+            latency_ms: tuple[float, float] = (0.0, 0.0)) -> dict:
     """The offline evaluation of the same trial, condition, seeds, tick phases and instruments as the live
-    children's: the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
+    children's, each link's packets delayed by the transport latency the live run measured too (``latency_ms``):
+    the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
     ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`)."""
     from tikf.evaluate import evaluate
     from tikf.network import Condition
@@ -107,10 +121,11 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
                 "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
     ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
-                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm)
+                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms)
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
+            "transport_latency_ms": {"backward": latency_ms[0], "forward": latency_ms[1]},
             "instruments": ev.summary()[0]["instruments"]}
 
 
@@ -311,7 +326,7 @@ class Demo:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
-        off = offline(cfg, trial, self.model, *self.phases)
+        off = offline(cfg, trial, self.model, *self.phases, latency_ms=transport_ms(report))
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
                 "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
