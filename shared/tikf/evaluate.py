@@ -236,11 +236,13 @@ def _pose_scores(comp: str, truth: np.ndarray, truth_cmd: np.ndarray, o: np.ndar
     return sc
 
 
-def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup) -> tuple[RunResult, dict]:
+def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup,
+         forward: Condition | None = None) -> tuple[RunResult, dict]:
     """One trial under one condition and seed pair: the loop once, every estimator of every instrument on its draws
-    (positions one instrument at a time, orientations and jaws together), every score."""
+    (positions one instrument at a time, orientations and jaws together), every score. ``forward``: the command
+    link's own condition (two-way profile; default ``cond``)."""
     N = len(pr.trial)
-    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase)
+    run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase, forward)
     pose_out = run_pose(pr.pose, pr.trial.kin, run)["out"] if pr.pose is not None else None
     sc, example, lead = {}, {}, None
     for i, ins in enumerate(pr.instruments):
@@ -413,3 +415,111 @@ def format_table(ev: Evaluation, side: str | None = None) -> str:
                      f"{paper:>6} | " + " | ".join(_cell(row, f, cov) for _, f, cov in cols)
                      + f" | {ratio(r['tikf_rmse_over_zoh']):>8} {ratio(r['tikf_rmse_over_dr']):>7}")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ one cell, one run
+def prepare(models, trials: Sequence[Trial], conditions: Sequence[Condition], profile: str = "paper",
+            arm: str | None = None, history: int | None = None) -> tuple[list, int]:
+    """Trials ready to run under ``conditions`` (models, arrays, the history they need: ``history`` or what the
+    conditions ask for) — for :func:`evaluate_cell`; (prepared trials, history)."""
+    get_model = models if callable(models) else (lambda _t, m=models: m)
+    return _prepare(get_model, trials, list(conditions), history, profile, arm)
+
+
+def cell_history(conditions: Sequence[Condition], rate_hz: float, profile: str) -> int:
+    """The history :func:`evaluate` would size for ``conditions`` alone at ``rate_hz``."""
+    return history_for(list(conditions), 1.0 / rate_hz) * (2 if profile == "two-way" else 1)
+
+
+def evaluate_cell(models, trials: Sequence[Trial], condition: Condition, condition_index: int, n_seeds: int = 20,
+                  base_seed: int = 0, schedule: str = "packet", profile: str = "paper", history: int | None = None,
+                  tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
+                  forward: Condition | None = None, workers: int = 1, prepared: list | None = None,
+                  keep_example: str | None = None) -> Evaluation:
+    """Every trial under one condition (``forward`` on the command link of the two-way profile, default the same),
+    seeded as :func:`evaluate` seeds condition ``condition_index``: the run of trial ti and seed si from
+    ``run_seeds(base_seed, condition_index, si, ti)``; the history ``history`` (default: what this cell's conditions
+    ask for). So :func:`evaluate` with the same history gives, for its condition ``condition_index``, these runs and
+    numbers; and a cell is recomputed alone with identical numbers. ``prepared``: from :func:`prepare` (with the
+    same history). An :class:`Evaluation` of one condition."""
+    _check(schedule, profile, max(1, workers), tick_phase, robot_phase)
+    t0 = time.perf_counter()
+    if prepared is None:
+        conds = [condition] + ([forward] if forward is not None else [])
+        prepared, history = prepare(models, trials, conds, profile, arm, history)
+    su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example)
+    ev = Evaluation([condition], base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,
+                    tick_phase=tick_phase, robot_phase=robot_phase, history=prepared[0].H if prepared else 0)
+    ev.sides = tuple(ins.side for ins in prepared[0].instruments) if prepared else ()
+
+    def block(ti: int, _ci: int, tick=None) -> list[tuple[RunResult, dict | None]]:
+        res = []
+        for si in range(n_seeds):
+            run, ys = _run(prepared[ti], condition, run_seeds(base_seed, condition_index, si, ti), su, forward)
+            res.append((run, ys if keep_example == run.trial and si == 0 else None))
+        return res
+
+    for res in _run_blocks(block, [(ti, 0) for ti in range(len(prepared))], max(1, workers), n_seeds, False):
+        for run, example in res:
+            ev.runs.append(run)
+            if example is not None:
+                ev.examples[run.condition] = example
+    ev.seconds = time.perf_counter() - t0
+    return ev
+
+
+def merge_cells(cells: Sequence[Evaluation], trials: Sequence[Trial]) -> Evaluation:
+    """The cells of one condition list (:func:`evaluate_cell` at condition indices 0, 1, …, one history) as the one
+    :class:`Evaluation` :func:`evaluate` gives: the runs in its order (trial by trial, condition by condition)."""
+    first = cells[0]
+    ev = Evaluation([c.conditions[0] for c in cells], base_seed=first.base_seed, n_seeds=first.n_seeds,
+                    schedule=first.schedule, profile=first.profile, tick_phase=first.tick_phase,
+                    robot_phase=first.robot_phase, history=first.history, sides=first.sides,
+                    seconds=sum(c.seconds for c in cells))
+    n = first.n_seeds
+    for ti in range(len(trials)):
+        for c in cells:
+            ev.runs += c.runs[ti * n:(ti + 1) * n]
+    for c in cells:
+        ev.examples.update(c.examples)
+    return ev
+
+
+def run_detail(model, trial: Trial, condition: Condition, seeds: tuple[int, int], profile: str = "paper",
+               schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
+               history: int | None = None, forward: Condition | None = None) -> dict:
+    """One run's series, for a recording of it (e.g. a ROS 2 bag): ``{"rate_hz", "in_force", side: {...}}`` with,
+    per instrument, the truth now and commanded (``pos``, ``R``, ``jaw``), and each estimate's ``pos`` (and ``var``
+    for tikf's now and commanded), its quaternion ``q`` (w, x, y, z) and tangent covariance ``qcov`` (3×3, tikf) and
+    ``jaw`` (and ``jaw_var``) where the model has orientation and jaw maps. Seeds as :func:`evaluate` gives them
+    (:func:`tikf.loop.run_seeds`)."""
+    conds = [condition] + ([forward] if forward is not None else [])
+    prepared, _H = prepare(model, [trial], conds, profile, arm, history)
+    pr = prepared[0]
+    run = simulate(len(trial), pr.dt_ns, condition, seeds, profile, schedule, tick_phase, robot_phase, forward)
+    po = run_pose(pr.pose, trial.kin, run)["out"] if pr.pose is not None else None
+    out = {"rate_hz": trial.rate_hz, "in_force": run.in_force}
+    for i, ins in enumerate(pr.instruments):
+        o = run_loop(ins.ar, ins.raw, ins.Z, run, history=pr.H, rate_hz=trial.rate_hz)
+        d = {"truth": {"pos": run.truth_now(ins.Z)}, "truth_commanded": {"pos": ins.Z},
+             "tikf": {"pos": o["tikf"]["y"], "var": o["tikf"]["var"]},
+             "tikf_commanded": {"pos": o["tikf"]["y_commanded"], "var": o["tikf"]["var_commanded"]},
+             "zoh": {"pos": o["zoh"]["y"]}, "dr": {"pos": o["dr"]["y"]}}
+        if ins.R is not None:
+            d["truth"]["R"], d["truth_commanded"]["R"] = ins.R[run.in_force], ins.R
+        if ins.jaw is not None:
+            d["truth"]["jaw"], d["truth_commanded"]["jaw"] = ins.jaw[run.in_force], ins.jaw
+        for comp in ("orientation", "jaw"):
+            if po is None or (comp == "orientation" and ins.R is None) or (comp == "jaw" and ins.jaw is None):
+                continue
+            for name, off, cov, _cmd in POSE_ESTIMATES[comp]:
+                if comp == "orientation":
+                    d[name]["q"] = po[:, i, off:off + 4]
+                    if cov is not None:
+                        d[name]["qcov"] = po[:, i, cov:cov + 9].reshape(-1, 3, 3)
+                else:
+                    d[name]["jaw"] = po[:, i, off]
+                    if cov is not None:
+                        d[name]["jaw_var"] = po[:, i, cov]
+        out[ins.side] = d
+    return out

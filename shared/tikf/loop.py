@@ -65,14 +65,15 @@ class LoopRun:
 
 
 def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
-             schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0) -> LoopRun:
+             schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0,
+             forward: Condition | None = None) -> LoopRun:
     """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
-    ``condition``; the ``paper`` profile keeps the forward link perfect). ``schedule`` ``paper`` replaces the
-    backward packet draws by Algorithm 1's per-tick index draw."""
+    ``condition``, or the forward one with ``forward`` when given; the ``paper`` profile keeps the forward link
+    perfect). ``schedule`` ``paper`` replaces the backward packet draws by Algorithm 1's per-tick index draw."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
     if profile == "two-way":
-        lost_f, delay_f = LinkModel(condition, seeds[1]).packets(N)
+        lost_f, delay_f = LinkModel(forward or condition, seeds[1]).packets(N)
         c = commands_in_force(delay_f, lost_f, dt_ns, robot_phase)
         f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
     else:

@@ -38,7 +38,8 @@ class DemoConfig(SecureTool):
     READS_ENVIRONMENT: ClassVar[bool] = False
     FLAGS: ClassVar[dict[str, tuple[str, ...]]] = {"duration_s": ("--duration-s", "--duration"),
                                                    "json_out": ("--json",)}
-    data: str | None = Field(None, description="JIGSAWS folder (default: the synthetic generator)")
+    data: str | None = Field(None, description="JIGSAWS folder, or a ROS 2 bag (.mcap) or folder of bags (default: "
+                              "the synthetic generator)")
     task: str = Field("Suturing", description="with --data: the task")
     trial: str | None = Field(None, description="with --data: the trial (default: the first)")
     seed: int = Field(1000, description="seed of the synthetic trial")

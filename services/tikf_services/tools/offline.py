@@ -103,9 +103,11 @@ def cmd_bench(args) -> int:
 
 def add_commands(sub) -> None:
     """The offline subcommands (reproduce, results, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
+    from tikf_services.tools.convert import add_convert_command
     from tikf_services.tools.reproduce import add_reproduce_commands
 
     add_reproduce_commands(sub)
+    add_convert_command(sub)
 
     s = sub.add_parser("sysid", help="identify how each instrument (position, orientation, jaw) follows its master, "
                        "compare families, export the model file (tikf.model/2)", formatter_class=Help)

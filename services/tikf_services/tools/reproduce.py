@@ -12,7 +12,7 @@ from pathlib import Path
 from tikf import __version__
 from tikf.errors import TikfError
 from tikf.fileio import ensure_dir, write_text_atomic
-from tikf_services.tools.trials import FAMILIES, Help, add_data_flags, load_trials
+from tikf_services.tools.trials import FAMILIES, Help, add_bag_flags, add_data_flags, load_data, load_trials
 
 DEFAULT_OUT = "tikf-out"
 TASKS = ("Suturing", "Knot_Tying", "Needle_Passing")
@@ -222,15 +222,13 @@ def cmd_results(args) -> int:
     """Every task × profile × condition set, every instrument of ``--arm``: one reproduce each (models identified
     once per task), and ``summary.md`` with an overview table and the tables of every run (``--reuse``: runs already
     in ``--out`` with the same seeds and phases are read, not run again)."""
-    from tikf.data.jigsaws import load_dataset
-
     _check(args)
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
     out = ensure_dir(args.out, "--out")  # before the work
     parts, docs = [], []
     for task in args.tasks.split(","):
-        res = load_dataset(args.data, task=task)
+        res = load_data(args.data, task, args)
         for err in res.errors:
             print(f"tikf: skipped a bad file: {err}", file=sys.stderr)
         if not res.trials:
@@ -309,7 +307,7 @@ def add_reproduce_commands(sub) -> None:
 
     s = sub.add_parser("results", help="reproduce for every task, arm, profile and condition set, with a markdown "
                        "summary (the README's results)", formatter_class=Help)
-    s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root")
+    s.add_argument("--data", metavar="DIR", required=True, help="JIGSAWS root, or a ROS 2 bag or folder of bags")
     s.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all three)")
     s.add_argument("--arm", default="both", choices=("right", "left", "both"), help="the instruments to estimate "
                    "(both: every instrument the data has, in one evaluation on the same draws)")
@@ -318,6 +316,7 @@ def add_reproduce_commands(sub) -> None:
     _evaluation_flags(s)
     s.add_argument("--out", default=f"{DEFAULT_OUT}/results", help="folder for every run's JSON and figures and "
                    "summary.md")
+    add_bag_flags(s)
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
     s.set_defaults(func=cmd_results)

@@ -14,11 +14,21 @@ def select_trial(data: str | None = None, task: str = "Suturing", trial: str | N
                  seed: int = DEFAULT_SYNTH_SEED, duration_s: float | None = None,
                  rate_hz: float | None = None) -> Trial:
     """The named trial of ``data`` (the first one without a name), or a synthetic trial from ``seed``;
-    cut to ``duration_s`` and resampled to ``rate_hz`` when given."""
+    cut to ``duration_s`` and resampled to ``rate_hz`` when given. ``data`` may be a JIGSAWS root or a ROS 2 bag
+    (or a folder of bags: their trials of ``task``, or every trial if none is of it), read on ``rate_hz``'s clock."""
     if data:
-        from tikf.data.jigsaws import load_dataset
+        from tikf.data import rosbag
 
-        res = load_dataset(data, task=task)
+        if rosbag.is_bag_source(data):  # ROS 2 bags: on the rate's clock (30 Hz by default), any task
+            res = rosbag.load_bags(data, rate_hz=rate_hz)
+            if not res.trials and res.errors:
+                raise res.errors[0]
+            task = task if any(t.task == task for t in res.trials) else None
+            res.trials = [t for t in res.trials if task is None or t.task == task]
+        else:
+            from tikf.data.jigsaws import load_dataset
+
+            res = load_dataset(data, task=task)
         by_name = {t.name: t for t in res.trials}
         if trial is None:
             if not res.trials:
