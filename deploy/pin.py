@@ -31,16 +31,19 @@ def _version(req: Requirement, why: str) -> str:
 def closure(root: str = "tikf") -> dict[str, str]:
     """``{name: version}`` of every package ``root`` needs to run (without ``root``)."""
     seen: dict[str, str] = {}
-    todo = [Requirement(r) for r in distribution(root).requires or []]
+    todo = [(Requirement(r), frozenset({""})) for r in distribution(root).requires or []]
+    done: set[tuple[str, frozenset]] = set()
     while todo:
-        req = todo.pop()
-        if req.marker is not None and not req.marker.evaluate({"extra": ""}):
-            continue  # an extra's dependency, or another platform's
+        req, extras = todo.pop()
+        if req.marker is not None and not any(req.marker.evaluate({"extra": e}) for e in extras):
+            continue  # an extra's dependency not asked for, or another platform's
         name = canonicalize_name(req.name)
-        if name in seen:
+        wanted = frozenset({"", *req.extras})  # the package's own requirements and those of the extras asked for
+        if (name, wanted) in done:
             continue
+        done.add((name, wanted))
         seen[name] = _version(req, "needed by tikf")
-        todo += [Requirement(r) for r in distribution(req.name).requires or []]
+        todo += [(Requirement(r), wanted) for r in distribution(req.name).requires or []]
     return seen
 
 

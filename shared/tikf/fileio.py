@@ -106,3 +106,36 @@ def write_bytes_atomic(path, data: bytes, what: str | None = None, mode: int = 0
 def write_text_atomic(path, text: str, what: str | None = None, mode: int = 0o666) -> Path:
     """``text`` (UTF-8) as the file ``path``, whole or not at all; returns ``Path(path)``."""
     return write_bytes_atomic(path, text.encode(), what, mode)
+
+
+def append_line(path, line: str, what: str | None = None) -> None:
+    """Append one line (``line`` without its newline, UTF-8) to ``path`` in a single ``write`` on a file opened for
+    appending, then sync it: a line is there whole or, cut short by a crash, is the file's last, unterminated one
+    (:func:`repair_lines` removes it before the next append)."""
+    data = (line.rstrip("\n") + "\n").encode()
+    ensure_parent(path, what)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+        try:
+            if os.write(fd, data) != len(data):
+                raise OSError(errno.EIO, "short write")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        raise OutputError(path, f"cannot append to it ({reason(e, path)})", what) from None
+
+
+def repair_lines(path) -> int:
+    """Cut an unterminated last line (a write cut short) off the file ``path``; the bytes removed (0 if none or no
+    file)."""
+    p = Path(path)
+    if not p.is_file():
+        return 0
+    data = p.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return 0
+    keep = data.rfind(b"\n") + 1
+    with open(p, "r+b") as f:
+        f.truncate(keep)
+    return len(data) - keep

@@ -100,7 +100,9 @@ def test_the_image_installs_pinned_versions_of_every_dependency():
         name = canonicalize_name(req.name)
         assert name in pins, f"{req.name} is not pinned in deploy/constraints.txt (python deploy/pin.py)"
         assert pins[name] in req.specifier, f"{req.name}=={pins[name]} does not satisfy {r}"
-    assert not {"pytest", "ruff", "pyyaml"} & set(pins)  # test-only dependencies stay out of the image
+    assert "distributed" in pins  # dask[distributed]'s extra is followed: the sweep profile's workers need it
+    # test-only dependencies stay out of the image (pyyaml is distributed's, so a runtime one now)
+    assert not {"pytest", "ruff", "websockets", "mcap-protobuf-support"} & set(pins)
 
 
 def _interpolate(value: str) -> str:

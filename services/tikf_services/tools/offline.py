@@ -108,6 +108,9 @@ def add_commands(sub) -> None:
 
     add_reproduce_commands(sub)
     add_convert_command(sub)
+    from tikf_services.tools.sweep import add_sweep_command
+
+    add_sweep_command(sub)
 
     s = sub.add_parser("sysid", help="identify how each instrument (position, orientation, jaw) follows its master, "
                        "compare families, export the model file (tikf.model/2)", formatter_class=Help)

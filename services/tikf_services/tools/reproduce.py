@@ -42,9 +42,11 @@ def models_for(trials, arm: str, family: str, model_file: str | None = None):
         return model, {"file": model_file, "sides": list(model.sides), "position_only": model.position_only,
                        "families": _families(model), "training_trials": model.training_trials}
     sides = [s for s in _sides(arm) if _has_instrument(trials, s)] if arm == "both" else list(_sides(arm))
-    per_user = loo_full_models(trials, arms=sides, family=family)
+    from tikf.sweep import ByUser
+
+    per_user = ByUser(loo_full_models(trials, arms=sides, family=family))
     any_model = next(iter(per_user.values()))
-    return (lambda t: per_user[t.user]), {"leave_one_user_out": True, "sides": list(any_model.sides),
+    return per_user, {"leave_one_user_out": True, "sides": list(any_model.sides),
                                           "families": _families(any_model), "family": family,
                                           "users": sorted(per_user)}
 
