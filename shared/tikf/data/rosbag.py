@@ -278,11 +278,18 @@ def _segments(streams: list[_Stream], gap_ns: int) -> list[tuple[int, int]]:
 
 
 def _gaps(streams: list[_Stream], gap_ns: int, t0: int) -> list[str]:
-    out = []
-    for s in streams:
-        for i in np.nonzero(np.diff(s.t) > gap_ns)[0]:
-            out.append(f"gap of {(s.t[i + 1] - s.t[i]) / 1e9:.3f} s on {s.topic} at {(s.t[i] - t0) / 1e9:.3f} s")
-    return out
+    """One description per gap: the streams' gaps that overlap are one (its span the union, every topic named)."""
+    spans = sorted((int(s.t[i]), int(s.t[i + 1]), s.topic) for s in streams
+                   for i in np.nonzero(np.diff(s.t) > gap_ns)[0])
+    merged: list[list] = []
+    for a, b, topic in spans:
+        if merged and a < merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+            merged[-1][2].append(topic)
+        else:
+            merged.append([a, b, [topic]])
+    return [f"gap of {(b - a) / 1e9:.3f} s on {', '.join(dict.fromkeys(topics))} at {(a - t0) / 1e9:.3f} s"
+            for a, b, topics in merged]
 
 
 def _interp(s: _Stream, grid: np.ndarray, quaternion: bool = False) -> np.ndarray:
