@@ -5,13 +5,14 @@ on identical draws, leave-one-user-out by default."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
 
 from tikf import __version__
 from tikf.errors import TikfError
-from tikf.fileio import ensure_dir, write_text_atomic
+from tikf.fileio import ensure_dir, ensure_parent, write_text_atomic
 from tikf_services.tools.trials import FAMILIES, Help, add_bag_flags, add_data_flags, load_data, load_trials
 
 DEFAULT_OUT = "tikf-out"
@@ -66,18 +67,19 @@ def _has_instrument(trials, side: str) -> bool:
 
 
 def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
-              source: str, progress: bool = False):
-    """Evaluate, draw the two figures, write ``reproduce.json`` into ``out_dir``; (its document, the evaluation)."""
+              source: str, progress: bool = False, evaluation=None):
+    """Evaluate (or take ``evaluation``, e.g. from a cluster), draw the two figures, write ``reproduce.json`` into
+    ``out_dir``; (its document, the evaluation)."""
     from tikf.evaluate import evaluate
     from tikf.network import load_conditions
     from tikf.plots import plot_conditions, plot_example
 
     conds = load_conditions(conditions)
     ensure_dir(out_dir, "--out")
-    example = min(trials, key=lambda t: t.name).name
-    ev = evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed, schedule=args.schedule,
-                  profile=profile, progress=progress, keep_example=example, tick_phase=args.tick_phase,
-                  robot_phase=args.robot_phase, arm=args.arm)
+    example = example_trial(trials)
+    ev = evaluation or evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed,
+                                schedule=args.schedule, profile=profile, progress=progress, keep_example=example,
+                                tick_phase=args.tick_phase, robot_phase=args.robot_phase, arm=args.arm)
     fig, fig_conditions = out_dir / "reproduce.png", out_dir / "conditions.png"
     shown = plot_example(ev, fig)
     plot_conditions(ev, fig_conditions)
@@ -94,19 +96,95 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     return doc, ev
 
 
+def write_bag(trials, models, args, doc: dict) -> dict:
+    """One trial × condition × seed of the evaluation (``--bag-trial``, ``--bag-condition``, ``--bag-seed``) as a ROS
+    2 bag of its truth and estimates (:mod:`tikf.rosout`): the very run the evaluation scored (same seeds, same
+    history). What was written."""
+    from tikf.evaluate import cell_history, run_detail
+    from tikf.loop import run_seeds
+    from tikf.network import load_conditions
+    from tikf.rosout import run_to_bag
+
+    conds = load_conditions(args.conditions)
+    names = [t.name for t in trials]
+    name = args.bag_trial or example_trial(trials)
+    if name not in names:
+        raise TikfError(f"--bag-trial {name}: not among the trials evaluated ({', '.join(names[:6])}…)")
+    ci = len(conds) - 1 if args.bag_condition is None else args.bag_condition
+    if not 0 <= ci < len(conds):
+        raise TikfError(f"--bag-condition {ci}: the conditions are numbered 0–{len(conds) - 1}")
+    if not 0 <= args.bag_seed < args.seeds:
+        raise TikfError(f"--bag-seed {args.bag_seed}: the seed indices are 0–{args.seeds - 1}")
+    ti = names.index(name)
+    trial = trials[ti]
+    seeds = run_seeds(args.seed, ci, args.bag_seed, ti)
+    model = models(trial) if callable(models) else models
+    detail = run_detail(model, trial, conds[ci], seeds, args.profile, args.schedule, args.tick_phase,
+                        args.robot_phase, args.arm, history=cell_history(conds, trial.rate_hz, args.profile))
+    n = run_to_bag(detail, args.bag, meta={"trial": name, "condition": conds[ci].name, "profile": args.profile,
+                                           "seeds": f"{seeds[0]},{seeds[1]}", "seed_index": args.bag_seed})
+    return {"file": str(args.bag), "trial": name, "condition": conds[ci].name, "condition_index": ci,
+            "seed_index": args.bag_seed, "seeds": list(seeds), "messages": n}
+
+
+def example_trial(trials) -> str:
+    """The trial whose series the figures show: the first by name."""
+    return min(trials, key=lambda t: t.name).name
+
+
+def _cell(shared, profile: str, conditions: str, ci: int):
+    """One condition of one reproduce run, as :func:`tikf.evaluate.evaluate` computes it (its index, the history
+    of the whole condition set): for a cluster."""
+    from tikf.evaluate import cell_history, evaluate_cell
+    from tikf.network import load_conditions
+
+    trials, models, a = shared
+    conds = load_conditions(conditions)
+    H = cell_history(conds, trials[0].rate_hz, profile)
+    return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
+                         schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
+                         robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials))
+
+
+def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> dict:
+    """``{(profile, conditions): Evaluation}`` of every run, each condition a task on the cluster, merged in
+    :func:`tikf.evaluate.evaluate`'s order: the same numbers."""
+    from tikf import cluster
+    from tikf.evaluate import merge_cells
+    from tikf.network import load_conditions
+
+    a = {k: getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase", "arm")}
+    items, got = [], {}
+    for profile, conditions in runs:
+        for ci in range(len(load_conditions(conditions))):
+            items.append((f"{profile}|{conditions}|{ci}", (profile, conditions, ci)))
+    cluster.run(client, _cell, (trials, models, a), items, lambda key, ev: got.__setitem__(key, ev),
+                prefix=f"results-{trials[0].task}")
+    return {(p, c): merge_cells([got[f"{p}|{c}|{ci}"] for ci in range(len(load_conditions(c)))], trials)
+            for p, c in runs}
+
+
 def cmd_reproduce(args) -> int:
     from tikf.evaluate import format_table
 
     _check(args)
     ensure_dir(args.out, "--out")  # before the work
+    if args.bag:
+        ensure_parent(args.bag, "--bag")
     trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     source = args.data or f"synthetic(seed={args.data_seed})"
     doc, ev = reproduce(trials, models, info, args.conditions, args.profile, args, Path(args.out), source,
                         progress=not args.json and sys.stderr.isatty())
+    if args.bag:
+        doc["bag"] = write_bag(trials, models, args, doc)
     if args.json:
         print(json.dumps(doc, indent=1))
         return 0
+    if args.bag:
+        b = doc["bag"]
+        print(f"bag: {b['file']} — {b['trial']} under {b['condition']}, seed index {b['seed_index']} (link seeds "
+              f"{b['seeds']}), {b['messages']} ROS 2 messages", file=sys.stderr)
     print(f"tikf reproduce: {len(trials)} trials ({source}, {trials[0].task}, PSM {', '.join(ev.sides)}) × "
           f"{len(ev.conditions)} conditions × {args.seeds} seeds, base seed {args.seed}, schedule {args.schedule}, "
           f"profile {args.profile}, ticks at phase {args.tick_phase:g} (robot {args.robot_phase:g}); the estimator "
@@ -228,6 +306,25 @@ def cmd_results(args) -> int:
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
     out = ensure_dir(args.out, "--out")  # before the work
+    with contextlib.ExitStack() as stack:
+        client = None
+        if args.cluster:
+            from tikf.cluster import connect
+            from tikf.sweep import warm_in_child
+
+            warm_in_child()  # the workers load the same compiled kernels (tikf.sweep.warm_kernels)
+            client = stack.enter_context(connect(args.cluster))
+        parts, docs = _results(args, out, client)
+    head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
+            f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
+            f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
+            overview(docs)]
+    write_text_atomic(out / "summary.md", "\n".join(head + parts) + "\n")
+    print(f"tikf results: {out / 'summary.md'}")
+    return 0
+
+
+def _results(args, out: Path, client) -> tuple[list, list]:
     parts, docs = [], []
     for task in args.tasks.split(","):
         res = load_data(args.data, task, args)
@@ -236,32 +333,29 @@ def cmd_results(args) -> int:
         if not res.trials:
             raise TikfError(f"--data {args.data}: no usable {task} trials")
         models = info = None
-        for profile in args.profiles.split(","):
-            for conditions in args.conditions.split(","):
-                where = out / task / f"{profile}-{conditions}"
-                doc = _reused(where, args) if args.reuse else None
-                if doc is None:
-                    if models is None:
-                        models, info = models_for(res.trials, args.arm, args.family)
-                    doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data)
-                docs.append(doc)
-                parts.append(f"\n## {task}, {profile} profile, {conditions} ({len(res.trials)} trials, "
-                             f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
-                             f"`{where}/reproduce.json`)\n")
-                for side in doc["data"]["instruments"]:
-                    parts += [f"\n### PSM {side}: position\n", summary_table(doc, side)]
-                    table = pose_table(doc, side)
-                    if table:
-                        parts += [f"\n### PSM {side}: orientation and jaw (`paper` is a position filter)\n", table]
-                print(f"tikf results: {task} {profile} {conditions}: {doc['seconds']:.0f} s", file=sys.stderr,
-                      flush=True)
-    head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
-            f"family {args.family}, leave-one-user-out, ticks at phase {args.tick_phase:g} (robot "
-            f"{args.robot_phase:g}); `tikf results` ({__version__})", "", "## Overview (lossy conditions)", "",
-            overview(docs)]
-    write_text_atomic(out / "summary.md", "\n".join(head + parts) + "\n")
-    print(f"tikf results: {out / 'summary.md'}")
-    return 0
+        runs = [(p, c) for p in args.profiles.split(",") for c in args.conditions.split(",")]
+        todo = [(p, c) for p, c in runs if not (args.reuse and _reused(out / task / f"{p}-{c}", args))]
+        if todo:
+            models, info = models_for(res.trials, args.arm, args.family)
+        done = _on_cluster(client, res.trials, models, todo, args) if client is not None and todo else {}
+        for profile, conditions in runs:
+            where = out / task / f"{profile}-{conditions}"
+            doc = _reused(where, args) if args.reuse else None
+            if doc is None:
+                doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data,
+                                   evaluation=done.get((profile, conditions)))
+            docs.append(doc)
+            parts.append(f"\n## {task}, {profile} profile, {conditions} ({len(res.trials)} trials, "
+                         f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
+                         f"`{where}/reproduce.json`)\n")
+            for side in doc["data"]["instruments"]:
+                parts += [f"\n### PSM {side}: position\n", summary_table(doc, side)]
+                table = pose_table(doc, side)
+                if table:
+                    parts += [f"\n### PSM {side}: orientation and jaw (`paper` is a position filter)\n", table]
+            print(f"tikf results: {task} {profile} {conditions}: {doc['seconds']:.0f} s", file=sys.stderr,
+                  flush=True)
+    return parts, docs
 
 
 def _reused(where: Path, args) -> dict | None:
@@ -305,6 +399,13 @@ def add_reproduce_commands(sub) -> None:
     _evaluation_flags(r)
     r.add_argument("--out", default=DEFAULT_OUT, help="folder for the figure and JSON")
     r.add_argument("--json", action="store_true", help="print one JSON document")
+    r.add_argument("--bag", metavar="FILE.mcap", default=None, help="also write one trial × condition × seed's truth "
+                   "and estimates as a ROS 2 bag (ROS tools and Foxglove replay it)")
+    r.add_argument("--bag-trial", metavar="NAME", default=None, help="--bag's trial (default: the figures' trial, "
+                   "the first by name)")
+    r.add_argument("--bag-condition", type=int, default=None, metavar="INDEX", help="--bag's condition, numbered "
+                   "from 0 (default: the last)")
+    r.add_argument("--bag-seed", type=int, default=0, metavar="INDEX", help="--bag's seed index")
     r.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("results", help="reproduce for every task, arm, profile and condition set, with a markdown "
@@ -319,6 +420,8 @@ def add_reproduce_commands(sub) -> None:
     s.add_argument("--out", default=f"{DEFAULT_OUT}/results", help="folder for every run's JSON and figures and "
                    "summary.md")
     add_bag_flags(s)
+    s.add_argument("--cluster", metavar="ADDRESS", default=None, help="run every condition of every run on Dask: "
+                   "local:N (N worker processes here) or a scheduler, tcp://HOST:8786 (the same numbers)")
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
     s.set_defaults(func=cmd_results)
