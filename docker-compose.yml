@@ -166,5 +166,32 @@ services:
       monitor:
         condition: service_healthy
 
+  # A Dask cluster for `tikf sweep` and `tikf results`, only with its profile: `docker compose --profile sweep up -d`
+  # (podman-compose 1.0 ignores profiles: name them, `podman-compose up -d scheduler worker-1 worker-2`), then on
+  # the host `tikf sweep --cluster tcp://127.0.0.1:8786 --data ../shared/jigsaws …` (the same tikf and Dask as the
+  # image's). The workers are the tikf image's processes, one thread each; the data goes to them from the client
+  # (through the scheduler). TIKF_SCHEDULER_PORT changes the host's port.
+  scheduler:
+    image: tikf:latest
+    profiles: ["sweep"]
+    entrypoint: ["dask"]
+    command: ["scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "127.0.0.1:${TIKF_SCHEDULER_PORT:-8786}:8786"
+
+  worker-1: &sweep-worker
+    image: tikf:latest
+    profiles: ["sweep"]
+    entrypoint: ["dask"]
+    command: ["worker", "tcp://scheduler:8786", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+              "--name", "worker-1"]
+    depends_on:
+      - scheduler
+
+  worker-2:
+    <<: *sweep-worker
+    command: ["worker", "tcp://scheduler:8786", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+              "--name", "worker-2"]
+
 volumes:
   certs:

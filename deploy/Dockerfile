@@ -22,5 +22,7 @@ USER tikf
 # the estimator's kernels compiled now, into numba's cache, instead of for ~13 s at each start (numba compiles
 # again, once, on a CPU unlike the build machine's)
 RUN python -c "from tikf.filters import warm_up; from tikf.model import load_model; warm_up('tikf', load_model(None))"
+# and the offline evaluation's, for the sweep profile's Dask workers: each then loads the same code from the cache
+RUN python -c "from tikf.sweep import warm_kernels; warm_kernels()"
 ENTRYPOINT ["tikf"]
 CMD ["--help"]

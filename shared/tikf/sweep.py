@@ -170,18 +170,33 @@ def _prepared(sh: Shared, conds: list[Condition]):
 
 def compute_cell(sh: Shared, key: str, backward: Condition, forward: Condition | None, workers: int = 1) -> dict:
     """One cell (module docstring) as its store record: key, task, context, conditions, seeds, cell_id and the
-    evaluation's summary row (every instrument, component and estimate; ratios; coverage)."""
-    from tikf.evaluate import evaluate_cell
-
+    evaluation's summary row (every instrument, component and estimate; ratios; coverage). BLAS runs one thread
+    (:func:`one_blas_thread`)."""
     conds = [backward] + ([forward] if forward is not None else [])
-    prepared, H = _prepared(sh, conds)
-    cid = cell_id(backward, forward)
-    ev = evaluate_cell(sh.models, sh.trials, backward, cid, n_seeds=sh.n_seeds, base_seed=sh.base_seed,
-                       schedule=sh.schedule, profile=sh.profile, history=H, tick_phase=sh.tick_phase,
-                       robot_phase=sh.robot_phase, arm=sh.arm, forward=forward, workers=workers, prepared=prepared)
+    with one_blas_thread():
+        prepared, H = _prepared(sh, conds)
+        cid = cell_id(backward, forward)
+        ev = _evaluate(sh, backward, forward, cid, H, workers, prepared)
     return {"key": key, "task": sh.task, "context": sh.context, "cell_id": cid, "condition": _params(backward),
             "forward": _params(forward), "base_seed": sh.base_seed, "seeds": sh.n_seeds, "history_steps": H,
             "runs": len(ev.runs), "instruments": list(ev.sides), "row": ev.summary()[0]}
+
+
+def one_blas_thread():
+    """A context in which BLAS runs one thread (threadpoolctl): what a Dask worker has, so that a cell's numbers are
+    the same wherever it runs (threaded BLAS reductions change the last bits)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1)
+
+
+def _evaluate(sh: Shared, backward, forward, cid: int, H: int, workers: int, prepared):
+    from tikf.evaluate import evaluate_cell
+
+    return evaluate_cell(sh.models, sh.trials, backward, cid, n_seeds=sh.n_seeds, base_seed=sh.base_seed,
+                         schedule=sh.schedule, profile=sh.profile, history=H, tick_phase=sh.tick_phase,
+                         robot_phase=sh.robot_phase, arm=sh.arm, forward=forward, workers=workers,
+                         prepared=prepared)
 
 
 def _remote_cell(sh: Shared, key: str, backward: dict, forward: dict | None) -> dict:

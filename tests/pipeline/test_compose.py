@@ -469,3 +469,22 @@ def test_the_stack_really_starts_in_order_and_reports(tmp_path):
     assert acct["unaccounted"] == 0 and acct["forward"]["unaccounted"] == 0, acct
     assert all(v["n_gaps"] == 0 and v["n_stuck"] == 0 for v in report["liveliness"].values()), report["liveliness"]
     assert abs(report["accuracy"]["fit_percent"] - _offline_fit()) <= 0.5, report["accuracy"]
+
+
+def test_the_sweep_profile_is_a_dask_scheduler_and_two_workers_from_the_image():
+    """The sweep profile: a Dask scheduler on 127.0.0.1:8786 and two workers (one thread each) dialling it, all from
+    the tikf image with the `dask` entry point; each command's flags are the installed Dask's (`--help` accepts
+    them)."""
+    sweep = {n: s for n, s in PROFILED.items() if s.get("profiles") == ["sweep"]}
+    assert set(sweep) == {"scheduler", "worker-1", "worker-2"}
+    assert {s["image"] for s in sweep.values()} == {"tikf:latest"}
+    assert all(s["entrypoint"] == ["dask"] for s in sweep.values())
+    assert [_interpolate(p) for p in sweep["scheduler"]["ports"]] == ["127.0.0.1:8786:8786"]
+    dask = os.path.join(os.path.dirname(sys.executable), "dask")
+    for name, svc in sweep.items():
+        cmd = svc["command"]
+        if name.startswith("worker"):
+            assert cmd[:2] == ["worker", "tcp://scheduler:8786"] and cmd[cmd.index("--nthreads") + 1] == "1"
+            assert svc["depends_on"] == ["scheduler"]
+        p = subprocess.run([dask, *cmd, "--help"], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0 and "Usage: dask" in p.stdout, (name, p.stderr)

@@ -137,13 +137,15 @@ def _cell(shared, profile: str, conditions: str, ci: int):
     of the whole condition set): for a cluster."""
     from tikf.evaluate import cell_history, evaluate_cell
     from tikf.network import load_conditions
+    from tikf.sweep import one_blas_thread
 
     trials, models, a = shared
     conds = load_conditions(conditions)
     H = cell_history(conds, trials[0].rate_hz, profile)
-    return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
-                         schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
-                         robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials))
+    with one_blas_thread():
+        return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
+                             schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
+                             robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials))
 
 
 def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> dict:
@@ -306,13 +308,15 @@ def cmd_results(args) -> int:
     if not args.data:
         raise TikfError("results: --data DIR (a JIGSAWS root) is needed")
     out = ensure_dir(args.out, "--out")  # before the work
+    from tikf.sweep import one_blas_thread, warm_in_child
+
+    warm_in_child()  # this process and any worker load the same compiled kernels (tikf.sweep.warm_kernels)
     with contextlib.ExitStack() as stack:
+        stack.enter_context(one_blas_thread())  # as a Dask worker has: the same numbers here and on a cluster
         client = None
         if args.cluster:
             from tikf.cluster import connect
-            from tikf.sweep import warm_in_child
 
-            warm_in_child()  # the workers load the same compiled kernels (tikf.sweep.warm_kernels)
             client = stack.enter_context(connect(args.cluster))
         parts, docs = _results(args, out, client)
     head = [f"# tikf results — {args.data}, {args.seeds} seeds per trial and condition, base seed {args.seed}, "
