@@ -119,12 +119,18 @@ def data_digest(trials) -> str:
     return h.hexdigest()
 
 
+def model_digest(models) -> str:
+    """SHA-256 over the models' files (a :class:`ByUser`'s by user): identified otherwise, the cells are new."""
+    items = sorted(models.items()) if isinstance(models, dict) else [("", models)]
+    return hashlib.sha256("".join(f"{u}:{m.to_json()}" for u, m in items).encode()).hexdigest()
+
+
 def context(task: str, trials, model_info: dict, profile: str, schedule: str, tick_phase: float,
-            robot_phase: float, arm: str) -> dict:
-    """What a cell's numbers depend on besides its conditions and seeds."""
+            robot_phase: float, arm: str, models=None) -> dict:
+    """What a cell's numbers depend on besides its conditions and seeds (``models``: their digest too)."""
     return {"task": task, "trials": [t.name for t in trials], "data": data_digest(trials), "model": model_info,
-            "profile": profile, "schedule": schedule, "tick_phase": tick_phase, "robot_phase": robot_phase,
-            "arm": arm, "rate_hz": trials[0].rate_hz}
+            "models": None if models is None else model_digest(models), "profile": profile, "schedule": schedule,
+            "tick_phase": tick_phase, "robot_phase": robot_phase, "arm": arm, "rate_hz": trials[0].rate_hz}
 
 
 class ByUser(dict):

@@ -57,7 +57,7 @@ def jobs_of(args, grid) -> list:
         trials = _trials(args, task)
         models, info = models_for(trials, args.arm, args.family, args.model)
         ctx = sweep.context(task, trials, info, args.profile, args.schedule, args.tick_phase, args.robot_phase,
-                            args.arm)
+                            args.arm, models)
         digest = sweep._digest(ctx)
         sh = sweep.Shared(trials, models, args.seeds, args.seed, args.schedule, args.profile, args.tick_phase,
                           args.robot_phase, args.arm, digest, task)
@@ -81,6 +81,15 @@ def _check(args) -> None:
 
 
 def cmd_sweep(args) -> int:
+    from tikf.sweep import one_blas_thread
+
+    # one BLAS thread for everything (identification included): the numbers then do not depend on the threads BLAS
+    # would use here (OpenBLAS' threaded reductions change the last bits), and equal a Dask worker's
+    with one_blas_thread():
+        return _sweep(args)
+
+
+def _sweep(args) -> int:
     from tikf import sweep
 
     _check(args)
