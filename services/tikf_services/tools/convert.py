@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from tikf.errors import TikfError
-from tikf.fileio import ensure_dir
+from tikf.fileio import ensure_dir, ensure_parent
 from tikf_services.tools.trials import Help, add_bag_flags, load_data, warn
 
 
@@ -62,6 +62,10 @@ def cmd_convert(args) -> int:
 
     kind = _kind(args.source)
     out = Path(args.out)
+    if out.suffix == ".mcap":  # before the work
+        ensure_parent(out, "--out")
+    else:
+        ensure_dir(out, "--out")
     if kind == "recording":
         from tikf.rosout import recording_to_bag
 
