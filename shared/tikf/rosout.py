@@ -170,7 +170,7 @@ def _session(w: BagWriter, s: dict, prefix: str, frame: str) -> int:
     n = 0
     for seq in sorted(s["truth"]):
         doc = s["truth"][seq]
-        t = t0 + int(round(seq * dt))
+        t = t0 + int(doc.get("sample_time_ns", round(seq * dt)))
         for side in ("right", "left"):
             tp = {k: (prefix + v[0], v[1]) for k, v in topics(side).items()}
             for what, row in (("truth", doc["psm"]), ("truth_commanded", doc["psm_commanded"])):

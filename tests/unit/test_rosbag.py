@@ -333,3 +333,65 @@ def test_a_gap_splits_the_trial_and_is_one_line(tmp_path):
     said = "gap of 1.033 s on /PSM1/jaw/measured_js, /PSM1/measured_cp at 1.967 s (more than --max-gap-ms 100)"
     assert len(lines) == 1 and said in lines[0] and "split there" in lines[0], err
     assert len(list((tmp_path / "jig").rglob("*.txt"))) == 2
+
+
+def test_a_live_recording_converts_to_a_ros2_bag(tmp_path):
+    """tikf convert on a tikf recording (control, truth and estimate messages as the monitor records them) writes a
+    bag whose truth poses are the recording's (position, the rotation's quaternion) and whose now_cp is the estimate
+    with its variances and the identity orientation, every message decoded by the official ROS 2 decoder."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from tikf.data.columns import column_names
+    from tikf.pose import quat, quat_to_rot
+    from tikf.recording import Recorder
+    from tikf.rosout import ROT_UNKNOWN
+
+    t = generate_trial(11, user="B", trial_no=1, duration_s=1.0)
+    cols = list(column_names()[38:])
+    t0 = 1_700_000_000 * 10**9
+    rec = tmp_path / "session.mcap"
+    with Recorder(rec) as r:
+        ch = {s: r.channel(f"tikf/demo/{s}", s, {"type": "object"}) for s in ("control", "truth", "estimate")}
+        r.write(ch["control"], {"event": "start", "trial": t.name, "rate_hz": 30.0, "n_samples": len(t),
+                                "start_time_ns": t0, "arm": "right", "psm_columns": cols}, t0, t0)
+        for k in range(len(t)):
+            row = [float(x) for x in t.kin[k, 38:]]
+            r.write(ch["truth"], {"seq": k, "command_seq": k, "sample_time_ns": k * 33_333_333, "psm": row,
+                                  "psm_commanded": row}, t0 + k, t0 + k)
+            p = t.get("psm_right.pos")[k].tolist()
+            r.write(ch["estimate"], {"step": k, "pos": p, "var": [1e-8, 2e-8, 3e-8], "commanded_pos": p,
+                                     "commanded_var": [1e-9] * 3, "zoh_pos": p, "dr_pos": p}, t0 + k, t0 + k)
+    code, out, err = tikf("convert", rec, "--out", tmp_path / "ros2.mcap")
+    assert code == 0 and "tikf recording" in out, err
+    with open(tmp_path / "ros2.mcap", "rb") as f:
+        msgs = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    by = {}
+    for m in msgs:
+        by.setdefault(m.channel.topic, []).append(m.decoded_message)
+    assert len(by["/PSM1/measured_cp"]) == len(by["/PSM2/measured_cp"]) == len(by["/PSM1/tikf/now_cp"]) == len(t)
+    k = 12
+    tp = by["/PSM1/measured_cp"][k].pose
+    np.testing.assert_array_equal([tp.position.x, tp.position.y, tp.position.z], t.get("psm_right.pos")[k])
+    q = [tp.orientation.w, tp.orientation.x, tp.orientation.y, tp.orientation.z]
+    np.testing.assert_allclose(quat_to_rot(np.array(q)), project(t.get("psm_right.rot")[k].reshape(3, 3)), atol=1e-12)
+    np.testing.assert_allclose(q, quat(project(t.get("psm_right.rot")[k].reshape(3, 3))), atol=0)
+    now = by["/PSM1/tikf/now_cp"][k]
+    C = np.array(now.pose.covariance).reshape(6, 6)
+    assert np.diag(C).tolist() == [1e-8, 2e-8, 3e-8, ROT_UNKNOWN, ROT_UNKNOWN, ROT_UNKNOWN]
+    assert now.header.stamp.sec * 10**9 + now.header.stamp.nanosec == t0 + k * 33_333_333
+    assert by["/PSM2/jaw/measured_js"][k].position[0] == t.get("psm_left.grip")[k, 0]
+
+
+def test_select_trial_reads_a_bag(tmp_path):
+    """The live services' trial (tikf.data.source.select_trial, as demo --data gives it) from a bag file or a folder
+    of bags: the trial written, by name or the first."""
+    from tikf.data.source import select_trial
+
+    a = generate_trial(12, user="B", trial_no=1, duration_s=2.0)
+    b = generate_trial(13, user="C", trial_no=2, duration_s=2.0)
+    for t in (a, b):
+        rosbag.write_trial(t, tmp_path / rosbag.bag_name(t))
+    assert_same_trial(a, select_trial(str(tmp_path / rosbag.bag_name(a))))
+    assert_same_trial(b, select_trial(str(tmp_path), task="Suturing", trial=b.name))
+    assert select_trial(str(tmp_path)).name == min(a.name, b.name)
