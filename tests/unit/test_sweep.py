@@ -114,3 +114,16 @@ def test_the_grid_per_link_and_its_flags():
     assert parse("local:2") == ("local", 2) and parse("tcp://10.1.2.3:8786") == ("remote", "tcp://10.1.2.3:8786")
     with pytest.raises(ConfigError, match="--cluster 'lokal:2': give local:N"):
         parse("lokal:2")
+
+
+def test_the_command_link_takes_its_own_condition(trials):
+    """In the two-way profile a cell's forward condition drives the command link: equal to the feedback one it gives
+    the cell without one, bit for bit; a perfect command link loses no command and changes the estimates."""
+    c = Condition(delay_ms=150, jitter_ms=30, loss=0.2)
+    args = dict(n_seeds=1, base_seed=2, profile="two-way")
+    same = evaluate_cell(default_full(), trials, c, 9, forward=c, **args).summary()
+    plain = evaluate_cell(default_full(), trials, c, 9, **args).summary()
+    perfect = evaluate_cell(default_full(), trials, c, 9, forward=Condition(), **args).summary()
+    assert json.dumps(same) == json.dumps(plain)
+    assert plain[0]["forward_loss"] > 0.1 and perfect[0]["forward_loss"] == 0.0
+    assert perfect[0]["tikf"]["rmse_mm"] != plain[0]["tikf"]["rmse_mm"]
