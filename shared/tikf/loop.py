@@ -66,15 +66,16 @@ class LoopRun:
 
 def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
              schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0,
-             latency_ns: tuple[int, int] = (0, 0)) -> LoopRun:
+             latency_ns: tuple[int, int] = (0, 0), forward: Condition | None = None) -> LoopRun:
     """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
-    ``condition``; the ``paper`` profile keeps the forward link perfect). ``schedule`` ``paper`` replaces the
-    backward packet draws by Algorithm 1's per-tick index draw. ``latency_ns`` (backward, forward): a transport
-    latency added to every packet's drawn delay (the live pipeline's own hops, when a live run is to be matched)."""
+    ``condition``, or the forward one with ``forward`` when given; the ``paper`` profile keeps the forward link
+    perfect). ``schedule`` ``paper`` replaces the backward packet draws by Algorithm 1's per-tick index draw.
+    ``latency_ns`` (backward, forward): a transport latency added to every packet's drawn delay (the live pipeline's
+    own hops, when a live run is to be matched)."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
     if profile == "two-way":
-        lost_f, delay_f = LinkModel(condition, seeds[1]).packets(N)
+        lost_f, delay_f = LinkModel(forward or condition, seeds[1]).packets(N)
         c = commands_in_force(delay_f + int(latency_ns[1]), lost_f, dt_ns, robot_phase)
         f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
     else:
