@@ -64,23 +64,47 @@ class LoopRun:
         return Z[self.in_force]
 
 
+def realized_in_force(in_force, N: int) -> np.ndarray:
+    """The commands in force a live robot reported per tick (``-1`` where a tick was not seen: the command before it
+    holds), checked: N ticks, each command already sent (c_k ≤ k) and never older than the one before."""
+    c = np.asarray(in_force, dtype=np.int64).copy()
+    if c.shape != (N,):
+        raise ValueError(f"in_force: {c.shape[0] if c.ndim == 1 else c.shape} ticks for a trial of {N}")
+    c[0] = max(c[0], 0)
+    c = np.maximum.accumulate(c)  # a tick not seen (-1) holds the command before it
+    if np.any(c > np.arange(N)):
+        raise ValueError("in_force: a command in force before it was sent")
+    return c
+
+
 def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
              schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0,
-             latency_ns: tuple[int, int] = (0, 0), forward: Condition | None = None) -> LoopRun:
+             latency_ns: tuple[int, int] = (0, 0), forward: Condition | None = None,
+             in_force: np.ndarray | None = None, arrival_ns: np.ndarray | None = None) -> LoopRun:
     """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
     ``condition``, or the forward one with ``forward`` when given; the ``paper`` profile keeps the forward link
     perfect). ``schedule`` ``paper`` replaces the backward packet draws by Algorithm 1's per-tick index draw.
     ``latency_ns`` (backward, forward): a transport latency added to every packet's drawn delay (the live pipeline's
-    own hops, when a live run is to be matched)."""
+    own hops, when a live run is to be matched). ``in_force`` (two-way profile): the command in force at each tick as
+    a live robot executed it, in place of the forward link's draws (the forward link as it was realized, hops and
+    host included: how ``tikf demo`` replays its own run). ``arrival_ns``: likewise the backward link as realized,
+    each sample's arrival at the surgeon side in ns after the trial's start (−1: never), in place of its draws."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
     if profile == "two-way":
         lost_f, delay_f = LinkModel(forward or condition, seeds[1]).packets(N)
         c = commands_in_force(delay_f + int(latency_ns[1]), lost_f, dt_ns, robot_phase)
+        if in_force is not None:
+            c = realized_in_force(in_force, N)
         f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
     else:
         c, f_lost = np.arange(N, dtype=np.int64), 0.0
-    if schedule == "packet":
+    if arrival_ns is not None:
+        a = np.asarray(arrival_ns, dtype=np.int64)
+        if a.shape != (N,):
+            raise ValueError(f"arrival_ns: {a.shape} arrivals for a trial of {N}")
+        zj, zt = delivery_ticks(a - np.arange(N, dtype=np.int64) * dt_ns, a < 0, dt_ns, phase=tick_phase)
+    elif schedule == "packet":
         lost_b, delay_b = LinkModel(condition, seeds[0]).packets(N)
         zj, zt = delivery_ticks(delay_b + int(latency_ns[0]), lost_b, dt_ns, phase=tick_phase - robot_phase)
     elif schedule == "paper":

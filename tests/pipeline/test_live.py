@@ -104,12 +104,16 @@ def test_demo_end_to_end(tmp_path):
 
 def test_demo_by_default_runs_the_two_way_loop_and_agrees_for_every_instrument(tmp_path):
     """`tikf demo` with no flags (the synthetic trial, 60 s, both links impaired) estimates both instruments, and per
-    instrument live agrees with offline: position fit within 0.5 points, orientation and jaw RMSE within 5 %; tikf's
+    instrument live agrees with the run replayed offline (both links as realized): position fit within 0.5 points,
+    orientation and jaw RMSE within 5 %; beside the offline draws the position fit still within 0.5 points; tikf's
     orientation and jaw now beat zoh's, live as offline."""
     out = tmp_path / "demo"
     doc = _demo(out)
     _check_demo(doc, out)
     assert doc["profile"] == "two-way" and doc["arm"] == "both" and doc["agreement"]["limit_relative"] == 0.05
+    assert doc["offline"]["links"].startswith("realized") and doc["offline_drawn"]["links"] == "drawn"
+    for side, comps in doc["agreement_drawn"]["instruments"].items():
+        assert abs(comps["position"]["difference_pp"]) <= 0.5, (side, comps)
     assert doc["live"]["accounting"]["forward"]["dropped_by_shaper"] > 0
     for side in ("right", "left"):
         comps = doc["agreement"]["instruments"][side]
@@ -281,7 +285,7 @@ def test_demo_stay_keeps_the_dashboard_and_metrics_after_the_report_until_ctrl_c
             p.kill()
     assert p.returncode == 0 and "Traceback" not in err, err
     assert "right instrument:" in stdout and "left instrument:" in stdout and "orientation:" in stdout
-    assert "agreement (" in stdout
+    assert "agreement with the run replayed offline (" in stdout
     doc = json.loads((out / "demo.json").read_text())
     assert doc["agreement"]["ok"] and not doc["children_left"]
     pids = json.loads((out / "children.json").read_text())

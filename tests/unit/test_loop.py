@@ -313,3 +313,47 @@ def test_live_surgeon_filter_and_baselines_equal_the_offline_run():
             np.testing.assert_allclose(dr, o["dr"]["y"][k], atol=TOL, rtol=0)
             assert age == o["tikf"]["age"][k]
         arr.clear()
+
+
+
+def _realized(N: int, dt: int, cond: Condition, seeds: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The commands in force and the feedback arrivals (ns after the start; −1 lost) of a drawn two-way run (robot
+    phase ¼): what a live monitor records."""
+    run = simulate(N, dt, cond, seeds, "two-way", tick_phase=0.5, robot_phase=0.25)
+    lost, delay = LinkModel(cond, seeds[0]).packets(N)
+    return run.in_force, np.where(lost, -1, np.round((np.arange(N) + 0.25) * dt + delay)).astype(np.int64)
+
+
+def test_a_live_run_replayed_through_its_realized_links_is_the_drawn_run():
+    """Fed the commands in force and the feedback arrivals that a drawn run realized, ``simulate`` and ``evaluate``
+    give that run back exactly, whatever their own seeds (so ``tikf demo`` can replay its live run offline); a tick
+    not seen holds the command before it, and implausible replays are refused."""
+    from tikf.data.source import select_trial
+    from tikf.evaluate import evaluate
+    from tikf.loop import run_seeds
+    from tikf.model import default_full
+
+    cond = Condition(delay_ms=7, jitter_ms=5, loss=0.2)
+    N, seeds = 300, (11, 12)
+    run = simulate(N, DT_NS, cond, seeds, "two-way", tick_phase=0.5, robot_phase=0.25)
+    c, arrival = _realized(N, DT_NS, cond, seeds)
+    again = simulate(N, DT_NS, cond, (99, 98), "two-way", tick_phase=0.5, robot_phase=0.25, in_force=c,
+                     arrival_ns=arrival)
+    for f in ("in_force", "z_seq", "z_echo", "z_tick"):
+        assert np.array_equal(getattr(again, f), getattr(run, f)), f
+    unseen = c.copy()
+    unseen[7] = -1
+    held = simulate(N, DT_NS, cond, seeds, "two-way", tick_phase=0.5, robot_phase=0.25, in_force=unseen).in_force
+    assert held[7] == c[6] and np.array_equal(np.delete(held, 7), np.delete(c, 7))
+
+    trial = select_trial(duration_s=10)
+    n, dt = len(trial), int(round(1e9 / trial.rate_hz))
+    kw = dict(n_seeds=1, profile="two-way", tick_phase=0.5, robot_phase=0.25, workers=1)
+    drawn = evaluate(default_full(), [trial], [cond], **kw)
+    c, arrival = _realized(n, dt, cond, run_seeds(0, 0, 0, 0))
+    replay = evaluate(default_full(), [trial], [cond], base_seed=7, in_force=c, arrival_ns=arrival, **kw)
+    assert replay.summary()[0]["instruments"] == drawn.summary()[0]["instruments"]
+    with pytest.raises(ValueError, match="in_force"):
+        simulate(4, DT_NS, cond, seeds, "two-way", in_force=np.array([0, 2, 2, 3]))  # 2 in force before it was sent
+    with pytest.raises(ValueError, match="one live run"):
+        evaluate(default_full(), [trial, trial], [cond], in_force=c, **kw)

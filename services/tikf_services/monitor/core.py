@@ -99,6 +99,7 @@ class _Stream:
         self.seen = np.zeros(n, bool)
         self.delay_ms = np.zeros(n, np.float64)
         self.transport_ms = np.zeros(n, np.float64)  # the delay beyond the shaper's: the pipeline's own hops
+        self.recv_ns = np.full(n, -1, np.int64)  # first arrival, wall clock
         self.received = self.distinct = self.reordered = self.duplicates = self.out_of_range = 0
         self.max_seq = -1
         self.max_delay_ns = 0
@@ -107,6 +108,7 @@ class _Stream:
     def grow(self, n: int) -> None:
         self.seen, self.delay_ms = grown(self.seen, n), grown(self.delay_ms, n)
         self.transport_ms = grown(self.transport_ms, n)
+        self.recv_ns = np.concatenate([self.recv_ns[:n], np.full(max(0, n - self.recv_ns.size), -1, np.int64)])
 
     def add(self, seq: int, publish_ns: int, recv_ns: int, injected_ns: int = 0) -> bool:
         """Count one arrival (``injected_ns``: the delay the shaper gave it); False for a duplicate."""
@@ -123,6 +125,7 @@ class _Stream:
         self.seen[seq] = True
         self.distinct += 1
         self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
+        self.recv_ns[seq] = recv_ns
         self.transport_ms[seq] = (recv_ns - publish_ns - injected_ns) / 1e6
         self.delay_hist.add((recv_ns - publish_ns) / 1e9)
         self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
@@ -583,6 +586,16 @@ class MonitorCore:
         k = np.flatnonzero(self.truth_has)
         return {"robot_ticks": int(k.size), "ticks_behind": _dist(k - self.truth_echo[k])}
 
+    def _in_force(self) -> dict:
+        """The loop as this run realized it, for an offline replay: the command in force at each robot tick seen
+        (-1 where no truth came) and each feedback sample's first arrival here, ns after the trial's start (-1:
+        never), up to the last tick seen."""
+        n = self.truth_max + 1
+        start = self.trial.start_time_ns if self.trial is not None else 0
+        a = self.psm_net.recv_ns[:n]
+        return {"in_force": np.where(self.truth_has[:n], self.truth_echo[:n], -1).tolist(),
+                "feedback_arrival_ns": np.where(a >= 0, a - start, -1).tolist()}
+
     def _liveliness(self) -> dict:
         """Per service: its token (alive, gaps) and its health (stuck, stuck intervals, the last heartbeat)."""
         out = {}
@@ -678,6 +691,7 @@ class MonitorCore:
                              "counters": dict(m.counters), "gauges": dict(m.gauges)}
                          for s, m in sorted(self.stats.items())},
             "accounting": self._accounting(),
+            "in_force": self._in_force(),
             "rejects": {"monitor": dict(self.rejects), "monitor_by_stream": dict(self.rejects_where)},
         })
 

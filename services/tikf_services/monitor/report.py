@@ -104,14 +104,22 @@ def _markdown(r: dict) -> str:
 
 
 def write_report(report: dict, dir) -> tuple[Path, Path]:
-    """Write ``report.json``, ``report.md`` and their ``report-<run>`` copies into ``dir``, each atomically."""
+    """Write ``report.json``, ``report.md`` and their ``report-<run>`` copies into ``dir``, each atomically; the
+    report's ``in_force`` (the loop as realized: the command in force at each robot tick and each feedback sample's
+    arrival) goes to ``in-force.json`` (and ``in-force-<run>.json``) beside them, one line, not into the report."""
     d = ensure_dir(dir)
+    report = dict(report)
+    in_force = report.pop("in_force", None)
     doc = json.dumps(report, indent=2, allow_nan=False) + "\n"
     md = _markdown(report)
     run = (report.get("trial") or {}).get("run", 0)
     for stem in (f"report-{run}", "report"):
         write_text_atomic(d / f"{stem}.json", doc)
         write_text_atomic(d / f"{stem}.md", md)
+    if in_force is not None:
+        side = json.dumps({"trial": (report.get("trial") or {}).get("name"), "run": run, **in_force})
+        for stem in (f"in-force-{run}", "in-force"):
+            write_text_atomic(d / f"{stem}.json", side + "\n")
     return d / "report.json", d / "report.md"
 
 

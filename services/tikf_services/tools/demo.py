@@ -108,10 +108,29 @@ def transport_ms(report: dict) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def realized_of(path: Path, n: int) -> dict | None:
+    """The loop as the live run realized it, from the monitor's ``in-force.json`` beside its report: ``in_force``
+    (the command in force per robot tick, -1 unseen: held) and ``arrival_ns`` (each feedback sample's arrival after
+    the trial's start, -1 never), ``n`` ticks each; None when absent or not plausible."""
+    try:
+        doc = json.loads(path.read_text())
+        c, a = doc["in_force"], doc["feedback_arrival_ns"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not (isinstance(c, list) and isinstance(a, list) and len(c) <= n and len(a) <= n
+            and all(isinstance(v, int) and -1 <= v <= i for i, v in enumerate(c))
+            and all(isinstance(v, int) and v >= -1 for v in a)):
+        return None
+    return {"in_force": (c + [-1] * n)[:n], "arrival_ns": (a + [-1] * n)[:n]}
+
+
 def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float,
-            latency_ms: tuple[float, float] = (0.0, 0.0)) -> dict:
+            latency_ms: tuple[float, float] = (0.0, 0.0), realized: dict | None = None) -> dict:
     """The offline evaluation of the same trial, condition, seeds, tick phases and instruments as the live
-    children's, each link's packets delayed by the transport latency the live run measured too (``latency_ms``):
+    children's: each link drawn from the same seed as the live shaper's, its packets delayed by the transport
+    latency the live run measured too (``latency_ms``) — or, given ``realized`` (:func:`realized_of`), both links
+    as the live run realized them (the robot's commands in force, the feedback's arrivals: the hops' and the host's
+    latency tails included, which move a packet across a tick), which replays the live run offline:
     the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
     ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`)."""
     from tikf.evaluate import evaluate
@@ -121,12 +140,15 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
         return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
                 "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
+    rz = realized or {}
     ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
-                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms)
+                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
+                  in_force=rz.get("in_force") if cfg.profile == "two-way" else None, arrival_ns=rz.get("arrival_ns"))
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
             "transport_latency_ms": {"backward": latency_ms[0], "forward": latency_ms[1]},
+            "links": "realized (the live run's)" if realized else "drawn",
             "instruments": ev.summary()[0]["instruments"]}
 
 
@@ -218,6 +240,7 @@ class Demo:
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
+        (self.out / "in-force.json").unlink(missing_ok=True)
         if cfg.foxglove:
             from tikf_services.monitor.dashboard import parse_http
 
@@ -327,12 +350,16 @@ class Demo:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
-        off = offline(cfg, trial, self.model, *self.phases, latency_ms=transport_ms(report))
+        lat = transport_ms(report)
+        drawn = offline(cfg, trial, self.model, *self.phases, latency_ms=lat)
+        rz = realized_of(self.report_path.parent / "in-force.json", len(trial))
+        off = offline(cfg, trial, self.model, *self.phases, latency_ms=lat, realized=rz) if rz else drawn
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
                 "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "arm": cfg.arm, "net_seed": cfg.net_seed,
                 "trial_seed": cfg.seed, "live": report, "offline": off, "agreement": agreement(cfg, report, off),
+                "offline_drawn": drawn, "agreement_drawn": agreement(cfg, report, drawn),
                 "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
@@ -366,7 +393,7 @@ def instrument_lines(side: str, live: dict, off: dict, filt: str) -> list[str]:
     return lines
 
 
-def agreement_line(ag: dict) -> str:
+def agreement_line(ag: dict, what: str = "agreement") -> str:
     """Every comparison of :func:`agreement` and the verdict."""
     parts = []
     for side, comps in ag["instruments"].items():
@@ -379,7 +406,7 @@ def agreement_line(ag: dict) -> str:
                 d = a["relative_difference"]
                 one.append(f"{comp} {'–' if d is None else f'{100 * d:+.1f}'} %")
         parts.append(f"{side} " + ", ".join(one))
-    return (f"  agreement (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
+    return (f"  {what} (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
             f"±{100 * ag['limit_relative']:g} % or ±{ag['limit_deg']:g}°): "
             f"{'; '.join(parts) or 'no offline counterpart'} -> {'OK' if ag['ok'] else 'FAIL'}")
 
@@ -399,7 +426,10 @@ def print_summary(doc: dict, out: Path) -> None:
     for side in [s for s in ("right", "left") if s in live_ins or s in off_ins]:
         for line in instrument_lines(side, live_ins.get(side) or {}, off_ins.get(side) or {}, filt):
             print(line)
-    print(agreement_line(doc["agreement"]))
+    print(agreement_line(doc["agreement"], "agreement with the run replayed offline"))
+    if doc["offline"] is not doc["offline_drawn"] and doc.get("agreement_drawn"):
+        print(agreement_line(doc["agreement_drawn"], "beside the offline draws (informative: the hosts' latency "
+                                                      "tails move packets across ticks)"))
     print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
           f"{f(fb.get('jitter_ms'))} ms; commands: robot {f(report['loop']['ticks_behind']['mean'])} ticks behind on "
           f"average; sample publish → estimate received p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms")
