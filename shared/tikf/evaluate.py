@@ -201,6 +201,8 @@ class _Setup:
     latency_ns: tuple[int, int] = (0, 0)
     in_force: np.ndarray | None = None
     arrival_ns: np.ndarray | None = None
+    tick_ns: np.ndarray | None = None
+    newest: np.ndarray | None = None
 
 
 def _position_scores(ins: _Instrument, out: dict, now: np.ndarray, den_now: np.ndarray) -> tuple[dict, dict]:
@@ -246,7 +248,7 @@ def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup,
     link's own condition (two-way profile; default ``cond``)."""
     N = len(pr.trial)
     run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase, su.latency_ns,
-                   forward, su.in_force, su.arrival_ns)
+                   forward, su.in_force, su.arrival_ns, su.tick_ns, su.newest)
     pose_out = run_pose(pr.pose, pr.trial.kin, run)["out"] if pr.pose is not None else None
     sc, example, lead = {}, {}, None
     for i, ins in enumerate(pr.instruments):
@@ -319,7 +321,8 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
              progress: bool = False, keep_example: str | None = None, workers: int | None = None,
              tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
              latency_ms: tuple[float, float] = (0.0, 0.0), in_force: np.ndarray | None = None,
-             arrival_ns: np.ndarray | None = None) -> Evaluation:
+             arrival_ns: np.ndarray | None = None, tick_ns: np.ndarray | None = None,
+             newest: np.ndarray | None = None) -> Evaluation:
     """Run every trial under every condition with ``n_seeds`` seeds.
 
     ``models`` is one model, or a function giving the model to use for a trial (leave-one-user-out): a
@@ -328,7 +331,8 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     forward): a transport latency added to every packet's drawn delay (to match a live run's own hops). ``in_force``
     (one trial, two-way): the commands in force per tick as a live robot executed them, replacing the forward draws
     (:func:`tikf.loop.simulate`); ``arrival_ns`` likewise for the backward link (each sample's arrival, ns after the
-    trial's start, −1 never).
+    trial's start, −1 never), used at the first tick that ran after it (``tick_ns``: when each ran; ``newest``: the
+    newest sample the estimator held at each tick; :func:`tikf.loop.realized_deliveries`).
     ``schedule`` ``packet``: each sample is delayed/lost as a packet (as in the live pipeline); ``paper``: the
     paper's per-tick index draw on the feedback link. ``profile``: ``paper`` or ``two-way`` (module docstring).
     ``tick_phase`` / ``robot_phase``: when in each period the estimator and the robot tick (0: at the sample
@@ -345,7 +349,9 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example,
                 tuple(int(round(1e6 * max(0.0, float(x)))) for x in latency_ms),
                 None if in_force is None else np.asarray(in_force, dtype=np.int64),
-                None if arrival_ns is None else np.asarray(arrival_ns, dtype=np.int64))
+                None if arrival_ns is None else np.asarray(arrival_ns, dtype=np.int64),
+                None if tick_ns is None else np.asarray(tick_ns, dtype=np.int64),
+                None if newest is None else np.asarray(newest, dtype=np.int64))
     if in_force is not None and profile != "two-way":
         raise ValueError("in_force replays a live robot: the two-way profile")
     if (in_force is not None or arrival_ns is not None) and len(trials) != 1:
@@ -505,7 +511,8 @@ def merge_cells(cells: Sequence[Evaluation], trials: Sequence[Trial]) -> Evaluat
 def run_detail(model, trial: Trial, condition: Condition, seeds: tuple[int, int], profile: str = "paper",
                schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
                history: int | None = None, forward: Condition | None = None,
-               in_force: np.ndarray | None = None, arrival_ns: np.ndarray | None = None) -> dict:
+               in_force: np.ndarray | None = None, arrival_ns: np.ndarray | None = None,
+               tick_ns: np.ndarray | None = None, newest: np.ndarray | None = None) -> dict:
     """One run's series, for a recording of it (e.g. a ROS 2 bag): ``{"rate_hz", "in_force", side: {...}}`` with,
     per instrument, the truth now and commanded (``pos``, ``R``, ``jaw``), and each estimate's ``pos`` (and ``var``
     for tikf's now and commanded), its quaternion ``q`` (w, x, y, z) and tangent covariance ``qcov`` (3×3, tikf) and
@@ -515,7 +522,7 @@ def run_detail(model, trial: Trial, condition: Condition, seeds: tuple[int, int]
     prepared, _H = prepare(model, [trial], conds, profile, arm, history)
     pr = prepared[0]
     run = simulate(len(trial), pr.dt_ns, condition, seeds, profile, schedule, tick_phase, robot_phase,
-                   forward=forward, in_force=in_force, arrival_ns=arrival_ns)
+                   forward=forward, in_force=in_force, arrival_ns=arrival_ns, tick_ns=tick_ns, newest=newest)
     po = run_pose(pr.pose, trial.kin, run)["out"] if pr.pose is not None else None
     out = {"rate_hz": trial.rate_hz, "in_force": run.in_force}
     for i, ins in enumerate(pr.instruments):

@@ -77,10 +77,45 @@ def realized_in_force(in_force, N: int) -> np.ndarray:
     return c
 
 
+def realized_deliveries(arrival_ns: np.ndarray, N: int, dt_ns: int, tick_phase: float,
+                        tick_ns: np.ndarray | None = None,
+                        newest: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Events (sample, tick) as :func:`tikf.network.delivery_ticks` gives them, from each sample's realized
+    arrival as an observer beside the estimator saw it (ns after the start, −1 never): sample j is used at the
+    first tick k ≥ j that ran at or after its arrival — tick k ran at ``tick_ns[k]`` (−1 or absent: on time,
+    (k + tick_phase)·dt). ``newest`` (the newest sample the estimator held at each tick, −1 unknown) settles what
+    the observer's clock cannot: a sample newer than it was not there yet, and one that arrived (in the observer's
+    order, which the stream keeps) no later than it was."""
+    nominal = np.ceil((np.arange(N) + tick_phase) * dt_ns).astype(np.int64)
+    t = nominal if tick_ns is None else np.asarray(tick_ns, dtype=np.int64)
+    if t.shape != (N,):
+        raise ValueError(f"tick_ns: {t.shape} tick times for a trial of {N}")
+    t = np.maximum.accumulate(np.where(t < 0, nominal, t))  # ticks run in order
+    j = np.arange(N, dtype=np.int64)
+    arrived = arrival_ns >= 0
+    tick = np.maximum(j, np.searchsorted(t, arrival_ns, side="left"))  # the observer's clock
+    if newest is not None:
+        nw = np.asarray(newest, dtype=np.int64)
+        if nw.shape != (N,):
+            raise ValueError(f"newest: {nw.shape} ticks for a trial of {N}")
+        nw = np.maximum.accumulate(np.minimum(nw, j))  # held is a lower bound; never a sample from the future
+        pos = np.full(N, -1, np.int64)  # each sample's place in the arrival order
+        got = np.flatnonzero(arrived)
+        pos[got[np.lexsort((got, arrival_ns[got]))]] = np.arange(got.size)
+        P = np.maximum.accumulate(np.where(nw >= 0, pos[np.maximum(nw, 0)], -1))
+        by_order = np.searchsorted(P, pos, side="left")  # first tick whose newest came no earlier than j
+        after_newest = np.searchsorted(nw, j, side="right")  # first tick whose newest is beyond j
+        tick = np.maximum(j, np.minimum(by_order, np.maximum(tick, after_newest)))
+    sel = np.flatnonzero(arrived & (tick < N))
+    order = np.lexsort((arrival_ns[sel], tick[sel]))
+    return sel[order].astype(np.int64), tick[sel][order].astype(np.int64)
+
+
 def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], profile: str = "two-way",
              schedule: str = "packet", tick_phase: float = 0.0, robot_phase: float = 0.0,
              latency_ns: tuple[int, int] = (0, 0), forward: Condition | None = None,
-             in_force: np.ndarray | None = None, arrival_ns: np.ndarray | None = None) -> LoopRun:
+             in_force: np.ndarray | None = None, arrival_ns: np.ndarray | None = None,
+             tick_ns: np.ndarray | None = None, newest: np.ndarray | None = None) -> LoopRun:
     """Draw one run of the loop: the backward link with ``seeds[0]``, the forward one with ``seeds[1]`` (both with
     ``condition``, or the forward one with ``forward`` when given; the ``paper`` profile keeps the forward link
     perfect). ``schedule`` ``paper`` replaces the backward packet draws by Algorithm 1's per-tick index draw.
@@ -88,7 +123,10 @@ def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], p
     own hops, when a live run is to be matched). ``in_force`` (two-way profile): the command in force at each tick as
     a live robot executed it, in place of the forward link's draws (the forward link as it was realized, hops and
     host included: how ``tikf demo`` replays its own run). ``arrival_ns``: likewise the backward link as realized,
-    each sample's arrival at the surgeon side in ns after the trial's start (−1: never), in place of its draws."""
+    each sample's arrival at the surgeon side in ns after the trial's start (−1: never), in place of its draws, used
+    at the first estimator tick that ran at or after it: ``tick_ns`` (when each tick ran, ns after the start; −1:
+    on time, at (k + tick_phase)·dt), ``newest`` (the newest sample the estimator held at each tick) settling the
+    rest (:func:`realized_deliveries`)."""
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {PROFILES}, not {profile!r}")
     if profile == "two-way":
@@ -103,7 +141,7 @@ def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], p
         a = np.asarray(arrival_ns, dtype=np.int64)
         if a.shape != (N,):
             raise ValueError(f"arrival_ns: {a.shape} arrivals for a trial of {N}")
-        zj, zt = delivery_ticks(a - np.arange(N, dtype=np.int64) * dt_ns, a < 0, dt_ns, phase=tick_phase)
+        zj, zt = realized_deliveries(a, N, dt_ns, tick_phase, tick_ns, newest)
     elif schedule == "packet":
         lost_b, delay_b = LinkModel(condition, seeds[0]).packets(N)
         zj, zt = delivery_ticks(delay_b + int(latency_ns[0]), lost_b, dt_ns, phase=tick_phase - robot_phase)

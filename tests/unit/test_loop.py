@@ -327,7 +327,8 @@ def _realized(N: int, dt: int, cond: Condition, seeds: tuple[int, int]) -> tuple
 def test_a_live_run_replayed_through_its_realized_links_is_the_drawn_run():
     """Fed the commands in force and the feedback arrivals that a drawn run realized, ``simulate`` and ``evaluate``
     give that run back exactly, whatever their own seeds (so ``tikf demo`` can replay its live run offline); a tick
-    not seen holds the command before it, and implausible replays are refused."""
+    not seen holds the command before it, a late tick takes what arrived before it ran, and implausible replays are
+    refused."""
     from tikf.data.source import select_trial
     from tikf.evaluate import evaluate
     from tikf.loop import run_seeds
@@ -337,8 +338,11 @@ def test_a_live_run_replayed_through_its_realized_links_is_the_drawn_run():
     N, seeds = 300, (11, 12)
     run = simulate(N, DT_NS, cond, seeds, "two-way", tick_phase=0.5, robot_phase=0.25)
     c, arrival = _realized(N, DT_NS, cond, seeds)
+    newest = np.full(N, -1)
+    np.maximum.at(newest, run.z_tick, run.z_seq)
+    newest = np.maximum.accumulate(newest)
     again = simulate(N, DT_NS, cond, (99, 98), "two-way", tick_phase=0.5, robot_phase=0.25, in_force=c,
-                     arrival_ns=arrival)
+                     arrival_ns=arrival, newest=newest)
     for f in ("in_force", "z_seq", "z_echo", "z_tick"):
         assert np.array_equal(getattr(again, f), getattr(run, f)), f
     unseen = c.copy()
@@ -353,6 +357,18 @@ def test_a_live_run_replayed_through_its_realized_links_is_the_drawn_run():
     c, arrival = _realized(n, dt, cond, run_seeds(0, 0, 0, 0))
     replay = evaluate(default_full(), [trial], [cond], base_seed=7, in_force=c, arrival_ns=arrival, **kw)
     assert replay.summary()[0]["instruments"] == drawn.summary()[0]["instruments"]
+    # a tick that ran late uses what arrived before it ran; an early arrival waits for its own tick
+    from tikf.loop import realized_deliveries
+    dt = 1000
+    arrival = np.array([100, 1600, 2400, -1, 4900])  # ticks at 500, 1500, 2500, 3500, 4500 (phase ½); 4 too late
+    assert [x.tolist() for x in realized_deliveries(arrival, 5, dt, 0.5)] == [[0, 1, 2], [0, 2, 2]]
+    late = np.array([-1, 1700, -1, -1, -1])  # tick 1 ran at 1700
+    assert [x.tolist() for x in realized_deliveries(arrival, 5, dt, 0.5, late)] == [[0, 1, 2], [0, 1, 2]]
+    # the estimator's newest sample settles what the observer's clock cannot: sample 1, seen 100 ns before tick 1
+    # ran, was not there (tick 1's newest is 0); sample 2, seen after tick 2 ran, was (tick 2's newest is 2)
+    seen = np.array([100, 1400, 2600, -1, -1])
+    assert [x.tolist() for x in realized_deliveries(seen, 5, dt, 0.5, None, np.array([0, 0, 2, 2, 2]))] == [
+        [0, 1, 2], [0, 2, 2]]
     with pytest.raises(ValueError, match="in_force"):
         simulate(4, DT_NS, cond, seeds, "two-way", in_force=np.array([0, 2, 2, 3]))  # 2 in force before it was sent
     with pytest.raises(ValueError, match="one live run"):

@@ -203,6 +203,7 @@ class MonitorCore:
         self.psm_net = _Stream(0)
         self.mtm_net = _Stream(0)
         self.est_recv = np.zeros(0, np.int64)
+        self.est_pub = np.zeros(0, np.int64)  # when the estimator ran each tick (its estimate's publish time)
         self.est_has = np.zeros(0, bool)
         self.est_age_ms = np.zeros(0)  # the age of the estimator's newest measurement at each tick
         self.age_hist = Hist(DELAY_BUCKETS_S)  # those ages (s), per estimate
@@ -221,7 +222,8 @@ class MonitorCore:
         self.refused: Counter = Counter()  # this trial's messages refused, by "stream:reason"
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
 
-    _PER_SAMPLE = ("truth_echo", "truth_pub", "truth_recv", "truth_has", "est_recv", "est_has", "est_age_ms")
+    _PER_SAMPLE = ("truth_echo", "truth_pub", "truth_recv", "truth_has", "est_recv", "est_pub", "est_has",
+                   "est_age_ms")
 
     def _ensure(self, seq: int) -> None:
         """Room for sample ``seq`` (< ``limit``): the arrays double, so growing costs O(1) per sample."""
@@ -372,6 +374,7 @@ class MonitorCore:
             else:
                 ins.on_estimate(e.step, ie)
         self.est_recv[e.step] = recv_ns
+        self.est_pub[e.step] = e.publish_time_ns
         self.est_age_ms[e.step] = e.age_ms
         self.age_hist.add(e.age_ms / 1e3)
         self.est_has[e.step] = True
@@ -588,13 +591,27 @@ class MonitorCore:
 
     def _in_force(self) -> dict:
         """The loop as this run realized it, for an offline replay: the command in force at each robot tick seen
-        (-1 where no truth came) and each feedback sample's first arrival here, ns after the trial's start (-1:
-        never), up to the last tick seen."""
+        (-1 where no truth came), each feedback sample's first arrival here and when the estimator ran each tick
+        (its estimate's publish time), ns after the trial's start (-1: never), and the newest sample the estimator
+        held at each tick (from its estimate's age; -1 unknown), up to the last tick seen."""
         n = self.truth_max + 1
         start = self.trial.start_time_ns if self.trial is not None else 0
         a = self.psm_net.recv_ns[:n]
         return {"in_force": np.where(self.truth_has[:n], self.truth_echo[:n], -1).tolist(),
-                "feedback_arrival_ns": np.where(a >= 0, a - start, -1).tolist()}
+                "feedback_arrival_ns": np.where(a >= 0, a - start, -1).tolist(),
+                "estimate_tick_ns": np.where(self.est_has[:n], self.est_pub[:n] - start, -1).tolist(),
+                "estimate_newest": self._newest(n).tolist()}
+
+    def _newest(self, n: int) -> np.ndarray:
+        """The newest sample the estimator held at each tick below ``n``: the tick less its estimate's age in
+        periods (-1 where no estimate came or its age is no whole number of periods)."""
+        if self.trial is None or not n:
+            return np.full(n, -1, np.int64)
+        lag = self.est_age_ms[:n] * self.trial.rate_hz / 1000.0
+        with np.errstate(invalid="ignore"):
+            whole = np.isfinite(lag) & (np.abs(lag - np.round(lag)) < 1e-3) & (lag >= 0) & (lag < n)
+        k = np.arange(n)
+        return np.where(self.est_has[:n] & whole, k - np.round(np.where(whole, lag, 0)).astype(np.int64), -1)
 
     def _liveliness(self) -> dict:
         """Per service: its token (alive, gaps) and its health (stuck, stuck intervals, the last heartbeat)."""

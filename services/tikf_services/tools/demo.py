@@ -110,18 +110,19 @@ def transport_ms(report: dict) -> tuple[float, float]:
 
 def realized_of(path: Path, n: int) -> dict | None:
     """The loop as the live run realized it, from the monitor's ``in-force.json`` beside its report: ``in_force``
-    (the command in force per robot tick, -1 unseen: held) and ``arrival_ns`` (each feedback sample's arrival after
-    the trial's start, -1 never), ``n`` ticks each; None when absent or not plausible."""
+    (the command in force per robot tick, -1 unseen: held), ``arrival_ns`` (each feedback sample's arrival after
+    the trial's start, -1 never), ``tick_ns`` (when the estimator ran each tick, -1 unseen: on time) and ``newest``
+    (the newest sample it held at each tick, -1 unknown), ``n`` ticks each; None when absent or not plausible."""
     try:
         doc = json.loads(path.read_text())
-        c, a = doc["in_force"], doc["feedback_arrival_ns"]
+        c, a, t, nw = (doc[k] for k in ("in_force", "feedback_arrival_ns", "estimate_tick_ns", "estimate_newest"))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    if not (isinstance(c, list) and isinstance(a, list) and len(c) <= n and len(a) <= n
-            and all(isinstance(v, int) and -1 <= v <= i for i, v in enumerate(c))
-            and all(isinstance(v, int) and v >= -1 for v in a)):
+    if not (all(isinstance(x, list) and len(x) <= n for x in (c, a, t, nw))
+            and all(isinstance(v, int) and -1 <= v <= i for x in (c, nw) for i, v in enumerate(x))
+            and all(isinstance(v, int) and v >= -1 for v in (*a, *t))):
         return None
-    return {"in_force": (c + [-1] * n)[:n], "arrival_ns": (a + [-1] * n)[:n]}
+    return {k: (v + [-1] * n)[:n] for k, v in (("in_force", c), ("arrival_ns", a), ("tick_ns", t), ("newest", nw))}
 
 
 def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float,
@@ -143,7 +144,8 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
     rz = realized or {}
     ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
                   tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
-                  in_force=rz.get("in_force") if cfg.profile == "two-way" else None, arrival_ns=rz.get("arrival_ns"))
+                  in_force=rz.get("in_force") if cfg.profile == "two-way" else None, arrival_ns=rz.get("arrival_ns"),
+                  tick_ns=rz.get("tick_ns"), newest=rz.get("newest"))
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
