@@ -44,6 +44,9 @@ def main(argv=None) -> int:
     p.add_argument("--duration-s", type=float, default=60.0)
     p.add_argument("--profile", choices=("paper", "two-way"), default="two-way", help="two-way (default): the shaper "
                    "impairs the commands too; paper: the feedback only")
+    p.add_argument("--users", default=None, help="identify the 1 kHz model on these users of the synthetic dataset "
+                   "only, e.g. BC (default: all; --quick's suite passes BC: at 1 kHz the identification is most of "
+                   "the stage's time)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.duration_s <= 0:
@@ -54,7 +57,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="tikf-khz-") as tmp:
         model = Path(tmp) / "model-1000hz.json"
         t = time.monotonic()
-        sysid = run_to_end([*TIKF, "sysid", "--rate-hz", str(RATE), "--families", "arx", "--out", str(model)])
+        users = ["--users", a.users] if a.users else []
+        sysid = run_to_end([*TIKF, "sysid", "--rate-hz", str(RATE), "--families", "arx", *users, "--out", str(model)])
         if sysid.returncode != 0:
             tail = (sysid.stderr.strip().splitlines() or ["(no output)"])[-1]
             print(f"khz: cannot identify the 1 kHz model (tikf sysid exited {sysid.returncode}): {tail}",
@@ -70,7 +74,8 @@ def main(argv=None) -> int:
         print("khz: the 1 kHz pipeline delivered too little to measure (run benchmarks/live.py --rate-hz 1000 "
               "--model M.json for its output)", file=sys.stderr)
         return 1
-    res["model"] = "tikf sysid --rate-hz 1000 --families arx (synthetic dataset)"
+    res["model"] = ("tikf sysid --rate-hz 1000 --families arx" + (f" --users {a.users}" if a.users else "")
+                    + " (synthetic dataset)")
     res["sysid_s"] = sysid_s
     res["targets"] = targets(res)
     if a.json:

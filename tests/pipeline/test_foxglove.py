@@ -418,3 +418,38 @@ def test_a_busy_foxglove_port_is_a_clear_error(router_ep, tmp_path):
     assert f"--foxglove 127.0.0.1:{port}: cannot serve Foxglove's WebSocket there" in p.stderr
     assert "Traceback" not in p.stderr and not (tmp_path / "r.mcap").exists()
     assert not (tmp_path / "r.mcap.partial").exists()
+
+
+def test_the_recorded_estimates_are_the_offline_replay_tick_for_tick(run):
+    """Every estimate the live estimator published (both instruments: position, orientation, jaw) equals, tick for
+    tick within 1e-9, the library's offline run on the loop as the monitor saw it realized (the demo's replay) —
+    all but at most 1 % of ticks, those where the monitor's clock cannot tell an out-of-order sample's tick."""
+    from tikf.data.source import select_trial
+    from tikf.evaluate import run_detail
+    from tikf.loop import run_seeds
+    from tikf.model import default_full
+    from tikf.network import Condition
+    from tikf.recording import read
+    from tikf_services.tools.demo import realized_of
+
+    off = run.doc["offline"]
+    assert off["links"].startswith("realized")
+    trial = select_trial(duration_s=10)
+    rz = realized_of(run.dir / "out" / "in-force.json", len(trial))
+    assert rz is not None
+    det = run_detail(default_full(), trial, Condition(delay_ms=7, jitter_ms=5, loss=0.2), run_seeds(0, 0, 0, 0),
+                     profile="two-way", tick_phase=off["tick_phase"], robot_phase=off["robot_phase"], arm="both",
+                     **{k: np.array(v) for k, v in rz.items()})
+    est = {m["step"]: m for topic, m, _, _ in read(run.rec) if topic == f"tikf/{SESSION}/estimate"
+           and not m["flags"] & wire.NO_DATA}
+    assert len(est) >= 0.95 * len(trial)
+    differ = set()
+    for k, m in est.items():
+        for side, ie in m["instruments"].items():
+            d = det[side]["tikf"]
+            q = np.asarray(ie["quat"])
+            if (np.abs(np.subtract(ie["pos"], d["pos"][k])).max() > 1e-9
+                    or min(np.abs(q - d["q"][k]).max(), np.abs(q + d["q"][k]).max()) > 1e-9
+                    or abs(ie["jaw"] - d["jaw"][k]) > 1e-9):
+                differ.add(k)
+    assert len(differ) <= 0.01 * len(est), sorted(differ)

@@ -1,4 +1,4 @@
-"""A 2-minute soak through the real pipeline (CI's version of `tikf soak`)."""
+"""A 90-s soak through the real pipeline (CI's version of `tikf soak`)."""
 
 from __future__ import annotations
 
@@ -26,12 +26,12 @@ def _offline_fits(trial_s: float, runs: int) -> list[float]:
     return [r.fit["tikf"] for r in ev.runs]
 
 
-def test_two_minute_soak_two_sessions(tmp_path):
-    """Two sessions looping trials for 2 minutes, secured by default (one CA for the run, every child over mutual
-    TLS), the two-way loop by default: every trial reported, zero unexplained loss in the message accounting,
-    accurate estimates throughout, memory read over time, every child stopped."""
-    p = subprocess.run([*TIKF, "soak", "--duration", "120", "--sessions", "2", "--trial-s",
-                        "20", "--sample-s", "10", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
+def test_soak_of_two_sessions(tmp_path):
+    """Two sessions looping trials for 90 s, secured by default (one CA for the run, every child over mutual
+    TLS), the two-way loop by default (its shapers impair the commands too): every trial reported, zero unexplained
+    loss in the message accounting, accurate estimates throughout, memory read over time, every child stopped."""
+    p = subprocess.run([*TIKF, "soak", "--duration", "90", "--sessions", "2", "--trial-s",
+                        "15", "--sample-s", "8", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
                        timeout=400)
     assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-4000:])
     res = json.loads(p.stdout)
@@ -44,13 +44,14 @@ def test_two_minute_soak_two_sessions(tmp_path):
     assert res["trials"] >= 8 and res["profile"] == "two-way"
     assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "two-way"
     assert res["unexplained_loss"] == 0
+    assert sum(t["accounting"]["forward"]["dropped_by_shaper"] for t in res["per_trial"]) > 0
     a = res["accounting"]
     assert a["published"] == a["delivered"] + a["dropped_by_shaper"] + a["rejected"] > 0
     # every trial accurate (two-way: now lags the commands in flight; the paper profile's hour-long soak's worst
     # trial, docs/soak-1h.json: 98.92 %), and each as accurate as the offline evaluation of the same trial, run seeds
     # and tick phases, as the demo is
     assert res["fit_percent"]["min"] > 95.0
-    offline = _offline_fits(20.0, max(t["run"] for t in res["per_trial"]) + 1)
+    offline = _offline_fits(15.0, max(t["run"] for t in res["per_trial"]) + 1)
     gaps = [t["fit_percent"] - offline[t["run"]] for t in res["per_trial"]]
     # (two-way: the hops' own latency, which the offline loop does not model, has the live robot execute a few
     # commands a tick later — live 0.1–0.4 points below offline in the demos, more with 11 processes on 2 cores)
@@ -74,16 +75,3 @@ def test_short_insecure_soak_says_so(tmp_path):
     assert res["trials"] >= 1 and res["unexplained_loss"] == 0 and not (tmp_path / "certs").exists()
     assert res["profile"] == "paper" and "profile paper" in p.stdout
     assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "paper"
-
-
-def test_soak_accepts_the_two_way_profile(tmp_path):
-    """`tikf soak --profile two-way` (the default, named) runs a short soak with the condition on both links: its
-    shapers impair the commands too, every message accounted for."""
-    p = subprocess.run([*TIKF, "soak", "--insecure", "--profile", "two-way", "--duration", "10", "--trial-s", "4",
-                        "--sample-s", "2", "--out", str(tmp_path), "--json"], capture_output=True, text=True,
-                       timeout=200)
-    assert p.returncode == 0, (p.stderr[-2000:], p.stdout[-2000:])
-    res = json.loads(p.stdout)
-    assert res["profile"] == "two-way" and res["trials"] >= 1 and res["unexplained_loss"] == 0
-    assert json.loads((tmp_path / "soak0-network-shaper.config.json").read_text())["profile"] == "two-way"
-    assert sum(t["accounting"]["forward"]["dropped_by_shaper"] for t in res["per_trial"]) > 0

@@ -395,7 +395,7 @@ def instrument_lines(side: str, live: dict, off: dict, filt: str) -> list[str]:
     return lines
 
 
-def agreement_line(ag: dict, what: str = "agreement") -> str:
+def agreement_line(ag: dict, what: str = "agreement", verdict: tuple[str, str] = ("OK", "FAIL")) -> str:
     """Every comparison of :func:`agreement` and the verdict."""
     parts = []
     for side, comps in ag["instruments"].items():
@@ -410,7 +410,7 @@ def agreement_line(ag: dict, what: str = "agreement") -> str:
         parts.append(f"{side} " + ", ".join(one))
     return (f"  {what} (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
             f"±{100 * ag['limit_relative']:g} % or ±{ag['limit_deg']:g}°): "
-            f"{'; '.join(parts) or 'no offline counterpart'} -> {'OK' if ag['ok'] else 'FAIL'}")
+            f"{'; '.join(parts) or 'no offline counterpart'} -> {verdict[0] if ag['ok'] else verdict[1]}")
 
 
 def print_summary(doc: dict, out: Path) -> None:
@@ -430,8 +430,9 @@ def print_summary(doc: dict, out: Path) -> None:
             print(line)
     print(agreement_line(doc["agreement"], "agreement with the run replayed offline"))
     if doc["offline"] is not doc["offline_drawn"] and doc.get("agreement_drawn"):
-        print(agreement_line(doc["agreement_drawn"], "beside the offline draws (informative: the hosts' latency "
-                                                      "tails move packets across ticks)"))
+        print(agreement_line(doc["agreement_drawn"], "beside the offline draws instead (informative: the hosts' "
+                                                      "latency tails move packets across ticks)",
+                             ("within those limits", "outside those limits")))
     print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
           f"{f(fb.get('jitter_ms'))} ms; commands: robot {f(report['loop']['ticks_behind']['mean'])} ticks behind on "
           f"average; sample publish → estimate received p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms")
