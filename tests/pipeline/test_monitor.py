@@ -611,17 +611,22 @@ def test_report_is_plain_json_even_without_data():
 
 
 def test_write_report_writes_both_files_atomically(tmp_path):
-    """write_report writes report.json/.md and report-<run> copies; a failing write keeps the old files whole
-    and leaves no temporary file behind."""
+    """write_report writes report.json/.md and report-<run> copies, the loop as realized into in-force.json beside
+    them (not into the report); a failing write keeps the old files whole and leaves no temporary file behind."""
     r = trial_core(offset=(0.003, 0.004, 0.0)).report()
     j, m = write_report(r, tmp_path / "out")
-    assert json.loads(j.read_text()) == r and "| 5.000 mm | 5.000 mm |" in m.read_text()
+    rest = {k: v for k, v in r.items() if k != "in_force"}
+    assert json.loads(j.read_text()) == rest and "| 5.000 mm | 5.000 mm |" in m.read_text()
+    side = json.loads((tmp_path / "out" / "in-force.json").read_text())
+    assert {k: side[k] for k in r["in_force"]} == r["in_force"] and side["run"] == 0
+    assert len(side["in_force"]) == len(side["feedback_arrival_ns"]) == len(side["estimate_newest"]) > 0
     assert (tmp_path / "out" / "report-0.json").is_file() and (tmp_path / "out" / "report-0.md").is_file()
     before = j.read_text()
     with pytest.raises(ValueError):
         write_report({**r, "accuracy": {**r["accuracy"], "rmse_mm": float("nan")}}, tmp_path / "out")
     assert j.read_text() == before
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report-0.json", "report-0.md", "report.json",
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["in-force-0.json", "in-force.json",
+                                                                    "report-0.json", "report-0.md", "report.json",
                                                                     "report.md"]
 
 
