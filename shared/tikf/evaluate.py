@@ -501,7 +501,7 @@ def run_detail(model, trial: Trial, condition: Condition, seeds: tuple[int, int]
     conds = [condition] + ([forward] if forward is not None else [])
     prepared, _H = prepare(model, [trial], conds, profile, arm, history)
     pr = prepared[0]
-    run = simulate(len(trial), pr.dt_ns, condition, seeds, profile, schedule, tick_phase, robot_phase, forward)
+    run = simulate(len(trial), pr.dt_ns, condition, seeds, profile, schedule, tick_phase, robot_phase, forward=forward)
     po = run_pose(pr.pose, trial.kin, run)["out"] if pr.pose is not None else None
     out = {"rate_hz": trial.rate_hz, "in_force": run.in_force}
     for i, ins in enumerate(pr.instruments):
