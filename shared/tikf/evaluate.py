@@ -23,6 +23,8 @@ import numpy as np
 from tikf import pose
 from tikf.data.trial import Trial
 from tikf.errors import ModelError
+from tikf.estimators import EstimatorError, check_series, offline_run, run_per_tick
+from tikf.estimators.builtin import BUILTINS, as_model
 from tikf.filters import Arrays, PoseArrays, run_loop, run_pose
 from tikf.filters import pose_kernels as PK
 from tikf.loop import PROFILES, run_seeds, simulate
@@ -47,6 +49,8 @@ POSE_ESTIMATES = {
             ("zoh", PK.O_JAW_ZOH, None, False), ("dr", PK.O_JAW_DR, None, False)),
 }
 SIDES = ("right", "left")  # the order instruments are reported in; the first one present leads the tables
+_BUILTINS = tuple(B() for B in BUILTINS)  # their run_offline keeps no state: one instance serves every run
+BUILTIN_ROWS = frozenset(NAMES)  # the built-ins' rows; any other row is a given estimator's
 
 
 @dataclass
@@ -64,6 +68,8 @@ class RunResult:
     forward_loss: float
     mean_age_steps: float
     replayed_steps: int
+    seconds: dict = field(default_factory=dict)  # per estimator, the wall time of its estimates of this run
+    ticks: int = 0
 
     @property
     def primary(self) -> str:
@@ -92,6 +98,7 @@ class Evaluation:
     seconds: float = 0.0
     history: int = 0
     sides: tuple[str, ...] = ()  # the instruments evaluated, leading one first
+    estimators: tuple = ()  # the given estimators (tikf.estimators.Spec), after the built-ins
     examples: dict = field(default_factory=dict)  # condition -> {"truth", "truth_commanded", name -> y} for figures
 
     def summary(self) -> list[dict]:
@@ -100,6 +107,21 @@ class Evaluation:
         ``ratios``: tikf's RMSE over zoh's and dr's; and ``instruments``: the same for every instrument and
         component (:func:`_component`)."""
         return [self._row(c, [r for r in self.runs if r.condition == c.name]) for c in self.conditions]
+
+    def compute(self) -> dict:
+        """Per estimator (built-ins, then the given ones): how its estimates were computed (``batch``:
+        ``run_offline`` over the whole trial; ``per-tick``) and their wall time per tick over every run (µs; the
+        built-ins' compiled batch kernels, a given estimator's own path)."""
+        out = {}
+        ticks = sum(r.ticks for r in self.runs)
+        given = {s.name: s for s in self.estimators}
+        for name in [b.name for b in _BUILTINS] + list(given):
+            secs = sum(r.seconds.get(name, 0.0) for r in self.runs)
+            spec = given.get(name)
+            path = "batch" if spec is None or callable(getattr(spec.cls, "run_offline", None)) else "per-tick"
+            out[name] = {"spec": spec.spec if spec else "built-in", "path": path, "seconds": round(secs, 4),
+                         "us_per_tick": round(1e6 * secs / ticks, 3) if ticks else None}
+        return out
 
     def _row(self, c: Condition, rs: list[RunResult]) -> dict:
         mean = lambda xs: float(np.mean(xs)) if rs else None  # noqa: E731
@@ -128,7 +150,7 @@ def _component(comp: str, per_run: list[dict]) -> dict:
         e = {"fit_pct": summarize(v["fit_pct"] for v in vals)} if comp == "position" else {}
         e[f"rmse_{unit}"] = float(np.mean([v[f"rmse_{unit}"] for v in vals]))
         e[f"max_{unit}"] = float(np.max([v[f"max_{unit}"] for v in vals]))
-        for m in ("coverage_2sigma", "nees"):
+        for m in ("coverage_2sigma", "nees", "no_estimate"):
             if m in vals[0]:
                 e[m] = float(np.mean([v[m] for v in vals]))
         out[f] = e
@@ -136,6 +158,13 @@ def _component(comp: str, per_run: list[dict]) -> dict:
     out["ratios"] = {"tikf_rmse_over_zoh": ratio("tikf", "zoh"), "tikf_rmse_over_dr": ratio("tikf", "dr")}
     if comp == "position":
         out["ratios"]["tikf_commanded_rmse_over_dr_commanded"] = ratio("tikf_commanded", "dr_commanded")
+    for f in [f for f in out if f not in BUILTIN_ROWS and f != "ratios"]:  # a given estimator's rows
+        if f.endswith("_commanded"):
+            if "dr_commanded" in out:
+                out["ratios"][f"{f}_rmse_over_dr_commanded"] = ratio(f, "dr_commanded")
+        else:
+            out["ratios"][f"{f}_rmse_over_zoh"] = ratio(f, "zoh")
+            out["ratios"][f"{f}_rmse_over_dr"] = ratio(f, "dr")
     return out
 
 
@@ -185,6 +214,7 @@ class _Prepared:
     pose: PoseArrays | None
     H: int
     dt_ns: int
+    model: object = None  # the trial's model, a tikf.model.Model (what every estimator is given)
 
 
 @dataclass(frozen=True)
@@ -199,70 +229,119 @@ class _Setup:
     robot_phase: float
     keep_example: str | None
     latency_ns: tuple[int, int] = (0, 0)
+    estimators: tuple = ()  # given estimators (tikf.estimators.Spec), run after the built-ins
 
 
-def _position_scores(ins: _Instrument, out: dict, now: np.ndarray, den_now: np.ndarray) -> tuple[dict, dict]:
-    """Every position estimate's fit %, RMSE and max (mm), and the spread's calibration; the estimates by name."""
+def _scored(name: str, est: dict, truth, truth_cmd, den, den_cmd) -> dict:
+    """One estimator's position rows (``name``, and ``name_commanded`` where it gives ``commanded``): fit %, RMSE and
+    max (mm), and where it gives a variance the ±2σ coverage and mean NEES (from tick 1: tick 0 is the start)."""
+    sc = {}
+    for key, var, row, t, d in (("now", "var", name, truth, den),
+                                ("commanded", "commanded_var", f"{name}_commanded", truth_cmd, den_cmd)):
+        if key not in est:
+            continue
+        y = est[key]
+        fit, rmse, mx = scores(t, d, y)
+        sc[row] = {"fit_pct": fit, "rmse_mm": rmse, "max_mm": mx}
+        if var in est:
+            sc[row]["coverage_2sigma"], sc[row]["nees"] = calibration(t[1:], y[1:], est[var][1:])
+        if "no_estimate" in est:
+            sc[row]["no_estimate"] = float(est["no_estimate"])
+    return sc
+
+
+def _position_scores(ins: _Instrument, ests: dict, now: np.ndarray, den_now: np.ndarray) -> tuple[dict, dict]:
+    """Every estimator's position rows (:func:`_scored`), in the estimators' order; the estimates by row name."""
     sc, ys = {}, {}
-    for name, est, key, commanded in ESTIMATES:
-        truth, den = (ins.Z, ins.den) if commanded else (now, den_now)
-        ys[name] = y = out[est][key]
-        fit, rmse, mx = scores(truth, den, y)
-        sc[name] = {"fit_pct": fit, "rmse_mm": rmse, "max_mm": mx}
-        if name in WITH_SPREAD:
-            sc[name]["coverage_2sigma"], sc[name]["nees"] = calibration(truth[1:], y[1:],
-                                                                         out[est][WITH_SPREAD[name]][1:])
+    for name, by_side in ests.items():
+        e = by_side[ins.side]
+        sc.update(_scored(name, e, now, ins.Z, den_now, ins.den))
+        ys[name] = e["now"]
+        if "commanded" in e:
+            ys[f"{name}_commanded"] = e["commanded"]
     return sc, ys
 
 
-def _pose_scores(comp: str, truth: np.ndarray, truth_cmd: np.ndarray, o: np.ndarray) -> dict:
+def _pose_scores(comp: str, side: str, truth: np.ndarray, truth_cmd: np.ndarray, ests: dict) -> dict:
     """Orientation (geodesic error, degrees; coverage per tangent axis, NEES with the 3×3 covariance) or jaw (degrees)
-    scores of every estimate in one instrument's pose outputs ``o`` (N × OUT)."""
+    scores of every estimator that gives them (``quat``/``quat_cov``, ``jaw``/``jaw_var``, and their ``commanded_``
+    forms)."""
     sc = {}
-    for name, off, cov, commanded in POSE_ESTIMATES[comp]:
-        t = truth_cmd if commanded else truth
-        if comp == "orientation":
-            q = o[:, off:off + 4]
-            rmse, mx = orientation_scores(t, q)
-            sc[name] = {"rmse_deg": rmse, "max_deg": mx}
-            if cov is not None:
-                C = o[1:, cov:cov + 9].reshape(-1, 3, 3)
-                sc[name]["coverage_2sigma"], sc[name]["nees"] = orientation_calibration(t[1:], q[1:], C)
-        else:
-            rmse, mx = scalar_scores(t, o[:, off], 180.0 / np.pi)
-            sc[name] = {"rmse_deg": rmse, "max_deg": mx}
-            if cov is not None:
-                sc[name]["coverage_2sigma"], sc[name]["nees"] = calibration(t[1:, None], o[1:, off, None],
-                                                                            o[1:, cov, None])
+    q, qv = ("quat", "quat_cov") if comp == "orientation" else ("jaw", "jaw_var")
+    for name, by_side in ests.items():
+        e = by_side[side]
+        for prefix, row, t in (("", name, truth), ("commanded_", f"{name}_commanded", truth_cmd)):
+            if prefix + q not in e:
+                continue
+            y, cov = e[prefix + q], e.get(prefix + qv)
+            if comp == "orientation":
+                rmse, mx = orientation_scores(t, y)
+                sc[row] = {"rmse_deg": rmse, "max_deg": mx}
+                if cov is not None:
+                    sc[row]["coverage_2sigma"], sc[row]["nees"] = orientation_calibration(t[1:], y[1:], cov[1:])
+            else:
+                rmse, mx = scalar_scores(t, y, 180.0 / np.pi)
+                sc[row] = {"rmse_deg": rmse, "max_deg": mx}
+                if cov is not None:
+                    sc[row]["coverage_2sigma"], sc[row]["nees"] = calibration(t[1:, None], y[1:, None],
+                                                                              cov[1:, None])
     return sc
+
+
+def _estimates(pr: _Prepared, run, seeds: tuple[int, int], su: _Setup) -> tuple[dict, dict]:
+    """Every estimator's estimates of one run through :mod:`tikf.estimators` — the built-ins' (and any given
+    estimator's) ``run_offline`` where it has one, else the per-tick path — and the seconds each took."""
+    orun = offline_run(pr.trial, run, pr.model, tuple(ins.side for ins in pr.instruments), pr.H, seeds[0], pr)
+    sides = orun.trial.sides
+    ests, secs = {}, {}
+    for est in _BUILTINS:
+        t0 = time.perf_counter()
+        ests[est.name] = est.run_offline(orun)
+        secs[est.name] = time.perf_counter() - t0
+    pose_sides = tuple(ins.side for ins in pr.instruments if ins.R is not None)
+    for spec in su.estimators:
+        t0 = time.perf_counter()
+        inst = spec.make()
+        batch = getattr(inst, "run_offline", None)
+        if callable(batch):
+            try:
+                got = batch(orun)
+            except EstimatorError:
+                raise
+            except Exception as e:  # noqa: BLE001 — an outside estimator's failure, named
+                raise EstimatorError(f"estimator {spec.spec}: run_offline() raised {type(e).__name__}: {e}") from None
+            ests[spec.name] = check_series(spec.spec, got, sides, orun.n)
+        else:
+            ests[spec.name] = run_per_tick(spec.spec, inst, orun, pose_sides)
+        secs[spec.name] = time.perf_counter() - t0
+    return ests, secs
 
 
 def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup,
          forward: Condition | None = None) -> tuple[RunResult, dict]:
     """One trial under one condition and seed pair: the loop once, every estimator of every instrument on its draws
-    (positions one instrument at a time, orientations and jaws together), every score. ``forward``: the command
-    link's own condition (two-way profile; default ``cond``)."""
+    (:func:`_estimates`), every score. ``forward``: the command link's own condition (two-way profile; default
+    ``cond``)."""
     N = len(pr.trial)
     run = simulate(N, pr.dt_ns, cond, seeds, su.profile, su.schedule, su.tick_phase, su.robot_phase, su.latency_ns,
                    forward)
-    pose_out = run_pose(pr.pose, pr.trial.kin, run)["out"] if pr.pose is not None else None
-    sc, example, lead = {}, {}, None
-    for i, ins in enumerate(pr.instruments):
-        out = run_loop(ins.ar, ins.raw, ins.Z, run, history=pr.H, rate_hz=pr.trial.rate_hz)
+    ests, secs = _estimates(pr, run, seeds, su)
+    sc, example = {}, {}
+    for ins in pr.instruments:
         now = run.truth_now(ins.Z)
         den_now = ins.den if su.profile == "paper" else np.linalg.norm(now - now.mean(axis=0), axis=0)
         sc[ins.side] = {"position": None}
-        sc[ins.side]["position"], ys = _position_scores(ins, out, now, den_now)
+        sc[ins.side]["position"], ys = _position_scores(ins, ests, now, den_now)
         if ins.R is not None:
-            sc[ins.side]["orientation"] = _pose_scores("orientation", ins.R[run.in_force], ins.R, pose_out[:, i])
+            sc[ins.side]["orientation"] = _pose_scores("orientation", ins.side, ins.R[run.in_force], ins.R, ests)
         if ins.jaw is not None:
-            sc[ins.side]["jaw"] = _pose_scores("jaw", ins.jaw[run.in_force], ins.jaw, pose_out[:, i])
-        if lead is None:
-            lead = out
+            sc[ins.side]["jaw"] = _pose_scores("jaw", ins.side, ins.jaw[run.in_force], ins.jaw, ests)
+        if not example:
             example = {"truth": now, "truth_commanded": ins.Z, "rate_hz": pr.trial.rate_hz,
-                       "tikf_sigma": np.sqrt(out["tikf"]["var"]), **ys}
+                       "tikf_sigma": np.sqrt(ests["tikf"][ins.side]["var"]), **ys}
+    lead = ests["tikf"][pr.instruments[0].side]
     res = RunResult(pr.trial.name, cond.name, seeds[0], sc, run.backward_lost, run.forward_lost,
-                    float(lead["tikf"]["age"].mean()), lead["tikf"]["counters"]["replayed"])
+                    float(lead["age"].mean()), lead["counters"]["replayed"], secs, N)
     return res, example
 
 
@@ -296,7 +375,8 @@ def _prepare(get_model, trials, conditions, history, profile, arm) -> tuple[list
         for mtm, _psm, rot, _jaw in maps:  # the master's rotation blocks must be rotations too
             if rot is not None:
                 pose.rotations(trial.kin, mtm, trial.name)
-        prepared.append(_Prepared(trial, tuple(instruments), pa if pa.any else None, H, int(round(1e9 * dt_s))))
+        prepared.append(_Prepared(trial, tuple(instruments), pa if pa.any else None, H, int(round(1e9 * dt_s)),
+                                  as_model(model)))
     return prepared, H
 
 
@@ -316,7 +396,7 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
              schedule: str = "packet", profile: str = "paper", history: int | None = None,
              progress: bool = False, keep_example: str | None = None, workers: int | None = None,
              tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
-             latency_ms: tuple[float, float] = (0.0, 0.0)) -> Evaluation:
+             latency_ms: tuple[float, float] = (0.0, 0.0), estimators: Sequence = ()) -> Evaluation:
     """Run every trial under every condition with ``n_seeds`` seeds.
 
     ``models`` is one model, or a function giving the model to use for a trial (leave-one-user-out): a
@@ -329,7 +409,8 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     instants, scored honestly; the paper's Algorithm 1 schedule is ``tick_phase`` ½ with the paper profile).
     ``workers``: threads running (trial, condition) blocks at once (default: the usable cores; the compiled
     filters release the GIL). Every run has its own seeds, so the runs, their order and every number are the same
-    for any ``workers``.
+    for any ``workers``. ``estimators``: given estimators (:func:`tikf.estimators.load`'s specs), scored beside the
+    built-ins on the same draws (a fresh instance per run).
     """
     workers = default_workers() if workers is None else int(workers)
     _check(schedule, profile, workers, tick_phase, robot_phase)
@@ -337,9 +418,9 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     t0 = time.perf_counter()
     conditions = list(conditions)
     su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example,
-                tuple(int(round(1e6 * max(0.0, float(x)))) for x in latency_ms))
+                tuple(int(round(1e6 * max(0.0, float(x)))) for x in latency_ms), tuple(estimators))
     ev = Evaluation(conditions, base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,
-                    tick_phase=tick_phase, robot_phase=robot_phase)
+                    tick_phase=tick_phase, robot_phase=robot_phase, estimators=tuple(estimators))
     prepared, ev.history = _prepare(get_model, trials, conditions, history, profile, arm)
     ev.sides = tuple(ins.side for ins in prepared[0].instruments) if prepared else ()
 
@@ -440,7 +521,7 @@ def evaluate_cell(models, trials: Sequence[Trial], condition: Condition, conditi
                   base_seed: int = 0, schedule: str = "packet", profile: str = "paper", history: int | None = None,
                   tick_phase: float = 0.0, robot_phase: float = 0.0, arm: str | None = None,
                   forward: Condition | None = None, workers: int = 1, prepared: list | None = None,
-                  keep_example: str | None = None) -> Evaluation:
+                  keep_example: str | None = None, estimators: Sequence = ()) -> Evaluation:
     """Every trial under one condition (``forward`` on the command link of the two-way profile, default the same),
     seeded as :func:`evaluate` seeds condition ``condition_index``: the run of trial ti and seed si from
     ``run_seeds(base_seed, condition_index, si, ti)``; the history ``history`` (default: what this cell's conditions
@@ -452,9 +533,11 @@ def evaluate_cell(models, trials: Sequence[Trial], condition: Condition, conditi
     if prepared is None:
         conds = [condition] + ([forward] if forward is not None else [])
         prepared, history = prepare(models, trials, conds, profile, arm, history)
-    su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example)
+    su = _Setup(base_seed, n_seeds, schedule, profile, tick_phase, robot_phase, keep_example,
+                estimators=tuple(estimators))
     ev = Evaluation([condition], base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,
-                    tick_phase=tick_phase, robot_phase=robot_phase, history=prepared[0].H if prepared else 0)
+                    tick_phase=tick_phase, robot_phase=robot_phase, history=prepared[0].H if prepared else 0,
+                    estimators=tuple(estimators))
     ev.sides = tuple(ins.side for ins in prepared[0].instruments) if prepared else ()
 
     def block(ti: int, _ci: int, tick=None) -> list[tuple[RunResult, dict | None]]:
@@ -480,7 +563,7 @@ def merge_cells(cells: Sequence[Evaluation], trials: Sequence[Trial]) -> Evaluat
     ev = Evaluation([c.conditions[0] for c in cells], base_seed=first.base_seed, n_seeds=first.n_seeds,
                     schedule=first.schedule, profile=first.profile, tick_phase=first.tick_phase,
                     robot_phase=first.robot_phase, history=first.history, sides=first.sides,
-                    seconds=sum(c.seconds for c in cells))
+                    seconds=sum(c.seconds for c in cells), estimators=first.estimators)
     n = first.n_seeds
     for ti in range(len(trials)):
         for c in cells:
