@@ -483,23 +483,26 @@ def _cell(row: dict, f: str, cov: bool = False) -> str:
 
 def format_table(ev: Evaluation, side: str | None = None) -> str:
     """The reproduce table of instrument ``side``'s position (default: the leading instrument): per condition the
-    paper's figure and, per estimate, fit % [95 % CI], RMSE and max error (mm), the 2σ coverage (%) of tikf, and
-    tikf's RMSE over zoh's and dr's."""
+    paper's figure and, per estimate, fit % [95 % CI], RMSE and max error (mm), the 2σ coverage (%) of tikf and of a
+    given estimator with a variance, and tikf's RMSE over zoh's and dr's; a given estimator's columns after the
+    built-ins', with its RMSE over zoh's and dr's."""
     w = max(9, *(len(c.name) for c in ev.conditions))
     cols = [("tikf (now)", "tikf", True), ("dr", "dr", False), ("zoh", "zoh", False), ("paper", "paper", False),
-            ("tikf commanded", "tikf_commanded", False)]
+            ("tikf commanded", "tikf_commanded", False)] + [(s.name, s.name, True) for s in ev.estimators]
     head = f"{'condition':<{w}} {'j ms':>6} {'d ms':>6} {'loss':>5} {'Tab.I':>6} | " + " | ".join(
         f"{t + ' fit % [95% CI] rmse max' + (' 2σ%' if cov else ''):>{43 if cov else 37}}" for t, _, cov in cols)
-    head += " | tikf/zoh tikf/dr"
+    head += " | tikf/zoh tikf/dr" + "".join(f" | {s.name}/zoh {s.name}/dr" for s in ev.estimators)
     lines = [head, "-" * len(head)]
     for full in ev.summary():
         row = {**full, **full["instruments"][side]["position"]} if side else full
         paper = f"{row['paper_table_pct']:.2f}" if row["paper_table_pct"] is not None else "-"
         r = row["ratios"]
         ratio = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+        given = "".join(f" | {ratio(r.get(f'{s.name}_rmse_over_zoh')):>{len(s.name) + 4}} "
+                        f"{ratio(r.get(f'{s.name}_rmse_over_dr')):>{len(s.name) + 3}}" for s in ev.estimators)
         lines.append(f"{row['condition']:<{w}} {row['jitter_ms']:6.1f} {row['delay_ms']:6.1f} {row['loss']:5.2f} "
                      f"{paper:>6} | " + " | ".join(_cell(row, f, cov) for _, f, cov in cols)
-                     + f" | {ratio(r['tikf_rmse_over_zoh']):>8} {ratio(r['tikf_rmse_over_dr']):>7}")
+                     + f" | {ratio(r['tikf_rmse_over_zoh']):>8} {ratio(r['tikf_rmse_over_dr']):>7}" + given)
     return "\n".join(lines)
 
 

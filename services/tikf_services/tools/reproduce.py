@@ -66,10 +66,19 @@ def _has_instrument(trials, side: str) -> bool:
     return any(np.ptp(t.get(f"psm_{side}.pos"), axis=0).max() > 0 for t in trials)
 
 
+def given_estimators(args) -> list:
+    """The ``--estimator`` classes, loaded and checked (:func:`tikf.estimators.load_all`): a one-line error naming
+    the one that cannot be used."""
+    from tikf.estimators import load_all
+
+    return load_all(getattr(args, "estimator", None) or ())
+
+
 def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
-              source: str, progress: bool = False, evaluation=None):
+              source: str, progress: bool = False, evaluation=None, estimators=()):
     """Evaluate (or take ``evaluation``, e.g. from a cluster), draw the two figures, write ``reproduce.json`` into
-    ``out_dir``; (its document, the evaluation)."""
+    ``out_dir``; (its document, the evaluation). ``estimators``: given ones (:func:`given_estimators`), scored
+    beside the built-ins."""
     from tikf.evaluate import evaluate
     from tikf.network import load_conditions
     from tikf.plots import plot_conditions, plot_example
@@ -79,7 +88,8 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     example = example_trial(trials)
     ev = evaluation or evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed,
                                 schedule=args.schedule, profile=profile, progress=progress, keep_example=example,
-                                tick_phase=args.tick_phase, robot_phase=args.robot_phase, arm=args.arm)
+                                tick_phase=args.tick_phase, robot_phase=args.robot_phase, arm=args.arm,
+                                estimators=estimators)
     fig, fig_conditions = out_dir / "reproduce.png", out_dir / "conditions.png"
     shown = plot_example(ev, fig)
     plot_conditions(ev, fig_conditions)
@@ -90,6 +100,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
            "data": {"source": source, "task": trials[0].task, "arm": args.arm, "instruments": list(ev.sides),
                     "rate_hz": trials[0].rate_hz, "trials": [t.name for t in trials]},
            "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
+           "estimators": ev.compute(),
            "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
            "conditions": ev.summary()}
     write_text_atomic(out_dir / "reproduce.json", json.dumps(doc, indent=1) + "\n")
@@ -135,6 +146,7 @@ def example_trial(trials) -> str:
 def _cell(shared, profile: str, conditions: str, ci: int):
     """One condition of one reproduce run, as :func:`tikf.evaluate.evaluate` computes it (its index, the history
     of the whole condition set): for a cluster."""
+    from tikf.estimators import load_all
     from tikf.evaluate import cell_history, evaluate_cell
     from tikf.network import load_conditions
     from tikf.sweep import one_blas_thread
@@ -145,7 +157,8 @@ def _cell(shared, profile: str, conditions: str, ci: int):
     with one_blas_thread():
         return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
                              schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
-                             robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials))
+                             robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials),
+                             estimators=load_all(a["estimator"]))
 
 
 def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> dict:
@@ -156,6 +169,7 @@ def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> di
     from tikf.network import load_conditions
 
     a = {k: getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase", "arm")}
+    a["estimator"] = list(getattr(args, "estimator", None) or ())
     items, got = [], {}
     for profile, conditions in runs:
         for ci in range(len(load_conditions(conditions))):
@@ -173,11 +187,12 @@ def cmd_reproduce(args) -> int:
     ensure_dir(args.out, "--out")  # before the work
     if args.bag:
         ensure_parent(args.bag, "--bag")
+    estimators = given_estimators(args)  # before the work too: a class that cannot be used is named at once
     trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     source = args.data or f"synthetic(seed={args.data_seed})"
     doc, ev = reproduce(trials, models, info, args.conditions, args.profile, args, Path(args.out), source,
-                        progress=not args.json and sys.stderr.isatty())
+                        progress=not args.json and sys.stderr.isatty(), estimators=estimators)
     if args.bag:
         doc["bag"] = write_bag(trials, models, args, doc)
     if args.json:
@@ -199,6 +214,9 @@ def cmd_reproduce(args) -> int:
         if table:
             print(f"\nPSM {side}: orientation and jaw, degrees (paper is a position filter)")
             print(table)
+    for name, c in doc["estimators"].items():
+        if c["spec"] != "built-in":
+            print(f"estimator {name} ({c['spec']}, {c['path']}): {c['us_per_tick']:.1f} µs per tick")
     print(f"{len(ev.runs)} runs in {ev.seconds:.1f} s; figures {doc['figure']} (condition {doc['figure_condition']}), "
           f"{doc['figure_conditions']}; JSON {Path(args.out) / 'reproduce.json'}")
     return 0
@@ -212,8 +230,10 @@ def summary_table(doc: dict, side: str | None = None) -> str:
     """One markdown table of a reproduce document's position of instrument ``side`` (default: the leading one): per
     condition tikf now (fit %, RMSE / max mm, ±2σ coverage), dr, zoh and paper (fit %, RMSE mm), tikf commanded (fit %,
     RMSE mm), and tikf's RMSE over zoh's and dr's."""
+    given = _given(doc)
     head = ("| jitter ms | delay ms | loss | `tikf` now fit % | RMSE / max mm | ±2σ % | `dr` fit % / RMSE | "
-            "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |")
+            "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |"
+            + "".join(f" `{g}` fit % / RMSE | ±2σ % | {g}/zoh | {g}/dr |" for g in given))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for c in doc["conditions"]:
         r = _part(c, side, "position")
@@ -225,8 +245,16 @@ def summary_table(doc: dict, side: str | None = None) -> str:
         lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | {t['fit_pct']['mean']:.2f} | "
                      f"{t['rmse_mm']:.2f} / {t['max_mm']:.1f} | {_pct(t.get('coverage_2sigma'))} | {cell('dr')} | "
                      f"{cell('zoh')} | {cell('paper')} | {cell('tikf_commanded')} | "
-                     f"{_rat(ratio['tikf_rmse_over_zoh'])} | {_rat(ratio['tikf_rmse_over_dr'])} |")
+                     f"{_rat(ratio['tikf_rmse_over_zoh'])} | {_rat(ratio['tikf_rmse_over_dr'])} |"
+                     + "".join(f" {cell(g)} | {_pct(r[g].get('coverage_2sigma'))} | "
+                               f"{_rat(ratio.get(f'{g}_rmse_over_zoh'))} | {_rat(ratio.get(f'{g}_rmse_over_dr'))} |"
+                               for g in given))
     return "\n".join(lines)
+
+
+def _given(doc: dict) -> list[str]:
+    """The given estimators' names in a reproduce document (none in a document from before them)."""
+    return [n for n, c in doc.get("estimators", {}).items() if c.get("spec") != "built-in"]
 
 
 def pose_table(doc: dict, side: str) -> str | None:
@@ -236,9 +264,11 @@ def pose_table(doc: dict, side: str) -> str | None:
     comps = [k for k in ("orientation", "jaw") if k in doc["conditions"][0].get("instruments", {}).get(side, {})]
     if not comps:
         return None
+    c0 = doc["conditions"][0]["instruments"][side]
+    given = {k: [g for g in _given(doc) if g in c0[k]] for k in comps}
     head = "| jitter ms | delay ms | loss | " + " | ".join(
         f"{k} `tikf` now RMSE / max ° | ±2σ % | `dr` ° | `zoh` ° | `tikf` commanded ° | tikf/zoh | tikf/dr"
-        for k in comps) + " |"
+        + "".join(f" | `{g}` ° | ±2σ % | {g}/zoh" for g in given[k]) for k in comps) + " |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for c in doc["conditions"]:
         cells = []
@@ -248,7 +278,9 @@ def pose_table(doc: dict, side: str) -> str | None:
             cells.append(f"{t['rmse_deg']:.2f} / {t['max_deg']:.1f} | {_pct(t.get('coverage_2sigma'))} | "
                          f"{r['dr']['rmse_deg']:.2f} | {r['zoh']['rmse_deg']:.2f} | "
                          f"{r['tikf_commanded']['rmse_deg']:.2f} | {_rat(r['ratios']['tikf_rmse_over_zoh'])} | "
-                         f"{_rat(r['ratios']['tikf_rmse_over_dr'])}")
+                         f"{_rat(r['ratios']['tikf_rmse_over_dr'])}"
+                         + "".join(f" | {r[g]['rmse_deg']:.2f} | {_pct(r[g].get('coverage_2sigma'))} | "
+                                   f"{_rat(r['ratios'].get(f'{g}_rmse_over_zoh'))}" for g in given[k]))
         lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -337,6 +369,7 @@ def _results(args, out: Path, client) -> tuple[list, list]:
         if not res.trials:
             raise TikfError(f"--data {args.data}: no usable {task} trials")
         models = info = None
+        estimators = given_estimators(args)
         runs = [(p, c) for p in args.profiles.split(",") for c in args.conditions.split(",")]
         todo = [(p, c) for p, c in runs if not (args.reuse and _reused(out / task / f"{p}-{c}", args))]
         if todo:
@@ -347,7 +380,7 @@ def _results(args, out: Path, client) -> tuple[list, list]:
             doc = _reused(where, args) if args.reuse else None
             if doc is None:
                 doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data,
-                                   evaluation=done.get((profile, conditions)))
+                                   evaluation=done.get((profile, conditions)), estimators=estimators)
             docs.append(doc)
             parts.append(f"\n## {task}, {profile} profile, {conditions} ({len(res.trials)} trials, "
                          f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
@@ -369,6 +402,7 @@ def _reused(where: Path, args) -> dict | None:
     except (OSError, ValueError):
         return None
     same = all(doc.get(k) == getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase"))
+    same = same and _given(doc) == [s.name for s in given_estimators(args)]
     return doc if same and doc.get("model", {}).get("family") == args.family and \
         doc.get("data", {}).get("arm") == args.arm else None
 
@@ -388,6 +422,12 @@ def _evaluation_flags(r: argparse.ArgumentParser) -> None:
                    "each period (≤ --tick-phase)")
 
 
+def _estimator_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", action="append", metavar="MODULE:CLASS", default=None,
+                   help="also score this estimator (a tikf.estimators class: module:Class or path/to/file.py:Class; "
+                   "repeatable) beside the built-ins, on the same draws")
+
+
 def add_reproduce_commands(sub) -> None:
     """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
@@ -403,6 +443,7 @@ def add_reproduce_commands(sub) -> None:
     _evaluation_flags(r)
     r.add_argument("--out", default=DEFAULT_OUT, help="folder for the figure and JSON")
     r.add_argument("--json", action="store_true", help="print one JSON document")
+    _estimator_flag(r)
     r.add_argument("--bag", metavar="FILE.mcap", default=None, help="also write one trial × condition × seed's truth "
                    "and estimates as a ROS 2 bag (ROS tools and Foxglove replay it)")
     r.add_argument("--bag-trial", metavar="NAME", default=None, help="--bag's trial (default: the figures' trial, "
@@ -426,6 +467,7 @@ def add_reproduce_commands(sub) -> None:
     add_bag_flags(s)
     s.add_argument("--cluster", metavar="ADDRESS", default=None, help="run every condition of every run on Dask: "
                    "local:N (N worker processes here) or a scheduler, tcp://HOST:8786 (the same numbers)")
+    _estimator_flag(s)
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
     s.set_defaults(func=cmd_results)
