@@ -53,8 +53,9 @@ BAD = {
     "method": ("class E:\n    def start(self, trial, model): pass\n    def tick(self, k): return None\n",
                "E lacks the methods on_command, on_sample", ""),
     "raises": ("{base}\n    def tick(self, k):\n        if k == 5:\n"
-               "            raise ValueError('matrix is singular')\n        return {{s: {{'now': [0, 0, 0]}} for s in self.sides}}\n", "tick() raised ValueError: "
-               "matrix is singular", ""),
+               "            raise ValueError('matrix is singular')\n"
+               "        return {{s: {{'now': [0, 0, 0]}} for s in self.sides}}\n",
+               "tick() raised ValueError: matrix is singular", ""),
     "shape": ("{base}\n    def tick(self, k):\n        return {{s: {{'now': [0, 0]}} for s in self.sides}}\n",
               "tick 0, right: now has shape (2,), expected (3,)", ""),
     "nan": ("{base}\n    def tick(self, k):\n        return {{s: {{'now': [0, 0, float('nan') if k > 3 else 0]}} "
