@@ -16,7 +16,7 @@ from typing import Annotated, ClassVar, Literal
 import msgpack
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-VERSION = 3
+VERSION = 4
 PREFIX = "tikf"
 
 # streams under tikf/<session>/ — the two-way loop: surgeon side (console, estimator), patient side (robot)
@@ -26,6 +26,7 @@ PSM_RAW = "psm/raw"  # patient-robot → network-shaper (backward link): PSM sam
 PSM_NET = "psm/net"  # network-shaper → patient-estimator, monitor: the PSM samples after the backward link
 TRUTH = "truth"  # patient-robot → monitor only (outside the shaped path): where the instrument actually is
 ESTIMATE = "estimate"  # patient-estimator → monitor: now, commanded, and the baselines beside them
+GIVEN_ESTIMATE = "estimate/given"  # patient-estimator → monitor: a given estimator's (--estimator module:Class)
 CONTROL = "control"  # surgeon-console → everyone: trial start / end
 STATS = "stats"  # every service: tikf/<session>/stats/<service>
 SHAPER_SET = "shaper/set"  # the operator → network-shaper: a new condition of a link at run time
@@ -68,7 +69,7 @@ Session = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
     STREAM: ClassVar[str] = ""
-    v: Literal[3] = VERSION
+    v: Literal[4] = VERSION
     session: Session
 
 
@@ -178,6 +179,51 @@ class Estimate(_Msg):
     trial: str = ""
 
 
+FAILED = 4  # GivenEstimate.flags bit: the estimator raised or gave a wrong shape or NaN: the newest sample shown
+OVER_BUDGET = 8  # GivenEstimate.flags bit: the estimator took longer than its tick budget
+NO_ESTIMATE = 16  # GivenEstimate.flags bit: the estimator gave none (None): the newest sample shown
+Name = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")]
+
+
+class GivenInstrumentEstimate(BaseModel):
+    """One instrument's estimate by a given estimator (:mod:`tikf.estimators`): ``pos`` (now, m) and what else it
+    gives — ``var`` (m² per axis), ``commanded_pos``/``commanded_var``, ``quat`` (unit, w, x, y, z)/``quat_cov``
+    (3×3, rad², row-major), ``commanded_quat``/``commanded_quat_cov``, ``jaw``/``jaw_var`` (rad / rad²),
+    ``commanded_jaw``/``commanded_jaw_var``; None where it gives none."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    pos: Pos
+    var: Pos | None = None
+    commanded_pos: Pos | None = None
+    commanded_var: Pos | None = None
+    quat: Quat | None = None
+    quat_cov: Cov3 | None = None
+    commanded_quat: Quat | None = None
+    commanded_quat_cov: Cov3 | None = None
+    jaw: Finite | None = None
+    jaw_var: Finite | None = None
+    commanded_jaw: Finite | None = None
+    commanded_jaw_var: Finite | None = None
+
+
+class GivenEstimate(_Msg):
+    """A given estimator's output for tick ``step``, published after the built-in :class:`Estimate` of that tick:
+    ``estimator`` its name, ``instruments`` by side; ``flags`` STALE (1) with FAILED (4: it raised or gave a wrong
+    shape or NaN) or NO_ESTIMATE (16: it gave none) — the newest sample shown —, OVER_BUDGET (8: its compute beyond
+    the tick budget); ``compute_ns`` its own CPU time this tick."""
+
+    STREAM: ClassVar[str] = GIVEN_ESTIMATE
+    seq: SeqNo
+    step: SeqNo
+    sample_time_ns: SampleTime
+    publish_time_ns: WallTime
+    estimator: Name
+    instruments: dict[Literal["right", "left"], GivenInstrumentEstimate] = Field(min_length=1, max_length=2)
+    flags: int = Field(0, ge=0)
+    compute_ns: int = Field(0, ge=0, le=10**12)
+    trial: str = ""
+
+
 class TrialControl(_Msg):
     """Trial start / end, with what a receiver needs to follow it."""
 
@@ -231,10 +277,10 @@ class ShaperSet(_Msg):
     publish_time_ns: WallTime
 
 
-MESSAGES = (MtmSample, PsmSample, Truth, Estimate, TrialControl, ServiceStats, ShaperSet)
+MESSAGES = (MtmSample, PsmSample, Truth, Estimate, GivenEstimate, TrialControl, ServiceStats, ShaperSet)
 # the message type of each stream (the shaper forwards samples unchanged: */net carry the */raw types)
 BY_STREAM = {MTM_RAW: MtmSample, MTM_NET: MtmSample, PSM_RAW: PsmSample, PSM_NET: PsmSample, TRUTH: Truth,
-             ESTIMATE: Estimate, CONTROL: TrialControl, SHAPER_SET: ShaperSet}
+             ESTIMATE: Estimate, GIVEN_ESTIMATE: GivenEstimate, CONTROL: TrialControl, SHAPER_SET: ShaperSet}
 MEDIA_TYPE = "application/msgpack"
 
 

@@ -28,6 +28,10 @@ GOOD = {
                      psm_commanded=[0.2] * 38),
     wire.Estimate: dict(session="s1", seq=1, step=3, sample_time_ns=100, publish_time_ns=NOW, filter="tikf",
                         instruments={"right": RIGHT, "left": LEFT}, age_ms=33.3, flags=wire.STALE),
+    wire.GivenEstimate: dict(session="s1", seq=1, step=3, sample_time_ns=100, publish_time_ns=NOW, estimator="cv",
+                             instruments={"right": {"pos": [0.1, 0.2, 0.3], "var": [1e-9] * 3, "quat": Q},
+                                          "left": {"pos": [0.0] * 3}}, flags=wire.STALE | wire.FAILED,
+                             compute_ns=1234),
     wire.TrialControl: dict(session="s1", event="start", trial="Synthetic_S001", rate_hz=30.0, n_samples=10,
                             start_time_ns=NOW, publish_time_ns=NOW, initial_mtm=[0.0] * 38, initial_psm=[0.0] * 38),
     wire.ServiceStats: dict(session="s1", service="monitor", pid=12, publish_time_ns=NOW, counters={"a": 1},
@@ -138,3 +142,16 @@ def test_estimates_carry_one_or_both_instruments_and_trials_name_them():
     with pytest.raises(wire.WireError) as err:
         wire.decode(wire.TrialControl, msgpack.packb({**doc, "arm": "middle"}), "s1")
     assert err.value.reason == "schema"
+
+
+def test_a_given_estimate_names_its_estimator_and_refuses_a_bad_name_or_quaternion():
+    """A GivenEstimate's estimator is a name (letters, digits, _), its quaternion a unit one (reason ``rotation``)."""
+    good = GOOD[wire.GivenEstimate]
+    assert wire.decode(wire.GivenEstimate, wire.encode(wire.GivenEstimate(**good))).estimator == "cv"
+    for bad, reason in (({**good, "estimator": "a b"}, "schema"),
+                        ({**good, "instruments": {"right": {"pos": [0.0] * 3, "quat": [1.0, 1.0, 0.0, 0.0]}}},
+                         "rotation")):
+        doc = {"v": wire.VERSION, **bad}
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(wire.GivenEstimate, msgpack.packb(doc))
+        assert e.value.reason == reason

@@ -40,6 +40,13 @@ class EstimatorConfig(WindowConfig):
     batch_ms: float | None = Field(None, ge=0, le=10, description="run the ticks that fall due within this window "
                                    "together and put their estimates in one burst (default: 0 for one session, "
                                    "1 for several — a lone put wakes Zenoh's sender, one in a burst is far cheaper)")
+    estimator: list[str] = Field([], description="also run these estimators (tikf.estimators classes: module:Class "
+                                 "or path/to/file.py:Class), fed what the built-in one is, and publish their "
+                                 "estimates on estimate/given after the built-in's")
+    estimator_budget_ms: float | None = Field(None, gt=0, le=60_000, description="a given estimator's compute (CPU) "
+                                              "per tick beyond this is counted over budget (default: one period)")
+    record_given: str | None = Field(None, description="write what each given estimator was fed and what was "
+                                     "published, per trial, as JSON lines into this folder (to replay it offline)")
 
 
 # counter names by kind: made once, not per message
@@ -86,10 +93,13 @@ class EstimatorCore:
     """The estimator without Zenoh: feed it decoded messages and call :meth:`tick`, both from the loop's thread.
     ``model``: every instrument it can estimate (:class:`tikf.model.Model`); a trial's ``arm`` picks them."""
 
-    def __init__(self, cfg: EstimatorConfig, model: Model, counters):
+    def __init__(self, cfg: EstimatorConfig, model: Model, counters, given_specs=()):
         self.cfg = cfg
         self.model = model
         self.counters = counters
+        self.given_specs = tuple(given_specs)  # tikf.estimators.Spec of each --estimator
+        self.given: list = []  # their Given objects for the current trial
+        self.fed: list = []  # the rows the last tick's Arrivals held (for the given estimators)
         self.trial: wire.TrialControl | None = None
         self.pending: wire.TrialControl | None = None
         self.instruments: list[Instrument] = []
@@ -193,6 +203,33 @@ class EstimatorCore:
         self.done = False
         self.arrivals.clear()
         self.last_mtm = None
+        self._begin_given(msg, sides, H)
+
+    def _begin_given(self, msg: wire.TrialControl, sides, H: int) -> None:
+        """Each given estimator for this trial (from its start only: joined mid-trial, they sit it out, counted)."""
+        from tikf_services.patient_estimator.given import Given
+
+        self.close_given()
+        if not self.given_specs:
+            return
+        if self.first_step != 0:
+            self.counters.inc("given_not_started_mid_trial", len(self.given_specs))
+            return
+        budget = int(1e6 * self.cfg.estimator_budget_ms) if self.cfg.estimator_budget_ms else int(1e9 / msg.rate_hz)
+        pose_sides = tuple(s for s in sides if self.model.instruments[s].orientation is not None)
+        self.given = [Given(spec, msg, self.model, sides, pose_sides, H, self.counters, budget, self.cfg.record_given)
+                      for spec in self.given_specs]
+
+    def close_given(self) -> None:
+        for g in self.given:
+            g.close()
+        self.given = []
+
+    def tick_given(self, k: int) -> list[tuple]:
+        """Every given estimator's tick ``k`` on what the built-in one was fed (:meth:`tick`): (name, per side its
+        fields, flags, compute ns) each."""
+        fed, self.fed = self.fed, []
+        return [(g.name, *g.tick(k, fed)) for g in self.given]
 
     def _start(self, step: int, mtm_row: np.ndarray, psm_row: np.ndarray) -> None:
         """Every estimator from these 38-value rows at ``step`` (the pose estimator first: a ValueError when a
@@ -254,6 +291,8 @@ class EstimatorCore:
             out, age = ins.filter.advance_loop(max(k, ins.filter.k), arr, b, k)
             outs.append((out, b.zoh, b.dr))
         pose = self.pose.advance(k, arr) if self.pose is not None else None
+        if self.given:
+            self.fed = arr.added()
         arr.clear()
         return outs, pose, age, time.thread_time_ns() - t
 
@@ -292,8 +331,8 @@ class Lane:
     """One session served by the estimator: its core, its Service (stats, liveliness), its publisher and the
     schedule of its current trial (tick k at start + (k + phase)·dt estimates tick k)."""
 
-    def __init__(self, cfg: EstimatorConfig, svc: Service, core: EstimatorCore, pub):
-        self.cfg, self.svc, self.core, self.pub = cfg, svc, core, pub
+    def __init__(self, cfg: EstimatorConfig, svc: Service, core: EstimatorCore, pub, pub_given=None):
+        self.cfg, self.svc, self.core, self.pub, self.pub_given = cfg, svc, core, pub, pub_given
         self.trial: wire.TrialControl | None = None
         self.counter = iter(range(2**62))
 
@@ -366,29 +405,53 @@ class Lane:
             outbox.append((self.pub, payload))
         if payload is not None:
             svc.counters.inc("published")
+        if core.given and core.started:
+            self._publish_given(outbox)
         if late > 1_000_000:
             svc.counters.inc("late")
         if flags & wire.STALE:
             svc.counters.inc("stale_ticks")
         if svc.stats_due():
-            svc.gauges["age_ms"] = age_ms
-            svc.gauges["compute_us"] = compute / 1e3
-            for ins in core.instruments:
-                for name, v in ins.filter.counters().items():
-                    svc.gauges[f"filter_{ins.side}_{name}"] = float(v)
-            if core.pose is not None:
-                core.count_refused()
-                for name, v in core.pose.counters().items():
-                    if name != "rejected_rotation":  # a counter (above), not a gauge
-                        svc.gauges[f"pose_{name}"] = float(v)
+            self._gauges(age_ms, compute)
         svc.maybe_publish_stats()
         self.k += 1
         if self.k >= trial.n_samples:
             return self.finish()
         return self.t0 + self.k * self.period_ns
 
+    def _gauges(self, age_ms: float, compute: int) -> None:
+        svc, core = self.svc, self.core
+        svc.gauges["age_ms"] = age_ms
+        svc.gauges["compute_us"] = compute / 1e3
+        for ins in core.instruments:
+            for name, v in ins.filter.counters().items():
+                svc.gauges[f"filter_{ins.side}_{name}"] = float(v)
+        if core.pose is not None:
+            core.count_refused()
+            for name, v in core.pose.counters().items():
+                if name != "rejected_rotation":  # a counter (above), not a gauge
+                    svc.gauges[f"pose_{name}"] = float(v)
+
+    def _publish_given(self, outbox: list | None) -> None:
+        """The given estimators' tick, after the built-in estimate is out (their compute does not delay it)."""
+        k, core = self.k, self.core
+        for name, fields, flags, compute in core.tick_given(k):
+            payload = wire.encode_fields(wire.GivenEstimate, self.cfg.session, seq=k, step=k,
+                                         sample_time_ns=k * self.period_ns, publish_time_ns=time.time_ns(),
+                                         estimator=name, instruments=fields, flags=flags, compute_ns=compute,
+                                         trial=self.trial.trial)
+            if self.pub_given is None:
+                continue
+            if outbox is None:
+                self.pub_given.put(payload)
+            else:
+                outbox.append((self.pub_given, payload))
+            self.svc.counters.inc(f"given_published_{name}")
+            self.svc.gauges[f"given_compute_us_{name}"] = compute / 1e3
+
     def finish(self) -> None:
         trial = self.trial
+        self.core.close_given()
         self.core.done = True  # what arrives from now on is only counted
         self.core.count_refused()
         self.svc.maybe_publish_stats(force=True)

@@ -20,6 +20,7 @@ from collections import deque
 
 import zenoh
 
+from tikf.estimators import load_all
 from tikf.filters import warm_up
 from tikf.model import load_full
 from tikf_services import wire
@@ -38,7 +39,7 @@ STREAMS = ((wire.MTM_RAW, wire.MtmSample, MASTER), (wire.PSM_NET, wire.PsmSample
 class Estimator:
     """The lanes of one process and their one schedule (a heap of due ticks on the monotonic clock)."""
 
-    def __init__(self, cfg: EstimatorConfig, model, zs, stop: Stopper):
+    def __init__(self, cfg: EstimatorConfig, model, zs, stop: Stopper, given_specs=()):
         self.cfg, self.stop = cfg, stop
         names = cfg.sessions or [cfg.session]
         self.lanes: list[Lane] = []
@@ -46,12 +47,14 @@ class Estimator:
             scfg = cfg.model_copy(update={"session": name, "sessions": []})
             svc = Service("patient-estimator", scfg, stop, session=zs, max_clock_offset_ms=cfg.max_clock_offset_ms,
                           stats_offset_s=cfg.stats_period_s * j / len(names), ready=False)
-            core = EstimatorCore(scfg, model, svc.counters)
+            core = EstimatorCore(scfg, model, svc.counters, given_specs)
             # not express: an express put flushes on its own and costs more; on loopback both arrive as soon
             # (put costs: benchmarks/micro.py; throughput and latency: benchmarks/sessions.py, live.py)
             pub = svc.publisher(wire.ESTIMATE, congestion_control=zenoh.CongestionControl.DROP,
                                        priority=zenoh.Priority.REAL_TIME, express=False)
-            self.lanes.append(Lane(scfg, svc, core, pub))
+            given = svc.publisher(wire.GIVEN_ESTIMATE, congestion_control=zenoh.CongestionControl.DROP,
+                                  express=False) if given_specs else None
+            self.lanes.append(Lane(scfg, svc, core, pub, given))
         self.index = {lane.cfg.session: i for i, lane in enumerate(self.lanes)}
         self.single = len(self.lanes) == 1
         self.subs = [(zs.declare_subscriber(wire.key(names[0] if self.single else "*", stream),
@@ -148,6 +151,7 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
     so no thread ever waits for the interpreter lock (with hundreds of sessions, callbacks spent most of the
     time handing the lock around). Several sessions share one wildcard subscription per stream."""
     model = load_full(cfg.model)
+    given = load_all(cfg.estimator)  # a class that cannot be used: one line naming it, before anything starts
     t0 = time.perf_counter()
     log.info("patient-estimator: %s (filter %s; from numba's cache after the first run)", COMPILING, cfg.filter)
     warm_up(cfg.filter, model)  # before the first trial (and the liveliness token), not during its first tick
@@ -156,14 +160,15 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
     zs = session if session is not None else open_session(cfg, stop)
     est = None
     try:
-        est = Estimator(cfg, model, zs, stop)
+        est = Estimator(cfg, model, zs, stop, given)
         sched = set_realtime(cfg.rt_priority)  # this thread only: the Zenoh threads exist already
         gc.freeze()  # what exists now (modules, lanes, models) lives on: keep it out of every collection
         what = "; ".join(f"{s}: position {i.position.family} ({i.position.n_states} states), orientation "
                          f"{i.orientation.family if i.orientation else 'none'}, jaw {i.jaw.family if i.jaw else 'none'}"
                          for s, i in ((s, model.instruments[s]) for s in model.sides))
-        log.info("patient-estimator (surgeon side): %d session(s), filter %s, model %s (%s), watchdog %g ms, %s",
-                 len(est.lanes), cfg.filter, cfg.model or "built-in", what, cfg.watchdog_ms, sched)
+        log.info("patient-estimator (surgeon side): %d session(s), filter %s, model %s (%s), watchdog %g ms, %s%s",
+                 len(est.lanes), cfg.filter, cfg.model or "built-in", what, cfg.watchdog_ms, sched,
+                 "".join(f"; given estimator {g.name} ({g.spec})" for g in given))
         est.loop()
         return 0
     finally:

@@ -20,14 +20,14 @@ EXTRA_SERVICES = ("intruder",)  # a CA-signed name the ACL does not know (for te
 # monitor). operator: a person changing a link's condition at run time (shaper/set). The monitor reads what it scores
 # and, to record a session whole, both ends of each link.
 TABLE_TEXT = """
-role               mtm/raw  psm/raw  mtm/net  psm/net  truth  estimate  control  shaper/set  stats/*   alive/*
-surgeon-console    put      -        -        -        -      -         put      -           put       put+read
-patient-robot      -        put      read     -        put    -         read     -           put       put+read
-network-shaper     read     read     put      put      -      -         read     read        put       put+read
-patient-estimator  read     -        -        read     -      put       read     -           put       put+read
-monitor            read     read     read     read     read   read      read     read        put+read  put+read
-operator           -        -        -        -        -      -         -        put         -         read
-router             -        -        -        -        -      -         -        -           put       put+read
+role              mtm/raw psm/raw mtm/net psm/net truth estimate estimate/given control shaper/set stats/*  alive/*
+surgeon-console   put     -       -       -       -     -        -              put     -          put      put+read
+patient-robot     -       put     read    -       put   -        -              read    -          put      put+read
+network-shaper    read    read    put     put     -     -        -              read    read       put      put+read
+patient-estimator read    -       -       read    -     put      put            read    -          put      put+read
+monitor           read    read    read    read    read  read     read           read    read       put+read put+read
+operator          -       -       -       -       -     -        -              -       put        -        read
+router            -       -       -       -       -     -        -              -       -          put      put+read
 """
 PUT, READ = "put", "read"
 STATS_KEY, ALIVE_KEY = f"{wire.STATS}/*", f"{wire.ALIVE}/*"

@@ -414,23 +414,38 @@ class Driver:
 
 def run_per_tick(who: str, est, run: OfflineRun, pose_sides: tuple[str, ...] = ()) -> dict[str, dict]:
     """The per-tick path offline: ``est`` started on ``run.trial``, then per tick k command k, the samples that
-    arrive at k (none at tick 0: as the built-ins' kernels, a sample is first usable at tick 1), ``tick(k)``.
-    Returns ``{side: {field: (N, *shape) array}}`` and ``"no_estimate"`` (ticks without one) per side; a tick
-    without an estimate holds the newest sample's position (orientation, jaw) and, for a variance the estimator
-    gives, its last one."""
-    N = run.n
-    drv = Driver(who, est, run.trial, run.model, pose_sides)
-    sides = run.trial.sides
-    series: dict[str, dict] = {s: {} for s in sides}
-    last: dict[str, dict] = {s: {} for s in sides}
-    e = 0
-    z_tick = run.z_tick
-    for k in range(N):
-        drv.command(k, run.mtm[k])
+    arrive at k (none at tick 0: as the built-ins' kernels, a sample is first usable at tick 1), ``tick(k)``
+    (:func:`feed_of`, :func:`drive`). Returns ``{side: {field: (N, *shape) array}}`` and ``"no_estimate"`` (ticks
+    without one) per side; a tick without an estimate holds the newest sample's position (orientation, jaw) and,
+    for a variance the estimator gives, its last one."""
+    return drive(Driver(who, est, run.trial, run.model, pose_sides), feed_of(run), run.n)
+
+
+def feed_of(run: OfflineRun):
+    """What the surgeon side is given at each tick of ``run``, in order: (k, [(kind, seq, echo, row), …]) with kind 0
+    a command (echo: its own seq), 1 a sample; command k first, then the samples that arrive at k."""
+    e, z_tick = 0, run.z_tick
+    for k in range(run.n):
+        events = [(0, k, k, run.mtm[k])]
         while e < z_tick.size and z_tick[e] <= k:
             if k and z_tick[e] == k:
-                drv.sample(Sample(int(run.z_seq[e]), int(run.z_echo[e]), k, run.psm[e]))
+                events.append((1, int(run.z_seq[e]), int(run.z_echo[e]), run.psm[e]))
             e += 1
+        yield k, events
+
+
+def drive(drv: Driver, feed, n: int) -> dict[str, dict]:
+    """Feed ``drv`` tick by tick (``feed``: (k, events) as :func:`feed_of` gives, or as a live estimator recorded
+    them) and keep its answers as arrays of ``n`` ticks (module docstring; :func:`run_per_tick`)."""
+    sides = drv.sides
+    series: dict[str, dict] = {s: {} for s in sides}
+    last: dict[str, dict] = {s: {} for s in sides}
+    for k, events in feed:
+        for kind, seq, echo, row in events:
+            if kind == 0:
+                drv.command(seq, np.asarray(row, dtype=np.float64))
+            else:
+                drv.sample(Sample(int(seq), int(echo), k, np.asarray(row, dtype=np.float64)))
         got, given = drv.tick(k)
         for i, side in enumerate(sides):
             d = got[side] if given else hold(got[side], last[side], drv.fields_of[i] if drv.fields_of else ())
@@ -439,7 +454,7 @@ def run_per_tick(who: str, est, run: OfflineRun, pose_sides: tuple[str, ...] = (
             for f, v in d.items():
                 arr = series[side].get(f)
                 if arr is None:
-                    arr = series[side][f] = np.zeros((N, *SHAPES[f]))
+                    arr = series[side][f] = np.zeros((n, *SHAPES[f]))
                 arr[k] = v
     for i, side in enumerate(sides):
         if drv.fields_of is not None:  # the fallback's own fields before the first estimate: not the estimator's

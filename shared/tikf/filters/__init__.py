@@ -115,6 +115,10 @@ class Arrivals:
         self.n = n
         self._dirty = False
 
+    def added(self) -> list[tuple]:
+        """The rows added since the last :meth:`clear`, in order: (kind, step, echo, *values) each (a new list)."""
+        return list(self._added)
+
     def clear(self) -> None:
         self._added.clear()
         self.n = 0
