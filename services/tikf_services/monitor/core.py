@@ -26,7 +26,15 @@ from pydantic import Field
 from tikf.metrics import error_mm, fit_percent
 from tikf_services import wire
 from tikf_services.config import Window
-from tikf_services.monitor.instruments import Hist, Instrument, PositionScore, grown, truth_of, truth_quaternions
+from tikf_services.monitor.instruments import (
+    GivenTrack,
+    Hist,
+    Instrument,
+    PositionScore,
+    grown,
+    truth_of,
+    truth_quaternions,
+)
 
 log = logging.getLogger("tikf.monitor")
 
@@ -35,6 +43,7 @@ SCHEMA = "tikf-monitor-report/1"
 MIN_CAPACITY = 1024  # per-trial arrays start this long and double as the trial clock advances
 MAX_LIST = 1000  # STALE intervals / liveliness gaps kept (all are counted)
 MAX_SERVICES = 256  # services followed (stats, tokens); names beyond are counted, never kept
+MAX_GIVEN = 16  # given estimators followed; names beyond are counted, never kept
 LIVE_TAIL = 100_000  # the live latency percentiles look at the newest this many steps
 LATE_NS = 1_000_000  # a tick that starts more than 1 ms after its schedule is late
 EXPECT = [s for s in wire.SERVICES if s != "router"]
@@ -214,6 +223,7 @@ class MonitorCore:
         self.n_intervals = 0
         self._open: dict = {}
         self.filters: Counter = Counter()
+        self.given: dict[str, GivenTrack] = {}  # the given estimators' estimates (estimate/given), by name
         self.ignored: Counter = Counter()
         self.refused: Counter = Counter()  # this trial's messages refused, by "stream:reason"
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
@@ -375,6 +385,22 @@ class MonitorCore:
         self.est_max = max(self.est_max, e.step)
         if self.truth_has[e.step]:
             self._align(e.step)
+
+    def on_given(self, e: wire.GivenEstimate, recv_ns: int) -> None:
+        """A given estimator's estimate (``estimate/given``): kept per estimator, scored in the report."""
+        if e.trial and self.trial is not None and e.trial != self.trial.trial:
+            self.ignored["given_other_trial"] += 1
+            return
+        if not self._plausible(wire.GIVEN_ESTIMATE, "given", e.step, e.publish_time_ns, recv_ns):
+            return
+        track = self.given.get(e.estimator)
+        if track is None:
+            if len(self.given) >= MAX_GIVEN:
+                self.ignored["given_too_many_estimators"] += 1
+                return
+            track = self.given[e.estimator] = GivenTrack(e.estimator)
+        if not track.add(e):
+            self._refuse(wire.GIVEN_ESTIMATE, "duplicate")
 
     def _alarm(self, e: wire.Estimate, recv_ns: int) -> None:
         """STALE runs of estimates become alarm intervals."""
@@ -666,6 +692,7 @@ class MonitorCore:
             "accuracy": acc,
             "lead": self.lead if self.ins else None,
             "instruments": instruments,
+            "given": {name: g.report(self.ins, self.truth_has) for name, g in sorted(self.given.items())},
             "network": {"feedback": self.psm_net.figures(self._eligible(None)),
                         "command": self.mtm_net.figures(self._eligible(None))},
             "loop": self._loop(),

@@ -388,3 +388,86 @@ def _angle_figures(n: int, est: str) -> dict:
     if est in WITH_SPREAD:
         out.update(coverage_2sigma=None, nees=None)
     return out
+
+
+class GivenTrack:
+    """A given estimator's (``estimate/given``) estimates of one trial, one per tick as they came (the first of a
+    tick is the one scored), and their flags and compute; scored at report time against the instruments' truth,
+    with the same functions as the built-in's."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.by_step: dict[int, object] = {}  # step -> GivenEstimate
+        self.failed = self.no_estimate = self.over_budget = self.stale = 0
+
+    def add(self, e) -> bool:
+        """Keep ``e`` (a wire.GivenEstimate); False for a second one of its tick."""
+        if e.step in self.by_step:
+            return False
+        self.by_step[e.step] = e
+        self.failed += bool(e.flags & 4)
+        self.over_budget += bool(e.flags & 8)
+        self.no_estimate += bool(e.flags & 16)
+        self.stale += bool(e.flags & 1)
+        return True
+
+    def report(self, instruments: dict, truth_has: np.ndarray) -> dict:
+        """Per instrument ``{position, orientation, jaw}.{now, commanded}`` (what it gave) against the truth the
+        built-in estimate is scored against, and the counts: ticks, failed, no estimate, over budget, STALE, compute
+        p50 / p99 / max (µs)."""
+        steps = np.array(sorted(s for s in self.by_step if s < truth_has.size and truth_has[s]), np.int64)
+        comp = np.array([e.compute_ns for e in self.by_step.values()], np.float64) / 1e3
+        out = {"ticks": len(self.by_step), "scored": int(steps.size), "failed": self.failed,
+               "no_estimate": self.no_estimate, "over_budget": self.over_budget, "stale": self.stale,
+               "alarm": bool(self.failed or self.over_budget),
+               "compute_us": {"p50": float(np.percentile(comp, 50)) if comp.size else None,
+                              "p99": float(np.percentile(comp, 99)) if comp.size else None,
+                              "max": float(comp.max()) if comp.size else None},
+               "instruments": {}}
+        for side, ins in instruments.items():
+            ies = [self.by_step[int(s)].instruments.get(side) for s in steps]
+            keep = np.array([ie is not None for ie in ies], bool)
+            idx, ies = steps[keep], [ie for ie in ies if ie is not None]
+            if not idx.size:
+                continue
+            out["instruments"][side] = _given_figures(ins, idx, ies)
+        return out
+
+
+def _given_figures(ins: Instrument, idx: np.ndarray, ies: list) -> dict:
+    res = {"position": {}, "orientation": {}, "jaw": {}}
+    for e, p_f, v_f, q_f, qc_f, j_f, jv_f in (("now", "pos", "var", "quat", "quat_cov", "jaw", "jaw_var"),
+                                                ("commanded", "commanded_pos", "commanded_var", "commanded_quat",
+                                                 "commanded_quat_cov", "commanded_jaw", "commanded_jaw_var")):
+        t = truth_of(e)
+        have = np.array([getattr(ie, p_f) is not None for ie in ies], bool)
+        if have.any():
+            m = idx[have]
+            y, yhat = ins.truth[t][m], np.array([getattr(ie, p_f) for ie, h in zip(ies, have, strict=True) if h])
+            p = {"n": int(m.size), "fit_percent": fit_percent(y, yhat) if m.size >= 2 else None}
+            p["rmse_mm"], p["max_mm"] = error_mm(y, yhat)
+            var = [getattr(ie, v_f) for ie, h in zip(ies, have, strict=True) if h]
+            if all(v is not None for v in var):
+                p["coverage_2sigma"], p["nees"] = calibration(y, yhat, np.array(var))
+            res["position"][e] = p
+        sel = [(k, ie) for k, ie in zip(idx, ies, strict=True) if getattr(ie, q_f) is not None and ins.truth_q_ok[t][k]]
+        if sel:
+            m = np.array([k for k, _ in sel])
+            R, q = pose.quat_to_rot(ins.truth_q[t][m]), np.array([getattr(ie, q_f) for _, ie in sel])
+            o = {"n": int(m.size)}
+            o["rmse_deg"], o["max_deg"] = orientation_scores(R, q)
+            covs = [getattr(ie, qc_f) for _, ie in sel]
+            if all(c is not None for c in covs):
+                o["coverage_2sigma"], o["nees"] = orientation_calibration(R, q, np.array(covs).reshape(-1, 3, 3))
+            res["orientation"][e] = o
+        sel = [(k, ie) for k, ie in zip(idx, ies, strict=True) if getattr(ie, j_f) is not None]
+        if sel:
+            m = np.array([k for k, _ in sel])
+            y, yhat = ins.truth_jaw[t][m], np.array([getattr(ie, j_f) for _, ie in sel])
+            j = {"n": int(m.size)}
+            j["rmse_deg"], j["max_deg"] = scalar_scores(y, yhat, DEG)
+            jv = [getattr(ie, jv_f) for _, ie in sel]
+            if all(v is not None for v in jv):
+                j["coverage_2sigma"], j["nees"] = calibration(y[:, None], yhat[:, None], np.array(jv)[:, None])
+            res["jaw"][e] = j
+    return res

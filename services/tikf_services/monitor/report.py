@@ -39,6 +39,30 @@ def _instrument(side: str, ins: dict) -> list[str]:
     return lines + [""]
 
 
+def _given(given: dict) -> list[str]:
+    """The given estimators' section: per estimator its counts (failed, no estimate, over budget: an alarm) and
+    compute, and per instrument its figures."""
+    if not given:
+        return []
+    lines = ["## Given estimators (`--estimator`; estimate/given)", ""]
+    for name, g in given.items():
+        c = g["compute_us"]
+        alarm = "**ALARM** — " if g["alarm"] else ""
+        lines += [f"### {name}: {alarm}{g['ticks']} ticks ({g['scored']} scored), failed {g['failed']}, no estimate "
+                  f"{g['no_estimate']}, over budget {g['over_budget']}, STALE {g['stale']}; compute p50 / p99 / max "
+                  f"{fmt(c['p50'], ' µs', 1)} / {fmt(c['p99'], ' µs', 1)} / {fmt(c['max'], ' µs', 1)}", "",
+                  "| instrument | estimate | position fit % | RMSE | max | ±2σ | orientation RMSE | jaw RMSE |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for side, ins in g["instruments"].items():
+            for e, p in ins["position"].items():
+                o, j = ins["orientation"].get(e, {}), ins["jaw"].get(e, {})
+                lines.append(f"| {side} | {e} | {fmt(p['fit_percent'])} | {fmt(p['rmse_mm'], ' mm', 3)} | "
+                             f"{fmt(p['max_mm'], ' mm', 3)} | {_pct(p.get('coverage_2sigma'))} | "
+                             f"{fmt(o.get('rmse_deg'), '°')} | {fmt(j.get('rmse_deg'), '°')} |")
+        lines.append("")
+    return lines
+
+
 def _markdown(r: dict) -> str:
     t = r.get("trial") or {}
     acc, fb, cmd = r["accuracy"], r["network"]["feedback"], r["network"]["command"]
@@ -67,6 +91,7 @@ def _markdown(r: dict) -> str:
              *([f"Truth rows whose rotation block is not a rotation (orientation not scored): "
                 f"{r['samples']['rejected_rotation_truth']}", ""]
                if any((r["samples"].get("rejected_rotation_truth") or {}).values()) else []),
+             *_given(r.get("given") or {}),
              "## Network", "", "| stream | received | distinct | loss | delay mean / p50 / p99 | jitter | reordered "
              "| duplicates |", "|---|---|---|---|---|---|---|---|"]
     cpct = None if cmd.get("loss") is None else 100 * cmd["loss"]

@@ -175,6 +175,7 @@ class Monitor:
         self.subscribe(wire.PSM_NET, wire.PsmSample, core.on_net_psm)
         self.subscribe(wire.MTM_NET, wire.MtmSample, core.on_net_mtm)
         self.subscribe(wire.ESTIMATE, wire.Estimate, core.on_estimate)
+        self.subscribe(wire.GIVEN_ESTIMATE, wire.GivenEstimate, core.on_given)
         self.subscribe(wire.CONTROL, wire.TrialControl, core.on_control)
         self.subscribe(f"{wire.STATS}/**", wire.ServiceStats, core.on_stats)
         if self.recorder is not None:  # recorded only: the monitor computes nothing from these

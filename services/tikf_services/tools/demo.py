@@ -61,6 +61,9 @@ class DemoConfig(SecureTool):
     forward_loss: float | None = Field(None, ge=0, le=1, description="two-way: the forward link's loss (default: "
                                        "the condition's)")
     filter: Literal["tikf", "paper", "zoh"] = Field("tikf", description="the estimator's position filter")
+    estimator: list[str] = Field([], description="also run these estimators (tikf.estimators classes, module:Class "
+                                 "or path/to/file.py:Class) live and offline; what each was fed is recorded in "
+                                 "<out>/given and replayed offline")
     arm: Literal["left", "right", "both"] = Field("both", description="the instruments the console announces for "
                                                   "estimation (both: every one the model has)")
     model: str | None = Field(None, description="the estimator's model, a `tikf sysid` file (default: the "
@@ -121,8 +124,11 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
         return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
                 "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
+    from tikf.estimators import load_all
+
     ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
-                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms)
+                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
+                  estimators=load_all(cfg.estimator))
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
@@ -258,7 +264,9 @@ class Demo:
                                     forward_loss=cfg.forward_loss)),
             "patient-robot": c("patient-robot", RobotConfig, seed=cfg.seed, **trial),
             "patient-estimator": c("patient-estimator", EstimatorConfig, filter=cfg.filter,
-                                   watchdog_ms=cfg.watchdog_ms, **_given(model=cfg.model)),
+                                   watchdog_ms=cfg.watchdog_ms, **_given(model=cfg.model),
+                                   **({"estimator": list(cfg.estimator), "record_given": str(self.out / "given")}
+                                      if cfg.estimator else {})),
             # the report waits for the trial's last packets: twice the longest delay either link may give them
             "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out),
                          exit_after_trials=0 if cfg.stay else 1,
@@ -328,14 +336,70 @@ class Demo:
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
         off = offline(cfg, trial, self.model, *self.phases, latency_ms=transport_ms(report))
+        given = given_results(cfg, self.model, report, off, self.out / "given")
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
                 "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "arm": cfg.arm, "net_seed": cfg.net_seed,
                 "trial_seed": cfg.seed, "live": report, "offline": off, "agreement": agreement(cfg, report, off),
+                "given": given,
                 "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
+
+
+def given_results(cfg: DemoConfig, model, report: dict, off: dict, where: Path) -> dict:
+    """Per given estimator: its live figures (the monitor's) beside its offline ones on the demo's draws (its RMSE of
+    each instrument's position now), its counts and compute; and live = offline per tick: the offline per-tick path
+    (:func:`tikf.estimators.drive`) fed exactly the arrivals the live one recorded, against what it published
+    (``replay_max_abs``, m; None when nothing was recorded)."""
+    from tikf.estimators import load_all
+    from tikf_services.patient_estimator.given import replay_record
+
+    out = {}
+    for spec in load_all(cfg.estimator):
+        live = (report.get("given") or {}).get(spec.name) or {}
+        doc = {"spec": spec.spec, "live": live, "offline": {}, "replay_max_abs": None, "replayed_ticks": 0}
+        for side, ins in (off.get("instruments") or {}).items():
+            o = ins.get("position", {}).get(spec.name)
+            if o is not None:
+                doc["offline"][side] = {"rmse_mm": o["rmse_mm"], "fit_percent": o["fit_pct"]["mean"],
+                                        "coverage_2sigma": o.get("coverage_2sigma")}
+        for path in sorted(where.glob(f"*-{spec.name}.jsonl")) if where.is_dir() else []:
+            head, *ticks = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+            import numpy as np
+
+            series = replay_record(head, ticks, spec, model)
+            worst = 0.0
+            for t in ticks:
+                for side, est in t["out"].items():
+                    worst = max(worst, float(np.max(np.abs(np.asarray(est["pos"]) - series[side]["now"][t["k"]]))))
+            doc["replay_max_abs"] = max(doc["replay_max_abs"] or 0.0, worst)
+            doc["replayed_ticks"] += len(ticks)
+        out[spec.name] = doc
+    return out
+
+
+def given_lines(given: dict) -> list[str]:
+    lines = []
+    for name, g in given.items():
+        lv = g["live"]
+        per = []
+        for side, ins in (lv.get("instruments") or {}).items():
+            now = (ins.get("position") or {}).get("now") or {}
+            of = g["offline"].get(side, {})
+            per.append(f"{side} position live now RMSE {_f(now.get('rmse_mm'), 3)} mm, ±2σ "
+                       f"{_f(None if now.get('coverage_2sigma') is None else 100 * now['coverage_2sigma'], 1)} % | "
+                       f"offline {_f(of.get('rmse_mm'), 3)} mm")
+        c = lv.get("compute_us") or {}
+        rep = "–" if g["replay_max_abs"] is None else f"{g['replay_max_abs']:.1e}"
+        lines.append(f"  given {name} ({g['spec']}): " + "; ".join(per))
+        lines.append(f"    ticks {lv.get('ticks', 0)}, failed {lv.get('failed', 0)}, no estimate "
+                     f"{lv.get('no_estimate', 0)}, over budget {lv.get('over_budget', 0)}"
+                     f"{' -> ALARM' if lv.get('alarm') else ''}; compute p50 / p99 {_f(c.get('p50'), 1)} / "
+                     f"{_f(c.get('p99'), 1)} µs; the offline per-tick path on the arrivals it saw: "
+                     f"{g['replayed_ticks']} ticks, max |Δ| {rep} m")
+    return lines
 
 
 def _f(x, d: int = 2) -> str:
@@ -400,6 +464,8 @@ def print_summary(doc: dict, out: Path) -> None:
         for line in instrument_lines(side, live_ins.get(side) or {}, off_ins.get(side) or {}, filt):
             print(line)
     print(agreement_line(doc["agreement"]))
+    for line in given_lines(doc.get("given") or {}):
+        print(line)
     print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
           f"{f(fb.get('jitter_ms'))} ms; commands: robot {f(report['loop']['ticks_behind']['mean'])} ticks behind on "
           f"average; sample publish → estimate received p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms")
@@ -431,6 +497,9 @@ def stay(demo: Demo, wall_s: float) -> None:
 
 def run(cfg: DemoConfig) -> int:
     """Run the demo; 0 when live and offline agree and no child is left running."""
+    from tikf.estimators import load_all
+
+    load_all(cfg.estimator)  # a class that cannot be used: one line naming it, before anything starts
     demo = Demo(cfg)
     kids = Children(demo.out)
     t_start = time.monotonic()
