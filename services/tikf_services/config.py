@@ -272,8 +272,8 @@ def boolean_flag(model: type[Settings], name: str) -> str:
 
 def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
     """``--config`` and one flag per field (``--field-name``; a boolean's one flag turns its default over, see
-    :func:`boolean_flag`; a choice's metavar lists the choices; lists comma-separated); values stay unvalidated
-    until :func:`resolve`."""
+    :func:`boolean_flag`; a choice's metavar lists the choices; lists comma-separated, or the flag repeated); values
+    stay unvalidated until :func:`resolve`."""
     parser.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings")
     for name, f in model.model_fields.items():
         kw: dict[str, Any] = {"help": _help(model, name, f)}
@@ -290,6 +290,8 @@ def add_flags(parser: argparse.ArgumentParser, model: type[Settings]) -> None:
             continue
         kw["metavar"] = "{" + ",".join(allowed) + "}" if allowed else name.upper().split("_")[-1]
         kw["type"] = comma_list if _is_list(f.annotation) else str
+        if _is_list(f.annotation):  # a list's flag may also be repeated: --estimator a.py:A --estimator b.py:B
+            kw["action"] = "extend"
         parser.add_argument(*flag_names(model, name), dest=name, default=None, **kw)
 
 

@@ -124,16 +124,26 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
         return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
                 "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-    from tikf.estimators import load_all
+    from tikf.estimators import EstimatorError, load_all
 
-    ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
-                  tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
-                  estimators=load_all(cfg.estimator))
+    specs, errors = load_all(cfg.estimator), {}
+    while True:  # a given estimator that fails offline is left out of it, its error kept (live, it is counted)
+        try:
+            ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
+                          tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
+                          estimators=specs)
+            break
+        except EstimatorError as e:
+            bad = next((sp for sp in specs if str(e).startswith(f"estimator {sp.spec}: ")), None)
+            if bad is None:
+                raise
+            errors[bad.name] = str(e)
+            specs = [sp for sp in specs if sp is not bad]
     r = ev.runs[0]
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
             "transport_latency_ms": {"backward": latency_ms[0], "forward": latency_ms[1]},
-            "instruments": ev.summary()[0]["instruments"]}
+            "instruments": ev.summary()[0]["instruments"], "given_errors": errors}
 
 
 def _figure(comp: str, doc: dict | None, estimate: str, live: bool):
@@ -359,13 +369,14 @@ def given_results(cfg: DemoConfig, model, report: dict, off: dict, where: Path) 
     out = {}
     for spec in load_all(cfg.estimator):
         live = (report.get("given") or {}).get(spec.name) or {}
-        doc = {"spec": spec.spec, "live": live, "offline": {}, "replay_max_abs": None, "replayed_ticks": 0}
+        doc = {"spec": spec.spec, "live": live, "offline": {}, "replay_max_abs": None, "replayed_ticks": 0,
+               "offline_error": (off.get("given_errors") or {}).get(spec.name)}
         for side, ins in (off.get("instruments") or {}).items():
             o = ins.get("position", {}).get(spec.name)
             if o is not None:
                 doc["offline"][side] = {"rmse_mm": o["rmse_mm"], "fit_percent": o["fit_pct"]["mean"],
                                         "coverage_2sigma": o.get("coverage_2sigma")}
-        for path in sorted(where.glob(f"*-{spec.name}.jsonl")) if where.is_dir() else []:
+        for path in sorted(where.glob(f"*-{spec.name}.jsonl")) if where.is_dir() and not doc["offline_error"] else []:
             head, *ticks = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
             import numpy as np
 
@@ -394,6 +405,8 @@ def given_lines(given: dict) -> list[str]:
         c = lv.get("compute_us") or {}
         rep = "–" if g["replay_max_abs"] is None else f"{g['replay_max_abs']:.1e}"
         lines.append(f"  given {name} ({g['spec']}): " + "; ".join(per))
+        if g.get("offline_error"):
+            lines.append(f"    offline: {g['offline_error']}")
         lines.append(f"    ticks {lv.get('ticks', 0)}, failed {lv.get('failed', 0)}, no estimate "
                      f"{lv.get('no_estimate', 0)}, over budget {lv.get('over_budget', 0)}"
                      f"{' -> ALARM' if lv.get('alarm') else ''}; compute p50 / p99 {_f(c.get('p50'), 1)} / "

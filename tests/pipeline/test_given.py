@@ -1,0 +1,112 @@
+"""Given estimators live (`tikf demo --estimator`): real processes on loopback; what a client receives on
+estimate/given equals the offline per-tick path fed the arrivals the live estimator recorded; a failing one is
+counted and flagged while both estimators publish every tick and the built-in still agrees with offline."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import textwrap
+import threading
+
+from procs import wait_listening
+from support import ROOT
+
+from tikf.estimators import load
+from tikf.model import load_full
+from tikf_services import wire
+from tikf_services.launch import TIKF, free_port
+from tikf_services.patient_estimator.given import replay_record
+
+EXAMPLE = "examples/estimators/cv_filterpy.py:ConstantVelocity"
+BAD = """
+class Bad:
+    name = "bad"
+
+    def start(self, trial, model):
+        self.sides = trial.sides
+
+    def on_command(self, seq, row):
+        pass
+
+    def on_sample(self, sample):
+        pass
+
+    def tick(self, k):
+        if 10 <= k < 20:
+            raise RuntimeError("diverged")
+        return {s: {"now": [0.1, 0.2, 0.3]} for s in self.sides}
+"""
+
+
+def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_counted(tmp_path):
+    """`tikf demo --estimator` with the filterpy example and a class raising on ticks 10–19: a Zenoh client receives
+    both estimators' estimate of every tick; the example's received estimates equal, to 1e-9, its offline per-tick
+    path fed the arrivals the live one recorded, and its live RMSE is within 25 % of offline's on the same draws;
+    the failing one's 10 ticks come STALE | FAILED, counted and alarmed in the report; the built-in estimator still
+    agrees with offline and no sample is unaccounted."""
+    bad = tmp_path / "bad.py"
+    bad.write_text(textwrap.dedent(BAD))
+    port, out = free_port(), tmp_path / "demo"
+    demo = subprocess.Popen([*TIKF, "demo", "--insecure", "--json", "--listen", f"127.0.0.1:{port}", "--duration-s",
+                             "8", "--out", str(out), "--estimator", EXAMPLE, "--estimator", f"{bad}:Bad",
+                             "--agree-rel", "10", "--agree-deg", "10"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    got: dict[str, dict[int, wire.GivenEstimate]] = {"cv": {}, "bad": {}}
+    lock = threading.Lock()
+    try:
+        wait_listening(f"tcp/127.0.0.1:{port}", demo, timeout_s=60)
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+
+        def on_sample(smp):
+            m = wire.decode(wire.GivenEstimate, smp.payload.to_bytes())
+            with lock:
+                got[m.estimator].setdefault(m.step, m)
+
+        with zenoh.open(conf) as s:
+            sub = s.declare_subscriber(wire.key("demo", wire.GIVEN_ESTIMATE), on_sample)
+            stdout, stderr = demo.communicate(timeout=150)
+            sub.undeclare()
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+    doc = json.loads(stdout)
+    assert demo.returncode == 0, stderr[-3000:]
+    n = doc["samples"]
+    assert doc["agreement"]["ok"] and doc["live"]["accounting"]["unaccounted"] == 0
+    assert sorted(got["cv"]) == sorted(got["bad"]) == list(range(n))  # every tick of both, on the wire
+
+    cv = doc["given"]["cv"]
+    assert cv["live"]["ticks"] == n and cv["live"]["failed"] == 0 and not cv["live"]["alarm"]
+    (rec,) = (out / "given").glob("*-cv.jsonl")
+    head, *ticks = [json.loads(line) for line in rec.read_text().splitlines()]
+    series = replay_record(head, ticks, load(EXAMPLE, ()), load_full(None))
+    worst = max(abs(a - b) for k, m in got["cv"].items() for side, e in m.instruments.items()
+                for a, b in zip(e.pos, series[side]["now"][k], strict=True))
+    assert worst <= 1e-9, worst
+    assert cv["replay_max_abs"] <= 1e-9 and cv["replayed_ticks"] == n
+    for side in ("right", "left"):
+        live, off = cv["live"]["instruments"][side]["position"]["now"]["rmse_mm"], cv["offline"][side]["rmse_mm"]
+        assert abs(live - off) <= 0.25 * off, (side, live, off)
+
+    b = doc["given"]["bad"]["live"]
+    assert b["ticks"] == n and b["failed"] == 10 and b["alarm"]
+    flagged = sorted(k for k, m in got["bad"].items() if m.flags & wire.FAILED)
+    assert flagged == list(range(10, 20)) and all(got["bad"][k].flags & wire.STALE for k in flagged)
+    counters = doc["live"]["services"]["patient-estimator"]["counters"]
+    assert counters["given_failed_bad"] == 10 and counters.get("given_failed_cv", 0) == 0
+    assert "**ALARM**" in (out / "report.md").read_text()
+
+
+def test_demo_refuses_an_estimator_it_cannot_import_in_one_line():
+    """`tikf demo --estimator` naming a module that is not there: one line naming it, exit 2, nothing started."""
+    p = subprocess.run([*TIKF, "demo", "--insecure", "--estimator", "no_such_module_xyz:E"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines() == [
+        "tikf demo: error: estimator no_such_module_xyz:E: cannot import module no_such_module_xyz: "
+        "ModuleNotFoundError: No module named 'no_such_module_xyz'"], p.stderr
