@@ -40,19 +40,29 @@ class Bad:
 
 
 def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_counted(tmp_path):
-    """`tikf demo --estimator` with the filterpy example and a class raising on ticks 10–19: a Zenoh client receives
-    both estimators' estimate of every tick; the example's received estimates equal, to 1e-9, its offline per-tick
-    path fed the arrivals the live one recorded, and its live RMSE is within 25 % of offline's on the same draws;
-    the failing one's 10 ticks come STALE | FAILED, counted and alarmed in the report; the built-in estimator still
-    agrees with offline and no sample is unaccounted."""
+    """`tikf demo --estimator … --learned FILE` with the filterpy example, a class raising on ticks 10–19 and the
+    learned predictor: a Zenoh client receives every estimator's estimate of every tick; the example's and the
+    learned predictor's received estimates equal, to 1e-9, their offline per-tick path fed the arrivals the live
+    ones recorded, and their live RMSE is within 25 % of offline's on the same draws; the failing one's 10 ticks come
+    STALE | FAILED, counted and alarmed in the report; the built-in estimator still agrees with offline and no
+    sample is unaccounted."""
     bad = tmp_path / "bad.py"
     bad.write_text(textwrap.dedent(BAD))
+    from tikf.data.synthetic import generate_dataset
+    from tikf.estimators import learned
+    from tikf.network import Condition
+
+    lf = tmp_path / "learned.json"
+    lf.write_text(learned.train(generate_dataset(seed=2, users="BC", trials_per_user=1, duration_s=10),
+                                load_full(None), [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], ("two-way",),
+                                max_rows=20_000).to_json())
     port, out = free_port(), tmp_path / "demo"
     demo = subprocess.Popen([*TIKF, "demo", "--insecure", "--json", "--listen", f"127.0.0.1:{port}", "--duration-s",
                              "8", "--out", str(out), "--estimator", EXAMPLE, "--estimator", f"{bad}:Bad",
+                             "--learned", str(lf),
                              "--agree-rel", "10", "--agree-deg", "10"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    got: dict[str, dict[int, wire.GivenEstimate]] = {"cv": {}, "bad": {}}
+    got: dict[str, dict[int, wire.GivenEstimate]] = {"cv": {}, "bad": {}, "learned": {}}
     lock = threading.Lock()
     try:
         wait_listening(f"tcp/127.0.0.1:{port}", demo, timeout_s=60)
@@ -78,20 +88,21 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
     assert demo.returncode == 0, stderr[-3000:]
     n = doc["samples"]
     assert doc["agreement"]["ok"] and doc["live"]["accounting"]["unaccounted"] == 0
-    assert sorted(got["cv"]) == sorted(got["bad"]) == list(range(n))  # every tick of both, on the wire
+    assert sorted(got["cv"]) == sorted(got["bad"]) == sorted(got["learned"]) == list(range(n))  # all, on the wire
 
-    cv = doc["given"]["cv"]
-    assert cv["live"]["ticks"] == n and cv["live"]["failed"] == 0 and not cv["live"]["alarm"]
-    (rec,) = (out / "given").glob("*-cv.jsonl")
-    head, *ticks = [json.loads(line) for line in rec.read_text().splitlines()]
-    series = replay_record(head, ticks, load(EXAMPLE, ()), load_full(None))
-    worst = max(abs(a - b) for k, m in got["cv"].items() for side, e in m.instruments.items()
-                for a, b in zip(e.pos, series[side]["now"][k], strict=True))
-    assert worst <= 1e-9, worst
-    assert cv["replay_max_abs"] <= 1e-9 and cv["replayed_ticks"] == n
-    for side in ("right", "left"):
-        live, off = cv["live"]["instruments"][side]["position"]["now"]["rmse_mm"], cv["offline"][side]["rmse_mm"]
-        assert abs(live - off) <= 0.25 * off, (side, live, off)
+    for name, spec in (("cv", load(EXAMPLE, ())), ("learned", learned.spec(lf))):
+        g = doc["given"][name]
+        assert g["live"]["ticks"] == n and g["live"]["failed"] == 0 and not g["live"]["alarm"]
+        (rec,) = (out / "given").glob(f"*-{name}.jsonl")
+        head, *ticks = [json.loads(line) for line in rec.read_text().splitlines()]
+        series = replay_record(head, ticks, spec, load_full(None))
+        worst = max(abs(a - b) for k, m in got[name].items() for side, e in m.instruments.items()
+                    for a, b in zip(e.pos, series[side]["now"][k], strict=True))
+        assert worst <= 1e-9, (name, worst)
+        assert g["replay_max_abs"] <= 1e-9 and g["replayed_ticks"] == n
+        for side in ("right", "left"):
+            live, off = g["live"]["instruments"][side]["position"]["now"]["rmse_mm"], g["offline"][side]["rmse_mm"]
+            assert abs(live - off) <= 0.25 * off, (name, side, live, off)
 
     b = doc["given"]["bad"]["live"]
     assert b["ticks"] == n and b["failed"] == 10 and b["alarm"]

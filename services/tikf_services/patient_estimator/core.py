@@ -43,6 +43,8 @@ class EstimatorConfig(WindowConfig):
     estimator: list[str] = Field([], description="also run these estimators (tikf.estimators classes: module:Class "
                                  "or path/to/file.py:Class), fed what the built-in one is, and publish their "
                                  "estimates on estimate/given after the built-in's")
+    learned: str | None = Field(None, description="also run the learned predictor of this file (`tikf learn`) as a "
+                                "given estimator named learned")
     estimator_budget_ms: float | None = Field(None, gt=0, le=60_000, description="a given estimator's compute (CPU) "
                                               "per tick beyond this is counted over budget (default: one period)")
     record_given: str | None = Field(None, description="write what each given estimator was fed and what was "
@@ -295,6 +297,18 @@ class EstimatorCore:
             self.fed = arr.added()
         arr.clear()
         return outs, pose, age, time.thread_time_ns() - t
+
+
+def given_specs(estimators, learned_file: str | None) -> list:
+    """The given estimators of ``--estimator`` (each checked) and the ``--learned`` predictor's, in that order."""
+    from tikf.estimators import EstimatorError, learned, load_all
+
+    specs = load_all(estimators)
+    if learned_file:
+        if "learned" in [s.name for s in specs]:
+            raise EstimatorError("--learned: an --estimator is named learned already")
+        specs.append(learned.spec(learned_file))
+    return specs
 
 
 def _finite(rows) -> bool:

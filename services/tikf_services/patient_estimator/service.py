@@ -20,11 +20,10 @@ from collections import deque
 
 import zenoh
 
-from tikf.estimators import load_all
 from tikf.filters import warm_up
 from tikf.model import load_full
 from tikf_services import wire
-from tikf_services.patient_estimator.core import MASTER, PSM, EstimatorConfig, EstimatorCore, Lane
+from tikf_services.patient_estimator.core import MASTER, PSM, EstimatorConfig, EstimatorCore, Lane, given_specs
 from tikf_services.runtime import Service, Stopper, log, open_session, set_realtime
 from tikf_services.status import COMPILING
 
@@ -151,7 +150,7 @@ def run(cfg: EstimatorConfig, stop: Stopper | None = None, session=None) -> int:
     so no thread ever waits for the interpreter lock (with hundreds of sessions, callbacks spent most of the
     time handing the lock around). Several sessions share one wildcard subscription per stream."""
     model = load_full(cfg.model)
-    given = load_all(cfg.estimator)  # a class that cannot be used: one line naming it, before anything starts
+    given = given_specs(cfg.estimator, cfg.learned)  # a class that cannot be used: one line naming it, at once
     t0 = time.perf_counter()
     log.info("patient-estimator: %s (filter %s; from numba's cache after the first run)", COMPILING, cfg.filter)
     warm_up(cfg.filter, model)  # before the first trial (and the liveliness token), not during its first tick

@@ -64,6 +64,8 @@ class DemoConfig(SecureTool):
     estimator: list[str] = Field([], description="also run these estimators (tikf.estimators classes, module:Class "
                                  "or path/to/file.py:Class) live and offline; what each was fed is recorded in "
                                  "<out>/given and replayed offline")
+    learned: str | None = Field(None, description="also run the learned predictor of this file (`tikf learn`) live "
+                                "and offline, as a given estimator named learned")
     arm: Literal["left", "right", "both"] = Field("both", description="the instruments the console announces for "
                                                   "estimation (both: every one the model has)")
     model: str | None = Field(None, description="the estimator's model, a `tikf sysid` file (default: the "
@@ -124,9 +126,10 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
         return {"condition": "forward link set apart: no offline counterpart", "fit_percent": {}, "rmse_mm": {},
                 "max_error_mm": {}, "instruments": {}}
     cond = Condition(delay_ms=cfg.delay_ms, jitter_ms=cfg.jitter_ms, loss=cfg.loss)
-    from tikf.estimators import EstimatorError, load_all
+    from tikf.estimators import EstimatorError
+    from tikf_services.patient_estimator.core import given_specs
 
-    specs, errors = load_all(cfg.estimator), {}
+    specs, errors = given_specs(cfg.estimator, cfg.learned), {}
     while True:  # a given estimator that fails offline is left out of it, its error kept (live, it is counted)
         try:
             ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
@@ -275,8 +278,8 @@ class Demo:
             "patient-robot": c("patient-robot", RobotConfig, seed=cfg.seed, **trial),
             "patient-estimator": c("patient-estimator", EstimatorConfig, filter=cfg.filter,
                                    watchdog_ms=cfg.watchdog_ms, **_given(model=cfg.model),
-                                   **({"estimator": list(cfg.estimator), "record_given": str(self.out / "given")}
-                                      if cfg.estimator else {})),
+                                   **({"estimator": list(cfg.estimator), "record_given": str(self.out / "given"),
+                                       **_given(learned=cfg.learned)} if cfg.estimator or cfg.learned else {})),
             # the report waits for the trial's last packets: twice the longest delay either link may give them
             "monitor": c("monitor", MonitorConfig, realtime=False, report_dir=str(self.out),
                          exit_after_trials=0 if cfg.stay else 1,
@@ -363,11 +366,11 @@ def given_results(cfg: DemoConfig, model, report: dict, off: dict, where: Path) 
     each instrument's position now), its counts and compute; and live = offline per tick: the offline per-tick path
     (:func:`tikf.estimators.drive`) fed exactly the arrivals the live one recorded, against what it published
     (``replay_max_abs``, m; None when nothing was recorded)."""
-    from tikf.estimators import load_all
+    from tikf_services.patient_estimator.core import given_specs
     from tikf_services.patient_estimator.given import replay_record
 
     out = {}
-    for spec in load_all(cfg.estimator):
+    for spec in given_specs(cfg.estimator, cfg.learned):
         live = (report.get("given") or {}).get(spec.name) or {}
         doc = {"spec": spec.spec, "live": live, "offline": {}, "replay_max_abs": None, "replayed_ticks": 0,
                "offline_error": (off.get("given_errors") or {}).get(spec.name)}
@@ -510,9 +513,9 @@ def stay(demo: Demo, wall_s: float) -> None:
 
 def run(cfg: DemoConfig) -> int:
     """Run the demo; 0 when live and offline agree and no child is left running."""
-    from tikf.estimators import load_all
+    from tikf_services.patient_estimator.core import given_specs
 
-    load_all(cfg.estimator)  # a class that cannot be used: one line naming it, before anything starts
+    given_specs(cfg.estimator, cfg.learned)  # a class that cannot be used: one line naming it, before anything starts
     demo = Demo(cfg)
     kids = Children(demo.out)
     t_start = time.monotonic()

@@ -101,6 +101,44 @@ def cmd_bench(args) -> int:
     return subprocess.run([sys.executable, str(script), *bench_argv(args)], cwd=root).returncode
 
 
+# --------------------------------------------------------------------------------------------- learn
+def cmd_learn(args) -> int:
+    """Train the learned predictor leave-one-user-out (:mod:`tikf.estimators.learned`) and write its file."""
+    from tikf.estimators import learned
+    from tikf.network import load_conditions
+    from tikf_services.tools.reproduce import models_for
+
+    ensure_parent(args.out, "--out")  # before the work
+    if args.max_rows < 1000:
+        raise TikfError(f"--max-rows {args.max_rows}: at least 1000")
+    trials = load_trials(args)
+    models, info = models_for(trials, args.arm, args.family, args.model)
+    conds = [c for name in args.conditions.split(",") for c in load_conditions(name)]
+    profiles = tuple(args.profiles.split(","))
+    bad = [p for p in profiles if p not in ("paper", "two-way")]
+    if bad:
+        raise TikfError(f"--profiles {args.profiles}: {bad[0]!r} is not paper or two-way")
+    f = learned.train(trials, models, conds, profiles, max_rows=args.max_rows)
+    f.extra.update({"model": info, "source": args.data or f"synthetic(seed={args.data_seed})",
+                    "conditions_sets": args.conditions})
+    write_text_atomic(args.out, f.to_json() + "\n", "--out")
+    per = {u: {"rows": m.rows, "alpha": m.alpha, "seconds": m.seconds, "users": list(m.users)}
+           for u, m in [("all", f.all), *sorted(f.by_user.items())]}
+    doc = {"file": str(args.out), "schema": learned.SCHEMA, "trials": len(trials), "conditions": len(conds),
+           "profiles": list(profiles), "rows_seconds": f.extra["rows_seconds"], "models": per}
+    if args.json:
+        print(json.dumps(doc, indent=1))
+        return 0
+    print(f"tikf learn: {len(trials)} trials × {len(conds)} conditions × {len(profiles)} profiles, training rows "
+          f"made in {f.extra['rows_seconds']:.1f} s (stride {f.extra['stride']})")
+    for u, m in per.items():
+        held = "every user" if u == "all" else f"held-out user {u}"
+        print(f"  {held}: trained on {''.join(m['users'])}, {m['rows']:,} rows, alpha {m['alpha']:g}, "
+              f"{m['seconds']:.2f} s")
+    print(f"-> {args.out} ({learned.SCHEMA}; JSON arrays, no pickle)")
+    return 0
+
+
 def add_commands(sub) -> None:
     """The offline subcommands (reproduce, results, sysid, synth, bench) on the ``tikf`` parser's subparsers."""
     from tikf_services.tools.convert import add_convert_command
@@ -137,6 +175,22 @@ def add_commands(sub) -> None:
     g.add_argument("--duration-s", type=float, default=60.0, help="length of each trial, seconds")
     g.add_argument("--rate-hz", type=float, default=30.0, help="sample rate")
     g.set_defaults(func=cmd_synth)
+
+    ln = sub.add_parser("learn", help="train the learned predictor (a ridge regression, scikit-learn) "
+                        "leave-one-user-out and write its file (tikf.learned/1, JSON: no pickle)", formatter_class=Help)
+    add_data_flags(ln, arms=("right", "left", "both"), arm="both")
+    ln.add_argument("--family", default="ss", choices=FAMILIES, help="model family identified for each trial's "
+                    "master pairing")
+    ln.add_argument("--model", metavar="MODEL.json", help="model whose pairing to use (default: identify "
+                    "leave-one-user-out)")
+    ln.add_argument("--conditions", default="table1,table1-wan,bursty", help="condition sets of the training runs, "
+                    "comma-separated")
+    ln.add_argument("--profiles", default="paper,two-way", help="profiles of the training runs, comma-separated")
+    ln.add_argument("--max-rows", type=int, default=300_000, help="training rows per model at most (ticks "
+                    "subsampled evenly)")
+    ln.add_argument("--out", default=f"{DEFAULT_OUT}/learned.json", metavar="FILE.json", help="the file written")
+    ln.add_argument("--json", action="store_true", help="print one JSON document")
+    ln.set_defaults(func=cmd_learn)
 
     b = sub.add_parser("bench", help=BENCH_HELP, formatter_class=Help)
     add_bench_arguments(b)

@@ -69,9 +69,14 @@ def _has_instrument(trials, side: str) -> bool:
 def given_estimators(args) -> list:
     """The ``--estimator`` classes, loaded and checked (:func:`tikf.estimators.load_all`): a one-line error naming
     the one that cannot be used."""
-    from tikf.estimators import load_all
+    from tikf.estimators import learned, load_all
 
-    return load_all(getattr(args, "estimator", None) or ())
+    specs = load_all(getattr(args, "estimator", None) or ())
+    if getattr(args, "learned", None):
+        if "learned" in [s.name for s in specs]:
+            raise TikfError("--learned: an --estimator is named learned already")
+        specs.append(learned.spec(args.learned))
+    return specs
 
 
 def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
@@ -146,7 +151,6 @@ def example_trial(trials) -> str:
 def _cell(shared, profile: str, conditions: str, ci: int):
     """One condition of one reproduce run, as :func:`tikf.evaluate.evaluate` computes it (its index, the history
     of the whole condition set): for a cluster."""
-    from tikf.estimators import load_all
     from tikf.evaluate import cell_history, evaluate_cell
     from tikf.network import load_conditions
     from tikf.sweep import one_blas_thread
@@ -158,7 +162,7 @@ def _cell(shared, profile: str, conditions: str, ci: int):
         return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
                              schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
                              robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials),
-                             estimators=load_all(a["estimator"]))
+                             estimators=given_estimators(argparse.Namespace(**a)))
 
 
 def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> dict:
@@ -170,6 +174,7 @@ def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> di
 
     a = {k: getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase", "arm")}
     a["estimator"] = list(getattr(args, "estimator", None) or ())
+    a["learned"] = getattr(args, "learned", None)
     items, got = [], {}
     for profile, conditions in runs:
         for ci in range(len(load_conditions(conditions))):
@@ -426,6 +431,8 @@ def _estimator_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", action="append", metavar="MODULE:CLASS", default=None,
                    help="also score this estimator (a tikf.estimators class: module:Class or path/to/file.py:Class; "
                    "repeatable) beside the built-ins, on the same draws")
+    p.add_argument("--learned", metavar="FILE.json", default=None, help="also score the learned predictor of this "
+                   "file (`tikf learn`; each trial with the model that never saw its user), row `learned`")
 
 
 def add_reproduce_commands(sub) -> None:
