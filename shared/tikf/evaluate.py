@@ -120,7 +120,7 @@ class Evaluation:
             spec = given.get(name)
             path = "batch" if spec is None or callable(getattr(spec.cls, "run_offline", None)) else "per-tick"
             out[name] = {"spec": spec.spec if spec else "built-in", "path": path, "seconds": round(secs, 4),
-                         "us_per_tick": round(1e6 * secs / ticks, 3) if ticks else None}
+                         "ticks": ticks, "us_per_tick": round(1e6 * secs / ticks, 3) if ticks else None}
         return out
 
     def _row(self, c: Condition, rs: list[RunResult]) -> dict:

@@ -65,7 +65,7 @@ def entries(text: str) -> list[str]:
 def test_every_subcommand_with_a_model_is_covered():
     """The list of models here holds every subcommand that has one, so that a new command is checked too."""
     argparse_only = {"reproduce", "results", "sysid", "synth", "bench", "certs", "convert", "sweep",
-                     "learn"}  # no model
+                     "learn", "leaderboard"}  # no model
     assert set(models()) == {a[0] for a in commands()} - argparse_only
 
 

@@ -412,6 +412,82 @@ def _reused(where: Path, args) -> dict | None:
         doc.get("data", {}).get("arm") == args.arm else None
 
 
+def cmd_leaderboard(args) -> int:
+    """Every estimator (built-ins, ``--estimator``, ``--learned``) on one suite — tasks × profiles × condition sets,
+    every instrument of ``--arm``, leave-one-user-out models, ``--seeds`` — as ``leaderboard.md`` (one table) and
+    ``leaderboard.json`` (:mod:`tikf.leaderboard`)."""
+    import time
+
+    from tikf import leaderboard as LB
+    from tikf.evaluate import evaluate
+    from tikf.network import load_conditions
+    from tikf.sweep import one_blas_thread
+
+    _check(args)
+    out = ensure_dir(args.out, "--out")  # before the work
+    estimators = given_estimators(args)
+    profiles, csets = args.profiles.split(","), args.conditions.split(",")
+    for p in profiles:
+        if p not in ("paper", "two-way"):
+            raise TikfError(f"--profiles {args.profiles}: {p!r} is not paper or two-way")
+    for c in csets:
+        load_conditions(c)  # a bad set: its error now
+    tasks = args.tasks.split(",") if args.data else [None]
+    recs, computes, cells = [], [], []
+    t0 = time.perf_counter()
+    with one_blas_thread():  # the same numbers here and in results on a cluster
+        for task in tasks:
+            trials = _task_trials(args, task)
+            models, _info = models_for(trials, args.arm, args.family, args.model)
+            for profile in profiles:
+                for cset in csets:
+                    ev = evaluate(models, trials, load_conditions(cset), n_seeds=args.seeds, base_seed=args.seed,
+                                  schedule=args.schedule, profile=profile, tick_phase=args.tick_phase,
+                                  robot_phase=args.robot_phase, arm=args.arm, estimators=estimators,
+                                  progress=not args.json and sys.stderr.isatty())
+                    recs += LB.records(ev, trials[0].task, profile, cset)
+                    computes.append(ev.compute())
+                    cells.append({"task": trials[0].task, "profile": profile, "conditions": cset,
+                                  "trials": len(trials), "runs": len(ev.runs), "seconds": round(ev.seconds, 2),
+                                  "instruments": list(ev.sides)})
+                    if not args.json:
+                        print(f"tikf leaderboard: {trials[0].task} {profile} {cset}: {len(ev.runs)} runs, "
+                              f"{ev.seconds:.0f} s", file=sys.stderr, flush=True)
+    b = LB.board(recs, LB.merge_compute(computes))
+    doc = {"tikf": __version__, "command": "leaderboard", "data": args.data or f"synthetic(seed={args.data_seed})",
+           "tasks": sorted({c["task"] for c in cells}), "profiles": profiles, "conditions_sets": csets,
+           "seeds": args.seeds, "seed": args.seed, "family": args.family, "arm": args.arm,
+           "schedule": args.schedule, "tick_phase": args.tick_phase, "robot_phase": args.robot_phase,
+           "leave_one_user_out": not args.model, "model": args.model,
+           "given": {s.name: s.spec for s in estimators}, "cells": cells,
+           "seconds": round(time.perf_counter() - t0, 1), **b}
+    table = LB.markdown(b)
+    write_text_atomic(out / "leaderboard.json", json.dumps(doc, indent=1) + "\n")
+    title = (f"# tikf leaderboard — {doc['data']}, tasks {', '.join(doc['tasks'])}, profiles {', '.join(profiles)}, "
+             f"conditions {', '.join(csets)} (lossy ones), {args.seeds} seeds, base seed {args.seed}, "
+             + (f"model {args.model}" if args.model else f"leave-one-user-out ({args.family})"))
+    write_text_atomic(out / "leaderboard.md", f"{title}\n\n{table}\n")
+    if args.json:
+        print(json.dumps(doc, indent=1))
+    else:
+        print(table)
+        print(f"{sum(c['runs'] for c in cells)} runs in {doc['seconds']:.0f} s; {out / 'leaderboard.md'}, "
+              f"{out / 'leaderboard.json'}")
+    return 0
+
+
+def _task_trials(args, task: str | None) -> list:
+    """The trials of ``task`` in ``--data`` (each bad file a line on stderr), or the synthetic dataset."""
+    if task is None:
+        return load_trials(args)
+    res = load_data(args.data, task, args, users=args.users, skill=args.skill)
+    for err in res.errors:
+        print(f"tikf: skipped a bad file: {err}", file=sys.stderr)
+    if not res.trials:
+        raise TikfError(f"--data {args.data}: no usable {task} trials")
+    return res.trials
+
+
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
     r.add_argument("--family", default="ss", choices=FAMILIES, help="model family when identifying (default ss: "
                    "the exportable family `tikf sysid` ranks first)")
@@ -478,3 +554,18 @@ def add_reproduce_commands(sub) -> None:
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
     s.set_defaults(func=cmd_results)
+
+    lb = sub.add_parser("leaderboard", help="every estimator, built-in and given, on one suite (tasks, profiles, "
+                        "condition sets, instruments, leave-one-user-out, seeds): one markdown table and one JSON",
+                        formatter_class=Help)
+    add_data_flags(lb, arms=("right", "left", "both"), arm="both")
+    lb.add_argument("--tasks", default=",".join(TASKS), help="with --data: comma-separated (default: all three)")
+    lb.add_argument("--model", metavar="MODEL.json", help="one fixed model for every trial instead of identifying "
+                    "leave-one-user-out (a smaller, quicker suite)")
+    lb.add_argument("--profiles", default="paper,two-way", help="comma-separated")
+    lb.add_argument("--conditions", default="table1,table1-wan,bursty", help="comma-separated condition sets")
+    _evaluation_flags(lb)
+    _estimator_flag(lb)
+    lb.add_argument("--out", default=f"{DEFAULT_OUT}/leaderboard", help="folder for leaderboard.md and .json")
+    lb.add_argument("--json", action="store_true", help="print the JSON document")
+    lb.set_defaults(func=cmd_leaderboard)
