@@ -111,7 +111,12 @@ def cmd_learn(args) -> int:
     ensure_parent(args.out, "--out")  # before the work
     if args.max_rows < 1000:
         raise TikfError(f"--max-rows {args.max_rows}: at least 1000")
-    trials = load_trials(args)
+    if args.data and args.task and "," in args.task:  # several tasks: one file for all (still by held-out user)
+        from tikf_services.tools.reproduce import _task_trials
+
+        trials = [t for task in args.task.split(",") for t in _task_trials(args, task)]
+    else:
+        trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     conds = [c for name in args.conditions.split(",") for c in load_conditions(name)]
     profiles = tuple(args.profiles.split(","))

@@ -39,7 +39,7 @@ SCHEMA = "tikf.learned/1"
 LAGS = (0, 1, 2, 3, 4, 6, 8, 12)
 MAX_AGE = 30  # ticks: the variance table's length
 TRAIN_SEED = 7_000_003  # training draws' base seed: disjoint from evaluation seeds (0, 1, … by default)
-ALPHAS = (1e-3, 1e-2, 0.1, 1.0, 10.0, 100.0)
+ALPHAS = (1e-3, 1e-2, 0.1, 1.0, 10.0, 100.0, 1e3, 1e4)
 N_FEATURES = 3 * len(LAGS) + 2
 
 
@@ -324,9 +324,9 @@ def train(trials, models, conditions=None, profiles=("paper", "two-way"), max_ro
     get = models if callable(models) else (lambda _t, m=models: m)
     conds = conditions or [c for name in ("table1", "table1-wan", "bursty") for c in load_conditions(name)]
     users = sorted({t.user for t in trials})
-    per_trial = len(conds) * len(profiles) * max(len(trials[0]) - 1, 1)
     n_sides = len([s for s in ("right", "left") if s in get(trials[0]).instruments])
-    stride = max(1, int(np.ceil(per_trial * len(trials) * n_sides / max_rows)))
+    ticks = len(conds) * len(profiles) * n_sides * sum(max(len(t) - 1, 1) for t in trials)
+    stride = max(1, int(np.ceil(ticks / max_rows)))
     t0 = time.perf_counter()
     rows = {}
     for ti, t in enumerate(trials):
