@@ -116,3 +116,21 @@ def test_reproduce_with_learned_shows_its_row_and_compute(trained, tmp_path):
     assert doc["estimators"]["learned"]["us_per_tick"] > 0 and doc["estimators"]["learned"]["path"] == "batch"
     code, _o, err = tikf("reproduce", "--learned", tmp_path / "nope.json", "--out", tmp_path / "o2", cwd=ROOT)
     assert code == 2 and err.strip().splitlines()[-1].endswith("nope.json: no such learned-predictor file"), err
+
+
+def test_results_with_learned_has_its_columns_in_the_summary(trained, tmp_path):
+    """`tikf results --learned FILE` (leave-one-user-out models, one task, one profile and condition set) writes each
+    run's JSON with the learned rows and summary.md with the learned predictor's columns beside the built-ins'."""
+    _t, _f, path = trained
+    data = tmp_path / "data"
+    code, _o, err = tikf("synth", "--out", data, "--users", "BCD", "--trials-per-user", "1", "--duration-s", "6")
+    assert code == 0, err
+    conds = tmp_path / "c.json"
+    conds.write_text(json.dumps([{"delay_ms": 100, "jitter_ms": 40, "loss": 0.2}]))
+    code, _o, err = tikf("results", "--data", data, "--tasks", "Synthetic", "--profiles", "two-way", "--conditions",
+                         conds, "--seeds", "1", "--learned", path, "--out", tmp_path / "r", cwd=ROOT)
+    assert code == 0, err
+    doc = json.loads(next((tmp_path / "r" / "Synthetic").rglob("reproduce.json")).read_text())
+    assert "learned" in doc["conditions"][0]["instruments"]["right"]["position"]
+    md = (tmp_path / "r" / "summary.md").read_text()
+    assert "`learned` fit % / RMSE | ±2σ % | learned/zoh | learned/dr |" in md
