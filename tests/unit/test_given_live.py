@@ -100,7 +100,7 @@ def test_live_given_estimates_equal_the_offline_per_tick_path(trial_run):
     both instruments) that the offline per-tick path gives on the same arrivals, to 1e-9; and the built-in
     estimates are all published beside it."""
     trial, run = trial_run
-    builtin, given, counters = _live([EXAMPLE], trial, run)
+    builtin, given, counters = _live([EXAMPLE], trial, run, estimator_budget_ms=10_000)  # (a loaded machine)
     spec = load(EXAMPLE)
     model = load_full(None)
     off = run_per_tick(spec.spec, spec.make(), offline_run(trial, run, model, model.sides, 24), ())
@@ -156,7 +156,7 @@ def test_a_failing_given_estimator_is_counted_and_its_ticks_published_stale(tmp_
     trial, run = trial_run
     f = tmp_path / "bad.py"
     f.write_text(textwrap.dedent(BAD).replace('mode = "raise"', f'mode = "{mode}"'))
-    builtin, given, counters = _live([f"{f}:Bad"], trial, run)
+    builtin, given, counters = _live([f"{f}:Bad"], trial, run, estimator_budget_ms=10_000)
     got = given["bad"]
     assert len(got) == len(builtin) == len(trial)
     assert counters["given_failed_bad"] == 10

@@ -37,7 +37,7 @@ import importlib.util
 import re
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -128,22 +128,28 @@ class Estimator(Protocol):
     def tick(self, k: int) -> Mapping[str, Estimate | Mapping] | None: ...
 
 
-@dataclass
 class OfflineRun:
     """One trial through the loop, as the surgeon side sees it (never the truth): every command ``mtm`` (N, 38),
     row k sent at tick k; the PSM samples that arrive, in order of arrival — ``z_seq`` (own tick), ``z_echo``
     (command in force), ``z_tick`` (arrival tick), ``psm`` (M, 38) their rows. ``prepared``: the evaluation's arrays
-    for the built-ins (private); ``memo``: what estimators of one run share (the built-ins' pose run)."""
+    for the built-ins (private); ``memo``: what estimators of one run share (the built-ins' pose run). ``psm_of``:
+    instead of ``psm``, a (N, 38) array whose row c is the row of a sample with echo c (a recording at the command
+    in force: the rows are taken from it when first needed)."""
 
-    trial: TrialInfo
-    model: Any
-    mtm: np.ndarray
-    z_seq: np.ndarray
-    z_echo: np.ndarray
-    z_tick: np.ndarray
-    psm: np.ndarray
-    prepared: Any = None
-    memo: dict = field(default_factory=dict)
+    def __init__(self, trial: TrialInfo, model, mtm: np.ndarray, z_seq: np.ndarray, z_echo: np.ndarray,
+                 z_tick: np.ndarray, psm: np.ndarray | None = None, prepared=None, psm_of: np.ndarray | None = None):
+        self.trial, self.model, self.mtm = trial, model, mtm
+        self.z_seq, self.z_echo, self.z_tick = z_seq, z_echo, z_tick
+        self._psm, self._psm_of = psm, psm_of
+        self.prepared = prepared
+        self.memo: dict = {}
+
+    @property
+    def psm(self) -> np.ndarray:
+        if self._psm is None:
+            self._psm = np.ascontiguousarray(self._psm_of[self.z_echo]) if self._psm_of is not None else \
+                np.zeros((0, 38))
+        return self._psm
 
     @property
     def n(self) -> int:
@@ -151,20 +157,21 @@ class OfflineRun:
 
     def psm_by_echo(self) -> np.ndarray:
         """(N, 38): row 0 the initial PSM row, row c the row of a sample that arrived with echo c (every sample of one
-        echo carries the same row), zeros where none arrived — what the built-ins' kernels read."""
-        if "psm_by_echo" not in self.memo:
-            Z = np.zeros((self.n, self.psm.shape[1] if self.psm.size else 38))
-            Z[0] = self.trial.initial_psm
-            if self.z_echo.size:
-                Z[self.z_echo] = self.psm
-            self.memo["psm_by_echo"] = Z
-        return self.memo["psm_by_echo"]
+        echo carries the same row), zeros where none arrived — what the built-ins' kernels read (a view of
+        :meth:`kin_known`)."""
+        return self.kin_known()[:, 38:]
 
     def kin_known(self) -> np.ndarray:
         """(N, 76): the master's rows beside :meth:`psm_by_echo` — the trial's 76-column layout, known part only."""
-        if "kin_known" not in self.memo:
-            self.memo["kin_known"] = np.ascontiguousarray(np.hstack([self.mtm, self.psm_by_echo()]))
-        return self.memo["kin_known"]
+        K = self.memo.get("kin_known")
+        if K is None:
+            K = self.memo["kin_known"] = np.zeros((self.n, 76))
+            K[:, :38] = self.mtm
+            K[0, 38:] = self.trial.initial_psm
+            if self.z_echo.size:
+                K[self.z_echo, 38:] = self._psm_of[self.z_echo] if self._psm is None and self._psm_of is not None \
+                    else self.psm
+        return K
 
 
 # ------------------------------------------------------------------------------------------------ loading
@@ -441,11 +448,11 @@ def drive(drv: Driver, feed, n: int) -> dict[str, dict]:
     series: dict[str, dict] = {s: {} for s in sides}
     last: dict[str, dict] = {s: {} for s in sides}
     for k, events in feed:
-        for kind, seq, echo, row in events:
+        for kind, seq, echo, row in events:  # each row the estimator's own copy: it may keep or change it
             if kind == 0:
-                drv.command(seq, np.asarray(row, dtype=np.float64))
+                drv.command(seq, np.array(row, dtype=np.float64))
             else:
-                drv.sample(Sample(int(seq), int(echo), k, np.asarray(row, dtype=np.float64)))
+                drv.sample(Sample(int(seq), int(echo), k, np.array(row, dtype=np.float64)))
         got, given = drv.tick(k)
         for i, side in enumerate(sides):
             d = got[side] if given else hold(got[side], last[side], drv.fields_of[i] if drv.fields_of else ())
@@ -497,5 +504,5 @@ def offline_run(trial, loop, model, sides: tuple[str, ...], history: int, seed: 
     """One run of ``trial`` through the loop (``loop``: a :class:`tikf.loop.LoopRun`) as the surgeon side sees it:
     the master rows, and each arriving sample's row — the recording at its command in force."""
     zs, ze, zt = (np.ascontiguousarray(a, dtype=np.int64) for a in (loop.z_seq, loop.z_echo, loop.z_tick))
-    return OfflineRun(trial_info(trial, sides, history, seed), model, np.ascontiguousarray(trial.kin[:, :38]), zs, ze,
-                      zt, np.ascontiguousarray(trial.kin[ze, 38:]), prepared)
+    return OfflineRun(trial_info(trial, sides, history, seed), model, trial.kin[:, :38], zs, ze, zt, None, prepared,
+                      psm_of=trial.kin[:, 38:])
