@@ -654,6 +654,7 @@ class MonitorCore:
             "alive": {s: r["alive"] for s, r in self._liveliness().items() if r["expected"]},
             "stuck": {s: r["stuck"] for s, r in self._liveliness().items() if r["expected"] or r["stuck"]},
             "lead": self.lead if self.ins else None, "instruments": self._instruments(live=True),
+            "given": {name: g.counts() for name, g in sorted(self.given.items())},
         })
 
     def report(self) -> dict:

@@ -411,15 +411,19 @@ class GivenTrack:
         self.stale += bool(e.flags & 1)
         return True
 
+    def counts(self) -> dict:
+        """The live counts (O(1)): ticks, failed, no estimate, over budget, STALE, and the alarm (failed or over
+        budget at least once)."""
+        return {"ticks": len(self.by_step), "failed": self.failed, "no_estimate": self.no_estimate,
+                "over_budget": self.over_budget, "stale": self.stale, "alarm": bool(self.failed or self.over_budget)}
+
     def report(self, instruments: dict, truth_has: np.ndarray) -> dict:
         """Per instrument ``{position, orientation, jaw}.{now, commanded}`` (what it gave) against the truth the
         built-in estimate is scored against, and the counts: ticks, failed, no estimate, over budget, STALE, compute
         p50 / p99 / max (µs)."""
         steps = np.array(sorted(s for s in self.by_step if s < truth_has.size and truth_has[s]), np.int64)
         comp = np.array([e.compute_ns for e in self.by_step.values()], np.float64) / 1e3
-        out = {"ticks": len(self.by_step), "scored": int(steps.size), "failed": self.failed,
-               "no_estimate": self.no_estimate, "over_budget": self.over_budget, "stale": self.stale,
-               "alarm": bool(self.failed or self.over_budget),
+        out = {**self.counts(), "scored": int(steps.size),
                "compute_us": {"p50": float(np.percentile(comp, 50)) if comp.size else None,
                               "p99": float(np.percentile(comp, 99)) if comp.size else None,
                               "max": float(comp.max()) if comp.size else None},
