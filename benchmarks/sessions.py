@@ -144,7 +144,7 @@ def wait_lanes(s, n: int, timeout_s: float = 60) -> None:
         time.sleep(0.2)
 
 
-def one(n: int, seconds: float) -> dict:
+def one(n: int, seconds: float, estimator: list[str] | None = None) -> dict:
     """Measure one count: a router, one estimator serving ``n`` sessions, the load for ``seconds``."""
     from tikf_services.config import ServiceConfig
     from tikf_services.launch import Children, free_port
@@ -159,8 +159,8 @@ def one(n: int, seconds: float) -> dict:
     try:
         router = kids.start("router", "router", RouterConfig(listen=[ep]))
         time.sleep(1.0)
-        est = kids.start("estimator", "patient-estimator", EstimatorConfig(connect=[ep], rt_priority=RT_PRIORITY,
-                                                                            sessions=names))
+        cfg = EstimatorConfig(connect=[ep], rt_priority=RT_PRIORITY, sessions=names, estimator=list(estimator or []))
+        est = kids.start("estimator", "patient-estimator", cfg)
         s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
         load = Load(s, names, seconds)
         got = Estimates(load.n_steps)
@@ -195,9 +195,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--counts", default="10,50,100,200")
     p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--estimator", action="append", default=[], metavar="MODULE:CLASS",
+                   help="also run this given estimator in every session (tikf.estimators; repeatable)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    rows = [one(int(c), a.seconds) for c in a.counts.split(",")]
+    rows = [one(int(c), a.seconds, a.estimator) for c in a.counts.split(",")]
     ok = [r["sessions"] for r in rows if r["late_p99_ms"] is not None and r["late_p99_ms"] < 5.0
           and r["estimates_per_session_s_min"] > 0.9 * RATE]
     if len(rows) >= 2:
@@ -205,6 +207,7 @@ def main(argv=None) -> int:
     else:
         slope = None
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rate_hz": RATE, "seconds": a.seconds,
+           "estimators": a.estimator,
            "rows": rows, "largest_ok": max(ok) if ok else 0, "memory_per_session_mb": slope}
     if a.json:
         print(json.dumps(res, indent=1))

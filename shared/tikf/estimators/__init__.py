@@ -283,10 +283,17 @@ def check_tick(who: str, k: int, got, sides: tuple[str, ...]) -> dict[str, dict]
     return out
 
 
+_NONNEG = frozenset(f for f in VARIANCE_OF if f not in ("quat_cov", "commanded_quat_cov"))
+_MAY_BE_COV = frozenset(("var", "commanded_var"))
+
+
 def _fields(who: str, where: str, d: Mapping) -> dict[str, np.ndarray]:
-    res = {}
+    """The fields of one side's answer as float arrays, checked: shapes per field, then every number finite and every
+    variance non-negative in one pass (a tick of a live estimator costs microseconds here); the first bad field
+    named."""
     if d.get("now") is None:
         raise EstimatorError(f"estimator {who}: {where}: no `now` position")
+    res = {}
     for f, v in d.items():
         if v is None:
             continue
@@ -295,16 +302,21 @@ def _fields(who: str, where: str, d: Mapping) -> dict[str, np.ndarray]:
         except (TypeError, ValueError):
             raise EstimatorError(f"estimator {who}: {where}: {f} is not numbers ({type(v).__name__})") from None
         want = SHAPES[f]
-        if f in ("var", "commanded_var") and a.shape == (3, 3):
-            a = np.diagonal(a).copy()
         if a.shape != want:
-            raise EstimatorError(f"estimator {who}: {where}: {f} has shape {a.shape}, expected {want}"
-                                 + (" or (3, 3)" if f in ("var", "commanded_var") else ""))
-        if not np.all(np.isfinite(a)):
-            raise EstimatorError(f"estimator {who}: {where}: {f} is not finite ({a.tolist()})")
-        if f in VARIANCE_OF and f not in ("quat_cov", "commanded_quat_cov") and np.any(a < 0):
-            raise EstimatorError(f"estimator {who}: {where}: {f} is negative ({a.tolist()})")
+            if f in _MAY_BE_COV and a.shape == (3, 3):
+                a = np.diagonal(a).copy()
+            else:
+                raise EstimatorError(f"estimator {who}: {where}: {f} has shape {a.shape}, expected {want}"
+                                     + (" or (3, 3)" if f in _MAY_BE_COV else ""))
         res[f] = a
+    vals = list(res.values())
+    if not np.isfinite(np.concatenate([a.ravel() for a in vals]).sum()):  # a NaN or inf somewhere (or an overflow)
+        for f, a in res.items():
+            if not np.all(np.isfinite(a)):
+                raise EstimatorError(f"estimator {who}: {where}: {f} is not finite ({a.tolist()})")
+    for f in _NONNEG.intersection(res):
+        if np.any(res[f] < 0):
+            raise EstimatorError(f"estimator {who}: {where}: {f} is negative ({res[f].tolist()})")
     for var, of in VARIANCE_OF.items():
         if var in res and of not in res:
             raise EstimatorError(f"estimator {who}: {where}: {var} without {of}")
