@@ -44,6 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration-s", type=float, default=60.0)
     p.add_argument("--profile", choices=("paper", "two-way"), default="two-way", help="two-way (default): the shaper "
                    "impairs the commands too; paper: the feedback only")
+    p.add_argument("--estimator", action="append", default=[], metavar="MODULE:CLASS",
+                   help="also run this given estimator in the patient-estimator (tikf.estimators; repeatable)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.duration_s <= 0:
@@ -64,7 +66,7 @@ def main(argv=None) -> int:
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             code = live.main(["--duration-s", str(a.duration_s), "--rate-hz", str(RATE), "--model", str(model),
-                              "--profile", a.profile, "--json"])
+                              "--profile", a.profile, "--json", *[x for e in a.estimator for x in ("--estimator", e)]])
     res = json.loads(buf.getvalue()) if code == 0 else None
     if res is None or res["console_rate_hz"] is None or res["estimate_rate_hz"] is None:
         print("khz: the 1 kHz pipeline delivered too little to measure (run benchmarks/live.py --rate-hz 1000 "

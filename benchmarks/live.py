@@ -139,6 +139,8 @@ def parse(argv=None) -> argparse.Namespace:
                    "measuring sessions (e.g. deploy/zenoh-lowlatency.json5)")
     p.add_argument("--profile", choices=("paper", "two-way"), default="paper", help="paper: a perfect forward link; "
                    "two-way: the shaper's condition on the commands too")
+    p.add_argument("--estimator", action="append", default=[], metavar="MODULE:CLASS",
+                   help="also run this given estimator in the patient-estimator (tikf.estimators; repeatable)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     a.zcfg = None
@@ -205,6 +207,8 @@ class Pipeline:
         k.start("patient-robot", "patient-robot", self.config(RobotConfig, 2, a.rest, **self.client(),
                                                               duration_s=a.duration_s, rate_hz=a.rate_hz))
         model = {"model": a.model} if a.model else {}
+        if a.estimator:  # given estimators beside the built-in (their compute is not in the built-in's)
+            model["estimator"] = list(a.estimator)
         k.start("patient-estimator", "patient-estimator", self.config(EstimatorConfig, 0, a.own, **self.client(),
                                                                       **model))
 
