@@ -108,6 +108,7 @@ class _Stream:
         self.seen = np.zeros(n, bool)
         self.delay_ms = np.zeros(n, np.float64)
         self.transport_ms = np.zeros(n, np.float64)  # the delay beyond the shaper's: the pipeline's own hops
+        self.recv_ns = np.full(n, -1, np.int64)  # first arrival, wall clock
         self.received = self.distinct = self.reordered = self.duplicates = self.out_of_range = 0
         self.max_seq = -1
         self.max_delay_ns = 0
@@ -116,6 +117,7 @@ class _Stream:
     def grow(self, n: int) -> None:
         self.seen, self.delay_ms = grown(self.seen, n), grown(self.delay_ms, n)
         self.transport_ms = grown(self.transport_ms, n)
+        self.recv_ns = np.concatenate([self.recv_ns[:n], np.full(max(0, n - self.recv_ns.size), -1, np.int64)])
 
     def add(self, seq: int, publish_ns: int, recv_ns: int, injected_ns: int = 0) -> bool:
         """Count one arrival (``injected_ns``: the delay the shaper gave it); False for a duplicate."""
@@ -132,6 +134,7 @@ class _Stream:
         self.seen[seq] = True
         self.distinct += 1
         self.delay_ms[seq] = (recv_ns - publish_ns) / 1e6
+        self.recv_ns[seq] = recv_ns
         self.transport_ms[seq] = (recv_ns - publish_ns - injected_ns) / 1e6
         self.delay_hist.add((recv_ns - publish_ns) / 1e9)
         self.max_delay_ns = max(self.max_delay_ns, recv_ns - publish_ns)
@@ -209,6 +212,7 @@ class MonitorCore:
         self.psm_net = _Stream(0)
         self.mtm_net = _Stream(0)
         self.est_recv = np.zeros(0, np.int64)
+        self.est_pub = np.zeros(0, np.int64)  # when the estimator ran each tick (its estimate's publish time)
         self.est_has = np.zeros(0, bool)
         self.est_age_ms = np.zeros(0)  # the age of the estimator's newest measurement at each tick
         self.age_hist = Hist(DELAY_BUCKETS_S)  # those ages (s), per estimate
@@ -228,7 +232,8 @@ class MonitorCore:
         self.refused: Counter = Counter()  # this trial's messages refused, by "stream:reason"
         self._baseline = {s: (m.pid, dict(m.counters)) for s, m in self.stats.items()}
 
-    _PER_SAMPLE = ("truth_echo", "truth_pub", "truth_recv", "truth_has", "est_recv", "est_has", "est_age_ms")
+    _PER_SAMPLE = ("truth_echo", "truth_pub", "truth_recv", "truth_has", "est_recv", "est_pub", "est_has",
+                   "est_age_ms")
 
     def _ensure(self, seq: int) -> None:
         """Room for sample ``seq`` (< ``limit``): the arrays double, so growing costs O(1) per sample."""
@@ -379,6 +384,7 @@ class MonitorCore:
             else:
                 ins.on_estimate(e.step, ie)
         self.est_recv[e.step] = recv_ns
+        self.est_pub[e.step] = e.publish_time_ns
         self.est_age_ms[e.step] = e.age_ms
         self.age_hist.add(e.age_ms / 1e3)
         self.est_has[e.step] = True
@@ -609,6 +615,30 @@ class MonitorCore:
         k = np.flatnonzero(self.truth_has)
         return {"robot_ticks": int(k.size), "ticks_behind": _dist(k - self.truth_echo[k])}
 
+    def _in_force(self) -> dict:
+        """The loop as this run realized it, for an offline replay: the command in force at each robot tick seen
+        (-1 where no truth came), each feedback sample's first arrival here and when the estimator ran each tick
+        (its estimate's publish time), ns after the trial's start (-1: never), and the newest sample the estimator
+        held at each tick (from its estimate's age; -1 unknown), up to the last tick seen."""
+        n = self.truth_max + 1
+        start = self.trial.start_time_ns if self.trial is not None else 0
+        a = self.psm_net.recv_ns[:n]
+        return {"in_force": np.where(self.truth_has[:n], self.truth_echo[:n], -1).tolist(),
+                "feedback_arrival_ns": np.where(a >= 0, a - start, -1).tolist(),
+                "estimate_tick_ns": np.where(self.est_has[:n], self.est_pub[:n] - start, -1).tolist(),
+                "estimate_newest": self._newest(n).tolist()}
+
+    def _newest(self, n: int) -> np.ndarray:
+        """The newest sample the estimator held at each tick below ``n``: the tick less its estimate's age in
+        periods (-1 where no estimate came or its age is no whole number of periods)."""
+        if self.trial is None or not n:
+            return np.full(n, -1, np.int64)
+        lag = self.est_age_ms[:n] * self.trial.rate_hz / 1000.0
+        with np.errstate(invalid="ignore"):
+            whole = np.isfinite(lag) & (np.abs(lag - np.round(lag)) < 1e-3) & (lag >= 0) & (lag < n)
+        k = np.arange(n)
+        return np.where(self.est_has[:n] & whole, k - np.round(np.where(whole, lag, 0)).astype(np.int64), -1)
+
     def _liveliness(self) -> dict:
         """Per service: its token (alive, gaps) and its health (stuck, stuck intervals, the last heartbeat)."""
         out = {}
@@ -706,6 +736,7 @@ class MonitorCore:
                              "counters": dict(m.counters), "gauges": dict(m.gauges)}
                          for s, m in sorted(self.stats.items())},
             "accounting": self._accounting(),
+            "in_force": self._in_force(),
             "rejects": {"monitor": dict(self.rejects), "monitor_by_stream": dict(self.rejects_where)},
         })
 

@@ -113,10 +113,30 @@ def transport_ms(report: dict) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def realized_of(path: Path, n: int) -> dict | None:
+    """The loop as the live run realized it, from the monitor's ``in-force.json`` beside its report: ``in_force``
+    (the command in force per robot tick, -1 unseen: held), ``arrival_ns`` (each feedback sample's arrival after
+    the trial's start, -1 never), ``tick_ns`` (when the estimator ran each tick, -1 unseen: on time) and ``newest``
+    (the newest sample it held at each tick, -1 unknown), ``n`` ticks each; None when absent or not plausible."""
+    try:
+        doc = json.loads(path.read_text())
+        c, a, t, nw = (doc[k] for k in ("in_force", "feedback_arrival_ns", "estimate_tick_ns", "estimate_newest"))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not (all(isinstance(x, list) and len(x) <= n for x in (c, a, t, nw))
+            and all(isinstance(v, int) and -1 <= v <= i for x in (c, nw) for i, v in enumerate(x))
+            and all(isinstance(v, int) and v >= -1 for v in (*a, *t))):
+        return None
+    return {k: (v + [-1] * n)[:n] for k, v in (("in_force", c), ("arrival_ns", a), ("tick_ns", t), ("newest", nw))}
+
+
 def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float,
-            latency_ms: tuple[float, float] = (0.0, 0.0)) -> dict:
+            latency_ms: tuple[float, float] = (0.0, 0.0), realized: dict | None = None) -> dict:
     """The offline evaluation of the same trial, condition, seeds, tick phases and instruments as the live
-    children's, each link's packets delayed by the transport latency the live run measured too (``latency_ms``):
+    children's: each link drawn from the same seed as the live shaper's, its packets delayed by the transport
+    latency the live run measured too (``latency_ms``) — or, given ``realized`` (:func:`realized_of`), both links
+    as the live run realized them (the robot's commands in force, the feedback's arrivals: the hops' and the host's
+    latency tails included, which move a packet across a tick), which replays the live run offline:
     the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
     ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`)."""
     from tikf.evaluate import evaluate
@@ -129,12 +149,14 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
     from tikf.estimators import EstimatorError
     from tikf_services.patient_estimator.core import given_specs
 
+    rz = realized or {}
     specs, errors = given_specs(cfg.estimator, cfg.learned), {}
     while True:  # a given estimator that fails offline is left out of it, its error kept (live, it is counted)
         try:
             ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
                           tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
-                          estimators=specs)
+                          estimators=specs, in_force=rz.get("in_force") if cfg.profile == "two-way" else None,
+                          arrival_ns=rz.get("arrival_ns"), tick_ns=rz.get("tick_ns"), newest=rz.get("newest"))
             break
         except EstimatorError as e:
             bad = next((sp for sp in specs if str(e).startswith(f"estimator {sp.spec}: ")), None)
@@ -146,6 +168,7 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
     return {"fit_percent": r.fit, "rmse_mm": r.rmse_mm, "max_error_mm": r.max_mm, "coverage_2sigma": r.coverage,
             "condition": cond.name, "tick_phase": tick_phase, "robot_phase": robot_phase,
             "transport_latency_ms": {"backward": latency_ms[0], "forward": latency_ms[1]},
+            "links": "realized (the live run's)" if realized else "drawn",
             "instruments": ev.summary()[0]["instruments"], "given_errors": errors}
 
 
@@ -237,6 +260,7 @@ class Demo:
         self.warning = None if cfg.secure else insecure_warning("demo", self.endpoint)
         self.report_path = self.out / "report.json"
         self.report_path.unlink(missing_ok=True)
+        (self.out / "in-force.json").unlink(missing_ok=True)
         if cfg.foxglove:
             from tikf_services.monitor.dashboard import parse_http
 
@@ -348,14 +372,17 @@ class Demo:
         """The demo's document: the live report beside the offline evaluation, and how the children ended."""
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
-        off = offline(cfg, trial, self.model, *self.phases, latency_ms=transport_ms(report))
+        lat = transport_ms(report)
+        drawn = offline(cfg, trial, self.model, *self.phases, latency_ms=lat)
+        rz = realized_of(self.report_path.parent / "in-force.json", len(trial))
+        off = offline(cfg, trial, self.model, *self.phases, latency_ms=lat, realized=rz) if rz else drawn
         given = given_results(cfg, self.model, report, off, self.out / "given")
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
                 "certs": self.certs, "warnings": [self.warning] if self.warning else [], "trial": trial.name,
                 "samples": len(trial), "rate_hz": trial.rate_hz, "condition": off["condition"],
                 "profile": cfg.profile, "filter": cfg.filter, "arm": cfg.arm, "net_seed": cfg.net_seed,
                 "trial_seed": cfg.seed, "live": report, "offline": off, "agreement": agreement(cfg, report, off),
-                "given": given,
+                "given": given, "offline_drawn": drawn, "agreement_drawn": agreement(cfg, report, drawn),
                 "recording": self.recording(), "foxglove": self.foxglove,
                 "children_exit_codes": codes, "children_left": left, "wall_s": round(wall_s, 2),
                 "report_files": [str(self.report_path), str(self.out / "report.md")]}
@@ -446,7 +473,7 @@ def instrument_lines(side: str, live: dict, off: dict, filt: str) -> list[str]:
     return lines
 
 
-def agreement_line(ag: dict) -> str:
+def agreement_line(ag: dict, what: str = "agreement", verdict: tuple[str, str] = ("OK", "FAIL")) -> str:
     """Every comparison of :func:`agreement` and the verdict."""
     parts = []
     for side, comps in ag["instruments"].items():
@@ -459,9 +486,9 @@ def agreement_line(ag: dict) -> str:
                 d = a["relative_difference"]
                 one.append(f"{comp} {'–' if d is None else f'{100 * d:+.1f}'} %")
         parts.append(f"{side} " + ", ".join(one))
-    return (f"  agreement (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
+    return (f"  {what} (position fit within ±{ag['limit_pp']:g} pp, orientation and jaw RMSE within "
             f"±{100 * ag['limit_relative']:g} % or ±{ag['limit_deg']:g}°): "
-            f"{'; '.join(parts) or 'no offline counterpart'} -> {'OK' if ag['ok'] else 'FAIL'}")
+            f"{'; '.join(parts) or 'no offline counterpart'} -> {verdict[0] if ag['ok'] else verdict[1]}")
 
 
 def print_summary(doc: dict, out: Path) -> None:
@@ -479,7 +506,11 @@ def print_summary(doc: dict, out: Path) -> None:
     for side in [s for s in ("right", "left") if s in live_ins or s in off_ins]:
         for line in instrument_lines(side, live_ins.get(side) or {}, off_ins.get(side) or {}, filt):
             print(line)
-    print(agreement_line(doc["agreement"]))
+    print(agreement_line(doc["agreement"], "agreement with the run replayed offline"))
+    if doc["offline"] is not doc["offline_drawn"] and doc.get("agreement_drawn"):
+        print(agreement_line(doc["agreement_drawn"], "beside the offline draws instead (informative: the hosts' "
+                                                      "latency tails move packets across ticks)",
+                             ("within those limits", "outside those limits")))
     for line in given_lines(doc.get("given") or {}):
         print(line)
     print(f"  network: feedback loss {f(fb.get('loss'), 3)}, delay p50 {f(fb['delay_ms'].get('p50'))} ms, jitter "
