@@ -66,10 +66,24 @@ def _has_instrument(trials, side: str) -> bool:
     return any(np.ptp(t.get(f"psm_{side}.pos"), axis=0).max() > 0 for t in trials)
 
 
+def given_estimators(args) -> list:
+    """The ``--estimator`` classes, loaded and checked (:func:`tikf.estimators.load_all`): a one-line error naming
+    the one that cannot be used."""
+    from tikf.estimators import learned, load_all
+
+    specs = load_all(getattr(args, "estimator", None) or ())
+    if getattr(args, "learned", None):
+        if "learned" in [s.name for s in specs]:
+            raise TikfError("--learned: an --estimator is named learned already")
+        specs.append(learned.spec(args.learned))
+    return specs
+
+
 def reproduce(trials, models, model_info: dict, conditions: str, profile: str, args, out_dir: Path,
-              source: str, progress: bool = False, evaluation=None):
+              source: str, progress: bool = False, evaluation=None, estimators=()):
     """Evaluate (or take ``evaluation``, e.g. from a cluster), draw the two figures, write ``reproduce.json`` into
-    ``out_dir``; (its document, the evaluation)."""
+    ``out_dir``; (its document, the evaluation). ``estimators``: given ones (:func:`given_estimators`), scored
+    beside the built-ins."""
     from tikf.evaluate import evaluate
     from tikf.network import load_conditions
     from tikf.plots import plot_conditions, plot_example
@@ -79,7 +93,8 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
     example = example_trial(trials)
     ev = evaluation or evaluate(models, trials, conds, n_seeds=args.seeds, base_seed=args.seed,
                                 schedule=args.schedule, profile=profile, progress=progress, keep_example=example,
-                                tick_phase=args.tick_phase, robot_phase=args.robot_phase, arm=args.arm)
+                                tick_phase=args.tick_phase, robot_phase=args.robot_phase, arm=args.arm,
+                                estimators=estimators)
     fig, fig_conditions = out_dir / "reproduce.png", out_dir / "conditions.png"
     shown = plot_example(ev, fig)
     plot_conditions(ev, fig_conditions)
@@ -90,6 +105,7 @@ def reproduce(trials, models, model_info: dict, conditions: str, profile: str, a
            "data": {"source": source, "task": trials[0].task, "arm": args.arm, "instruments": list(ev.sides),
                     "rate_hz": trials[0].rate_hz, "trials": [t.name for t in trials]},
            "model": model_info, "history_steps": ev.history, "seconds": round(ev.seconds, 3),
+           "estimators": ev.compute(),
            "figure": str(fig), "figure_condition": shown, "figure_conditions": str(fig_conditions),
            "conditions": ev.summary()}
     write_text_atomic(out_dir / "reproduce.json", json.dumps(doc, indent=1) + "\n")
@@ -145,7 +161,8 @@ def _cell(shared, profile: str, conditions: str, ci: int):
     with one_blas_thread():
         return evaluate_cell(models, trials, conds[ci], ci, n_seeds=a["seeds"], base_seed=a["seed"],
                              schedule=a["schedule"], profile=profile, history=H, tick_phase=a["tick_phase"],
-                             robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials))
+                             robot_phase=a["robot_phase"], arm=a["arm"], keep_example=example_trial(trials),
+                             estimators=given_estimators(argparse.Namespace(**a)))
 
 
 def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> dict:
@@ -156,6 +173,8 @@ def _on_cluster(client, trials, models, runs: list[tuple[str, str]], args) -> di
     from tikf.network import load_conditions
 
     a = {k: getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase", "arm")}
+    a["estimator"] = list(getattr(args, "estimator", None) or ())
+    a["learned"] = getattr(args, "learned", None)
     items, got = [], {}
     for profile, conditions in runs:
         for ci in range(len(load_conditions(conditions))):
@@ -173,11 +192,12 @@ def cmd_reproduce(args) -> int:
     ensure_dir(args.out, "--out")  # before the work
     if args.bag:
         ensure_parent(args.bag, "--bag")
+    estimators = given_estimators(args)  # before the work too: a class that cannot be used is named at once
     trials = load_trials(args)
     models, info = models_for(trials, args.arm, args.family, args.model)
     source = args.data or f"synthetic(seed={args.data_seed})"
     doc, ev = reproduce(trials, models, info, args.conditions, args.profile, args, Path(args.out), source,
-                        progress=not args.json and sys.stderr.isatty())
+                        progress=not args.json and sys.stderr.isatty(), estimators=estimators)
     if args.bag:
         doc["bag"] = write_bag(trials, models, args, doc)
     if args.json:
@@ -199,6 +219,9 @@ def cmd_reproduce(args) -> int:
         if table:
             print(f"\nPSM {side}: orientation and jaw, degrees (paper is a position filter)")
             print(table)
+    for name, c in doc["estimators"].items():
+        if c["spec"] != "built-in":
+            print(f"estimator {name} ({c['spec']}, {c['path']}): {c['us_per_tick']:.1f} µs per tick")
     print(f"{len(ev.runs)} runs in {ev.seconds:.1f} s; figures {doc['figure']} (condition {doc['figure_condition']}), "
           f"{doc['figure_conditions']}; JSON {Path(args.out) / 'reproduce.json'}")
     return 0
@@ -212,8 +235,10 @@ def summary_table(doc: dict, side: str | None = None) -> str:
     """One markdown table of a reproduce document's position of instrument ``side`` (default: the leading one): per
     condition tikf now (fit %, RMSE / max mm, ±2σ coverage), dr, zoh and paper (fit %, RMSE mm), tikf commanded (fit %,
     RMSE mm), and tikf's RMSE over zoh's and dr's."""
+    given = _given(doc)
     head = ("| jitter ms | delay ms | loss | `tikf` now fit % | RMSE / max mm | ±2σ % | `dr` fit % / RMSE | "
-            "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |")
+            "`zoh` fit % / RMSE | `paper` fit % / RMSE | `tikf` commanded fit % / RMSE | tikf/zoh | tikf/dr |"
+            + "".join(f" `{g}` fit % / RMSE | ±2σ % | {g}/zoh | {g}/dr |" for g in given))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for c in doc["conditions"]:
         r = _part(c, side, "position")
@@ -225,8 +250,16 @@ def summary_table(doc: dict, side: str | None = None) -> str:
         lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | {t['fit_pct']['mean']:.2f} | "
                      f"{t['rmse_mm']:.2f} / {t['max_mm']:.1f} | {_pct(t.get('coverage_2sigma'))} | {cell('dr')} | "
                      f"{cell('zoh')} | {cell('paper')} | {cell('tikf_commanded')} | "
-                     f"{_rat(ratio['tikf_rmse_over_zoh'])} | {_rat(ratio['tikf_rmse_over_dr'])} |")
+                     f"{_rat(ratio['tikf_rmse_over_zoh'])} | {_rat(ratio['tikf_rmse_over_dr'])} |"
+                     + "".join(f" {cell(g)} | {_pct(r[g].get('coverage_2sigma'))} | "
+                               f"{_rat(ratio.get(f'{g}_rmse_over_zoh'))} | {_rat(ratio.get(f'{g}_rmse_over_dr'))} |"
+                               for g in given))
     return "\n".join(lines)
+
+
+def _given(doc: dict) -> list[str]:
+    """The given estimators' names in a reproduce document (none in a document from before them)."""
+    return [n for n, c in doc.get("estimators", {}).items() if c.get("spec") != "built-in"]
 
 
 def pose_table(doc: dict, side: str) -> str | None:
@@ -236,9 +269,11 @@ def pose_table(doc: dict, side: str) -> str | None:
     comps = [k for k in ("orientation", "jaw") if k in doc["conditions"][0].get("instruments", {}).get(side, {})]
     if not comps:
         return None
+    c0 = doc["conditions"][0]["instruments"][side]
+    given = {k: [g for g in _given(doc) if g in c0[k]] for k in comps}
     head = "| jitter ms | delay ms | loss | " + " | ".join(
         f"{k} `tikf` now RMSE / max ° | ±2σ % | `dr` ° | `zoh` ° | `tikf` commanded ° | tikf/zoh | tikf/dr"
-        for k in comps) + " |"
+        + "".join(f" | `{g}` ° | ±2σ % | {g}/zoh" for g in given[k]) for k in comps) + " |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for c in doc["conditions"]:
         cells = []
@@ -248,7 +283,9 @@ def pose_table(doc: dict, side: str) -> str | None:
             cells.append(f"{t['rmse_deg']:.2f} / {t['max_deg']:.1f} | {_pct(t.get('coverage_2sigma'))} | "
                          f"{r['dr']['rmse_deg']:.2f} | {r['zoh']['rmse_deg']:.2f} | "
                          f"{r['tikf_commanded']['rmse_deg']:.2f} | {_rat(r['ratios']['tikf_rmse_over_zoh'])} | "
-                         f"{_rat(r['ratios']['tikf_rmse_over_dr'])}")
+                         f"{_rat(r['ratios']['tikf_rmse_over_dr'])}"
+                         + "".join(f" | {r[g]['rmse_deg']:.2f} | {_pct(r[g].get('coverage_2sigma'))} | "
+                                   f"{_rat(r['ratios'].get(f'{g}_rmse_over_zoh'))}" for g in given[k]))
         lines.append(f"| {c['jitter_ms']:.1f} | {c['delay_ms']:.1f} | {c['loss']:.2f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -337,6 +374,7 @@ def _results(args, out: Path, client) -> tuple[list, list]:
         if not res.trials:
             raise TikfError(f"--data {args.data}: no usable {task} trials")
         models = info = None
+        estimators = given_estimators(args)
         runs = [(p, c) for p in args.profiles.split(",") for c in args.conditions.split(",")]
         todo = [(p, c) for p, c in runs if not (args.reuse and _reused(out / task / f"{p}-{c}", args))]
         if todo:
@@ -347,7 +385,7 @@ def _results(args, out: Path, client) -> tuple[list, list]:
             doc = _reused(where, args) if args.reuse else None
             if doc is None:
                 doc, _ = reproduce(res.trials, models, info, conditions, profile, args, where, args.data,
-                                   evaluation=done.get((profile, conditions)))
+                                   evaluation=done.get((profile, conditions)), estimators=estimators)
             docs.append(doc)
             parts.append(f"\n## {task}, {profile} profile, {conditions} ({len(res.trials)} trials, "
                          f"{len(res.trials) * len(doc['conditions']) * args.seeds} runs, {doc['seconds']:.0f} s; "
@@ -369,8 +407,85 @@ def _reused(where: Path, args) -> dict | None:
     except (OSError, ValueError):
         return None
     same = all(doc.get(k) == getattr(args, k) for k in ("seeds", "seed", "schedule", "tick_phase", "robot_phase"))
+    same = same and _given(doc) == [s.name for s in given_estimators(args)]
     return doc if same and doc.get("model", {}).get("family") == args.family and \
         doc.get("data", {}).get("arm") == args.arm else None
+
+
+def cmd_leaderboard(args) -> int:
+    """Every estimator (built-ins, ``--estimator``, ``--learned``) on one suite — tasks × profiles × condition sets,
+    every instrument of ``--arm``, leave-one-user-out models, ``--seeds`` — as ``leaderboard.md`` (one table) and
+    ``leaderboard.json`` (:mod:`tikf.leaderboard`)."""
+    import time
+
+    from tikf import leaderboard as LB
+    from tikf.evaluate import evaluate
+    from tikf.network import load_conditions
+    from tikf.sweep import one_blas_thread
+
+    _check(args)
+    out = ensure_dir(args.out, "--out")  # before the work
+    estimators = given_estimators(args)
+    profiles, csets = args.profiles.split(","), args.conditions.split(",")
+    for p in profiles:
+        if p not in ("paper", "two-way"):
+            raise TikfError(f"--profiles {args.profiles}: {p!r} is not paper or two-way")
+    for c in csets:
+        load_conditions(c)  # a bad set: its error now
+    tasks = args.tasks.split(",") if args.data else [None]
+    recs, computes, cells = [], [], []
+    t0 = time.perf_counter()
+    with one_blas_thread():  # the same numbers here and in results on a cluster
+        for task in tasks:
+            trials = _task_trials(args, task)
+            models, _info = models_for(trials, args.arm, args.family, args.model)
+            for profile in profiles:
+                for cset in csets:
+                    ev = evaluate(models, trials, load_conditions(cset), n_seeds=args.seeds, base_seed=args.seed,
+                                  schedule=args.schedule, profile=profile, tick_phase=args.tick_phase,
+                                  robot_phase=args.robot_phase, arm=args.arm, estimators=estimators,
+                                  progress=not args.json and sys.stderr.isatty())
+                    recs += LB.records(ev, trials[0].task, profile, cset)
+                    computes.append(ev.compute())
+                    cells.append({"task": trials[0].task, "profile": profile, "conditions": cset,
+                                  "trials": len(trials), "runs": len(ev.runs), "seconds": round(ev.seconds, 2),
+                                  "instruments": list(ev.sides)})
+                    if not args.json:
+                        print(f"tikf leaderboard: {trials[0].task} {profile} {cset}: {len(ev.runs)} runs, "
+                              f"{ev.seconds:.0f} s", file=sys.stderr, flush=True)
+    b = LB.board(recs, LB.merge_compute(computes))
+    doc = {"tikf": __version__, "command": "leaderboard", "data": args.data or f"synthetic(seed={args.data_seed})",
+           "tasks": sorted({c["task"] for c in cells}), "profiles": profiles, "conditions_sets": csets,
+           "seeds": args.seeds, "seed": args.seed, "family": args.family, "arm": args.arm,
+           "schedule": args.schedule, "tick_phase": args.tick_phase, "robot_phase": args.robot_phase,
+           "leave_one_user_out": not args.model, "model": args.model,
+           "given": {s.name: s.spec for s in estimators}, "cells": cells,
+           "seconds": round(time.perf_counter() - t0, 1), **b}
+    table = LB.markdown(b)
+    write_text_atomic(out / "leaderboard.json", json.dumps(doc, indent=1) + "\n")
+    title = (f"# tikf leaderboard — {doc['data']}, tasks {', '.join(doc['tasks'])}, profiles {', '.join(profiles)}, "
+             f"conditions {', '.join(csets)} (lossy ones), {args.seeds} seeds, base seed {args.seed}, "
+             + (f"model {args.model}" if args.model else f"leave-one-user-out ({args.family})"))
+    write_text_atomic(out / "leaderboard.md", f"{title}\n\n{table}\n")
+    if args.json:
+        print(json.dumps(doc, indent=1))
+    else:
+        print(table)
+        print(f"{sum(c['runs'] for c in cells)} runs in {doc['seconds']:.0f} s; {out / 'leaderboard.md'}, "
+              f"{out / 'leaderboard.json'}")
+    return 0
+
+
+def _task_trials(args, task: str | None) -> list:
+    """The trials of ``task`` in ``--data`` (each bad file a line on stderr), or the synthetic dataset."""
+    if task is None:
+        return load_trials(args)
+    res = load_data(args.data, task, args, users=args.users, skill=args.skill)
+    for err in res.errors:
+        print(f"tikf: skipped a bad file: {err}", file=sys.stderr)
+    if not res.trials:
+        raise TikfError(f"--data {args.data}: no usable {task} trials")
+    return res.trials
 
 
 def _evaluation_flags(r: argparse.ArgumentParser) -> None:
@@ -388,6 +503,14 @@ def _evaluation_flags(r: argparse.ArgumentParser) -> None:
                    "each period (≤ --tick-phase)")
 
 
+def _estimator_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", action="append", metavar="MODULE:CLASS", default=None,
+                   help="also score this estimator (a tikf.estimators class: module:Class or path/to/file.py:Class; "
+                   "repeatable) beside the built-ins, on the same draws")
+    p.add_argument("--learned", metavar="FILE.json", default=None, help="also score the learned predictor of this "
+                   "file (`tikf learn`; each trial with the model that never saw its user), row `learned`")
+
+
 def add_reproduce_commands(sub) -> None:
     """``reproduce`` and ``results`` on the ``tikf`` parser's subparsers."""
     r = sub.add_parser("reproduce", help="the paper's Table I and the two-way loop: tikf (now and commanded), "
@@ -403,6 +526,7 @@ def add_reproduce_commands(sub) -> None:
     _evaluation_flags(r)
     r.add_argument("--out", default=DEFAULT_OUT, help="folder for the figure and JSON")
     r.add_argument("--json", action="store_true", help="print one JSON document")
+    _estimator_flag(r)
     r.add_argument("--bag", metavar="FILE.mcap", default=None, help="also write one trial × condition × seed's truth "
                    "and estimates as a ROS 2 bag (ROS tools and Foxglove replay it)")
     r.add_argument("--bag-trial", metavar="NAME", default=None, help="--bag's trial (default: the figures' trial, "
@@ -426,6 +550,22 @@ def add_reproduce_commands(sub) -> None:
     add_bag_flags(s)
     s.add_argument("--cluster", metavar="ADDRESS", default=None, help="run every condition of every run on Dask: "
                    "local:N (N worker processes here) or a scheduler, tcp://HOST:8786 (the same numbers)")
+    _estimator_flag(s)
     s.add_argument("--reuse", action="store_true", help="read the runs already in --out (same seeds and phases) "
                    "instead of running them again")
     s.set_defaults(func=cmd_results)
+
+    lb = sub.add_parser("leaderboard", help="every estimator, built-in and given, on one suite (tasks, profiles, "
+                        "condition sets, instruments, leave-one-user-out, seeds): one markdown table and one JSON",
+                        formatter_class=Help)
+    add_data_flags(lb, arms=("right", "left", "both"), arm="both")
+    lb.add_argument("--tasks", default=",".join(TASKS), help="with --data: comma-separated (default: all three)")
+    lb.add_argument("--model", metavar="MODEL.json", help="one fixed model for every trial instead of identifying "
+                    "leave-one-user-out (a smaller, quicker suite)")
+    lb.add_argument("--profiles", default="paper,two-way", help="comma-separated")
+    lb.add_argument("--conditions", default="table1,table1-wan,bursty", help="comma-separated condition sets")
+    _evaluation_flags(lb)
+    _estimator_flag(lb)
+    lb.add_argument("--out", default=f"{DEFAULT_OUT}/leaderboard", help="folder for leaderboard.md and .json")
+    lb.add_argument("--json", action="store_true", help="print the JSON document")
+    lb.set_defaults(func=cmd_leaderboard)
