@@ -133,6 +133,56 @@ def test_every_instrument_live_equals_the_offline_run_bit_for_bit():
         assert np.any(run.in_force < np.arange(len(trial)))  # the forward link did delay commands
 
 
+@pytest.mark.parametrize("arm", ["both", "left"])
+def test_one_compiled_call_per_tick_equals_the_calls_one_by_one(arm):
+    """The tick of every estimator in one compiled call (``LiveTick``, the delay-aware filter's live path) gives
+    exactly what each instrument's ``advance_loop`` then the pose estimator's ``advance`` give, tick by tick — also
+    when more rows arrive in a tick than its scratch holds (bursts after a stall; capacity 2 here) — and leaves the
+    same counters."""
+    from tikf.filters import LiveTick
+
+    trial = select_trial(duration_s=6)
+    run = simulate(len(trial), int(1e9 / trial.rate_hz), Condition(delay_ms=90, jitter_ms=60, loss=0.3), (5, 6),
+                   profile="two-way")
+    lanes = []
+    for fused in (True, False):
+        lane, _svc, _pub = _lane()
+        lane.core.on_control(_control(trial, arm=arm))
+        lane.begin()
+        core = lane.core
+        assert core.live is not None
+        if fused:
+            core.live = LiveTick([(i.filter, i.baselines) for i in core.instruments], core.pose, capacity=2)
+        else:
+            core.live = None
+        lanes.append(lane)
+    kin = trial.kin
+    # master rows 46–49 of every 50 held back and delivered with row 50: five at once, out of order
+    burst = {k: [] if k % 50 > 45 else [k, 49, 46, 48, 47] if k % 50 == 0 else [k] for k in range(1, len(kin))}
+    burst = {k: [m if m == k else k - 50 + m for m in ms] for k, ms in burst.items()}
+    for k in range(1, len(kin)):
+        got = []
+        for lane in lanes:
+            core = lane.core
+            for m in burst[k]:
+                core.on_sample(0, _mtm(m, kin[m, :38]))
+            for j, c, t in zip(run.z_seq, run.z_echo, run.z_tick, strict=True):
+                if t == k:
+                    core.on_sample(1, _psm(int(j), int(c), kin[c, 38:]))
+            outs, pose, age, _ = core.tick(k)
+            got.append(([(o.copy(), z.copy(), d.copy()) for o, z, d in outs], pose.copy(), age))
+        (oa, pa, aa), (ob, pb, ab) = got
+        assert aa == ab, k
+        for x, y in zip(oa, ob, strict=True):
+            for u, v in zip(x, y, strict=True):
+                np.testing.assert_array_equal(u, v)
+        np.testing.assert_array_equal(pa, pb)
+    a, b = (lane.core for lane in lanes)
+    assert [i.filter.counters() for i in a.instruments] == [i.filter.counters() for i in b.instruments]
+    assert a.pose.counters() == b.pose.counters()
+    assert max(len(v) for v in burst.values()) > 2
+
+
 def test_published_bytes_are_the_schema_s_own():
     """Each payload the hot path writes (``wire.encode_fields``, no validation) is exactly ``wire.encode`` of the
     validated Estimate it decodes to — unit quaternions, every field of both instruments — also for the no-data tick
@@ -272,12 +322,13 @@ def test_warm_up_compiles_every_kernel_a_live_tick_calls():
     code = """
 import time
 import numba
-from tikf.filters import warm_up, kernels, twoway, pose_kernels
+from tikf.filters import warm_up, kernels, twoway, pose_kernels, fused
 from tikf.model import load_full
 import test_estimator_core as T
 
 def signatures():
-    return {(m.__name__, n): len(f.signatures) for m in (kernels, twoway, pose_kernels) for n, f in vars(m).items()
+    return {(m.__name__, n): len(f.signatures) for m in (kernels, twoway, pose_kernels, fused)
+            for n, f in vars(m).items()
             if isinstance(f, numba.core.registry.CPUDispatcher)}
 
 model = load_full(None)

@@ -14,7 +14,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from tikf.filters import LIVE, Arrivals, Baselines, Columns, PoseArrays, PoseEstimator
+from tikf.filters import LIVE, Arrivals, Baselines, Columns, LiveTick, PoseArrays, PoseEstimator, SurgeonFilter
 from tikf.filters import pose_kernels as PK
 from tikf.model import Model
 from tikf_services import wire
@@ -94,6 +94,7 @@ class EstimatorCore:
         self.pending: wire.TrialControl | None = None
         self.instruments: list[Instrument] = []
         self.pose: PoseEstimator | None = None
+        self.live: LiveTick | None = None  # every estimator's tick in one compiled call (see begin)
         self.rotation_refused = 0  # the pose estimator's refused rows already counted
         # what arrived since the last tick, as whole wire rows (each reader takes its own columns)
         self.arrivals = Arrivals(width=38)
@@ -180,6 +181,9 @@ class EstimatorCore:
                           self.model.instruments[s].orientation, self.model.instruments[s].jaw) for s in sides],
                         history=H)
         self.pose = PoseEstimator(pa) if pa.any else None
+        # one compiled call per tick for every estimator (the delay-aware filter's); the others tick one by one
+        self.live = LiveTick([(ins.filter, ins.baselines) for ins in self.instruments], self.pose) \
+            if all(isinstance(ins.filter, SurgeonFilter) for ins in self.instruments) else None
         self.rotation_refused = 0
         self.ahead = int(self.cfg.max_ahead_ms * 1e-3 * rate) + 1
         self.window = H + self.ahead
@@ -248,7 +252,12 @@ class EstimatorCore:
         if not self.started and not self._join():
             self.arrivals.clear()
             return None, None, None, time.thread_time_ns() - t
-        arr, outs, age = self.arrivals, [], 0
+        arr = self.arrivals
+        if self.live is not None:  # every estimator in one compiled call
+            age = self.live.advance(k, arr)
+            arr.clear()
+            return self.live.outs, self.pose.out if self.pose is not None else None, age, time.thread_time_ns() - t
+        outs, age = [], 0
         for ins in self.instruments:  # the baselines in the position filter's compiled call
             b = ins.baselines
             out, age = ins.filter.advance_loop(max(k, ins.filter.k), arr, b, k)

@@ -8,6 +8,7 @@ call the same compiled functions.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,41 +85,47 @@ def _tick_then_estimate(self, step, in_steps, in_vals, z_steps, z_vals):
 class Arrivals:
     """What arrived since the last tick: whole wire rows (``width`` values) of the master (kind 0) and the PSM
     (kind 1) by sample step — a PSM row with its echo, the sequence number of the command in force when it was taken
-    (a master row's echo is its step). :meth:`add` only keeps a reference; :meth:`pack` copies everything added into
-    one reused buffer (rows of kind, step, echo, values; doubled when full) in a single copy per tick, from which
-    every reader (each instrument's position filter and baselines, the pose estimator) takes its own columns
-    (:class:`Columns`)."""
+    (a master row's echo is its step). :meth:`add` only keeps a reference; :meth:`pack` copies the rows added since
+    the last pack into one reused buffer (rows of kind, step, echo, values; doubled when full), each row converted
+    once by one C call (``struct``), from which every reader (each instrument's position filter and baselines, the
+    pose estimator) takes its own columns (:class:`Columns`)."""
 
     def __init__(self, width: int = 38, capacity: int = 16):
         self.width = width
         self._added: list[tuple] = []
         self.buf = np.zeros((capacity, K.ROW_VALUES + width))
         self.n = 0  # rows packed
-        self._dirty = False  # rows added since the last pack
+        self._row = struct.Struct(f"={K.ROW_VALUES + width}d")  # one buffer row: native doubles, no padding
+        self._bytes = memoryview(self.buf).cast("B")  # what struct writes into (cheaper than the array itself)
 
     def add(self, kind: int, step: int, row, echo: int | None = None) -> None:
         """Hold ``row`` (``width`` numbers) of sample ``step``; kind 0: master, 1: PSM (``echo``: the command in
         force when it was taken; by default its own step, as on a perfect forward link)."""
-        self._added.append((kind, step, step if echo is None else echo, *row))
-        self._dirty = True
+        self._added.append((kind, step, step if echo is None else echo, row))
 
     def pack(self) -> None:
-        """Copy the rows added since the last :meth:`clear` into ``buf``; ``n`` is their number (a second pack
-        with nothing added in between copies nothing). A row of another length raises ValueError."""
-        if not self._dirty:
+        """Copy the rows added since the last pack (or :meth:`clear`) into ``buf``; ``n`` is the number of rows held
+        (a second pack with nothing added in between copies nothing). A row of another length raises ValueError."""
+        added = self._added
+        n = len(added)
+        if n == self.n:
             return
-        n = len(self._added)
         if n > self.buf.shape[0]:
-            self.buf = np.zeros((max(n, 2 * self.buf.shape[0]), K.ROW_VALUES + self.width))
-        if n:
-            self.buf[:n] = self._added
+            grown = np.zeros((max(n, 2 * self.buf.shape[0]), K.ROW_VALUES + self.width))
+            grown[:self.n] = self.buf[:self.n]
+            self.buf = grown
+            self._bytes = memoryview(grown).cast("B")
+        into, size, buf = self._row.pack_into, self._row.size, self._bytes
+        for e in range(self.n, n):
+            kind, step, echo, row = added[e]
+            if len(row) != self.width:
+                raise ValueError(f"a row of {len(row)} values where {self.width} are read")
+            into(buf, e * size, float(kind), float(step), float(echo), *row)  # floats: struct converts them fastest
         self.n = n
-        self._dirty = False
 
     def clear(self) -> None:
         self._added.clear()
         self.n = 0
-        self._dirty = False
 
     def held(self, kind: int, cols: Columns) -> tuple[np.ndarray, np.ndarray]:
         """(steps, ``cols``' columns of the rows) of ``kind`` added since the last clear, as new arrays; a PSM row's
@@ -282,8 +289,20 @@ class TikfFilter:
         self._sf[:model.size] = model
         self._si = np.zeros(K.DIMS + H + K.ST_LEN, np.int64)
         self._si[:K.DIMS] = (n, m, p, H)
-        # views into the packed buffers, for the unpacked kernels and for reading the estimate
-        o = model.size
+        self._n, self._model_len = n, model.size
+        self._bind_views()
+        self._Cp = np.linalg.pinv(a.C)
+        self._y = np.zeros(p)
+        self._v = np.zeros(p)
+        self._ya, self._va = np.zeros(p), np.zeros(p)  # advance_rows' results
+        self._m, self._p = m, p
+        self.started = False
+
+    def _bind_views(self) -> None:
+        """The views into the packed buffers ``_sf``, ``_si``, for the unpacked kernels and for reading the estimate
+        (made again when the buffers move: :class:`LiveTick`)."""
+        n, m, p, H = self._n, self.ar.B.shape[1], self.ar.C.shape[0], self.H
+        o = self._model_len
         views = []
         for shape in ((H, n), (H, n, n), (H, m), (H, m), (H, p)):
             size = int(np.prod(shape))
@@ -292,12 +311,6 @@ class TikfFilter:
         self.xs, self.Ps, self.rs, self.rl, self.zs = views
         self.fl = self._si[K.DIMS:K.DIMS + H]
         self.st = self._si[K.DIMS + H:]
-        self._Cp = np.linalg.pinv(a.C)
-        self._y = np.zeros(p)
-        self._v = np.zeros(p)
-        self._ya, self._va = np.zeros(p), np.zeros(p)  # advance_rows' results
-        self._m, self._p = m, p
-        self.started = False
 
     def start(self, step: int, raw0: np.ndarray, z0: np.ndarray) -> None:
         """Begin at sample ``step`` from a known master row and PSM position."""
@@ -637,10 +650,90 @@ class PoseEstimator:
         return out
 
 
+class LiveTick:
+    """Every instrument's position filter (:class:`SurgeonFilter`) with its :class:`Baselines`, and the pose estimator
+    (or None), ticked by one compiled call (:func:`tikf.filters.fused.live_tick`) on the rows an :class:`Arrivals`
+    holds — what ``advance_loop`` of each then ``advance`` of the pose would do, the same numbers bit for bit.
+
+    Their arrays are laid out in two buffers and the estimators' own attributes are pointed at them (their contents
+    kept), so that :meth:`SurgeonFilter.start`, :meth:`PoseEstimator.start`, their counters and the outputs read as
+    before (``filter.out``, ``baselines.zoh``/``dr``, ``pose.out``; ``outs`` lists the first three per instrument).
+    ``capacity``: rows a tick's scratch holds (a
+    larger burst gets scratch of its own for that tick)."""
+
+    def __init__(self, pairs: list, pose: PoseEstimator | None = None, capacity: int = 64):
+        from tikf.filters import fused as FU
+
+        self.pairs, self.pose = list(pairs), pose
+        entries = []  # (in F, object or None, its attribute or an array): in the order of fused's entries
+        w = 1
+        memory = pmemory = 0
+        for f, b in self.pairs:
+            if not isinstance(f, SurgeonFilter) or not isinstance(b, Baselines):
+                raise TypeError("LiveTick ticks SurgeonFilter and Baselines pairs")
+            memory = f.memory
+            fl = [(f, "_sf"), (f, "law"), (f, "cal"), (f, "pub"), (f, "out"), (f, "_w"), (f, "_ym"), (f, "_vm"),
+                  (b, "raws"), (b, "z_best"), (b, "gain"), (b, "zoh"), (b, "dr")]
+            it = [(f, "_si"), (f, "ls"), (None, f.cols.in_cols), (None, f.cols.z_cols), (b, "state"),
+                  (None, b.is_delta.astype(np.int64))]
+            entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
+            w = max(w, f.cols.in_cols.size, f.cols.z_cols.size)
+        if len({f.memory for f, _ in self.pairs}) > 1:
+            raise ValueError("the position filters of one LiveTick share one law memory")
+        if pose is not None:
+            pa = pose.pa
+            fl = [(None, pa.par), (None, pa.qfe), (None, pa.knots), (None, pa.vals)] + \
+                [(pose, a) for a in ("mr", "an", "am", "aj", "law", "cal", "pub", "w", "qs", "out", "t")]
+            it = [(pose, "fl"), (pose, "ps"), (pose, "ls"), (None, pose.cols.in_cols), (None, pose.cols.z_cols)]
+            entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
+            w = max(w, pose.cols.in_cols.size, pose.cols.z_cols.size)
+            pmemory = pose.memory
+        cap = int(capacity)
+        entries += [(True, None, np.zeros(2 * cap * w)), (False, None, np.zeros(3 * cap, np.int64)),
+                    (False, None, np.zeros(max(1, len(self.pairs)), np.int64))]
+        arrays = [(is_f, o, a, getattr(o, a) if o is not None else a) for is_f, o, a in entries]
+        n_f = sum(x.size for is_f, _o, _a, x in arrays if is_f)
+        head = FU.DIR + 4 * len(arrays)
+        n_i = head + sum(x.size for is_f, _o, _a, x in arrays if not is_f)
+        self.F, self.I = np.zeros(max(1, n_f)), np.zeros(n_i, np.int64)
+        I = self.I
+        I[FU.H_POS], I[FU.H_POSE], I[FU.H_MEM], I[FU.H_PMEM] = len(self.pairs), pose is not None, memory, pmemory
+        I[FU.H_CAP], I[FU.H_W] = cap, w
+        of, oi = 0, head
+        views = []
+        for e, (is_f, o, a, x) in enumerate(arrays):
+            if x.ndim > 3 or x.dtype != (np.float64 if is_f else np.int64):
+                raise TypeError(f"{a if isinstance(a, str) else 'an array'}: {x.dtype}, {x.ndim} dimensions")
+            buf, at = (self.F, of) if is_f else (self.I, oi)
+            v = buf[at:at + x.size].reshape(x.shape)
+            v[...] = x
+            shape = list(x.shape) + [0] * (3 - x.ndim)
+            I[FU.DIR + 4 * e:FU.DIR + 4 * e + 4] = (at, *shape)
+            if is_f:
+                of += x.size
+            else:
+                oi += x.size
+            views.append(v)
+            if o is not None:
+                setattr(o, a, v)
+        for f, _b in self.pairs:
+            f._bind_views()
+        self.ages = views[-1]
+        self.outs = [(f.out, b.zoh, b.dr) for f, b in self.pairs]  # each instrument's outputs (the buffers above)
+        self._kernel = FU.live_tick
+
+    def advance(self, step: int, arr: Arrivals) -> int:
+        """Apply the rows ``arr`` holds (packed here, not cleared) and advance every estimator to ``step``; the last
+        instrument's age in ticks of the newest sample (each one's in ``ages``)."""
+        arr.pack()
+        return self._kernel(self.F, self.I, step, arr.buf, arr.n)
+
+
 def warm_up(name: str, model) -> None:
     """Compile (or load from numba's cache) every kernel the live estimator calls — the position filter ``name`` and
-    the baselines, one tick at a time and on whole wire rows, and the pose estimator (orientation and jaw) — so the
-    first real tick does not. ``model``: a :class:`tikf.model.Model` or a position model alone."""
+    the baselines, one tick at a time and on whole wire rows, and the pose estimator (orientation and jaw), and for
+    ``tikf`` all of them in one call (:class:`LiveTick`) — so the first real tick does not. ``model``: a
+    :class:`tikf.model.Model` or a position model alone."""
     pos = model.position() if hasattr(model, "instruments") else model
     a = Arrays.of(pos)
     m, p = a.B.shape[1], a.C.shape[0]
@@ -675,3 +768,13 @@ def warm_up(name: str, model) -> None:
     arr.add(0, 1, row)
     arr.add(1, 1, row, echo=1)
     est.advance(2, arr)
+    if name == "tikf":  # the live tick of every estimator in one call (LiveTick)
+        cols38 = Columns(np.arange(m), np.arange(p))
+        f, b = SurgeonFilter(pos, history=8, columns=cols38), Baselines(pos, history=8, columns=cols38)
+        live = LiveTick([(f, b)], est)
+        f.start(2, row[:m], row[:p])
+        b.start(2, row[:m], row[:p])
+        arr.clear()
+        arr.add(0, 3, row)
+        arr.add(1, 3, row, echo=2)
+        live.advance(3, arr)
