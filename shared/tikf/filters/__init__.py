@@ -658,25 +658,22 @@ class LiveTick:
     Their arrays are laid out in two buffers and the estimators' own attributes are pointed at them (their contents
     kept), so that :meth:`SurgeonFilter.start`, :meth:`PoseEstimator.start`, their counters and the outputs read as
     before (``filter.out``, ``baselines.zoh``/``dr``, ``pose.out``; ``outs`` lists the first three per instrument).
-    ``capacity``: rows a tick's scratch holds (a
-    larger burst gets scratch of its own for that tick)."""
+    ``capacity``: rows a tick's scratch holds; a tick with more lays everything out again with room for them."""
 
     def __init__(self, pairs: list, pose: PoseEstimator | None = None, capacity: int = 64):
         from tikf.filters import fused as FU
 
         self.pairs, self.pose = list(pairs), pose
-        entries = []  # (in F, object or None, its attribute or an array): in the order of fused's entries
+        self._entries = []  # (in F, object or None, its attribute or an array): in the order of fused's entries
         w = 1
-        memory = pmemory = 0
         for f, b in self.pairs:
             if not isinstance(f, SurgeonFilter) or not isinstance(b, Baselines):
                 raise TypeError("LiveTick ticks SurgeonFilter and Baselines pairs")
-            memory = f.memory
             fl = [(f, "_sf"), (f, "law"), (f, "cal"), (f, "pub"), (f, "out"), (f, "_w"), (f, "_ym"), (f, "_vm"),
                   (b, "raws"), (b, "z_best"), (b, "gain"), (b, "zoh"), (b, "dr")]
             it = [(f, "_si"), (f, "ls"), (None, f.cols.in_cols), (None, f.cols.z_cols), (b, "state"),
                   (None, b.is_delta.astype(np.int64))]
-            entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
+            self._entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
             w = max(w, f.cols.in_cols.size, f.cols.z_cols.size)
         if len({f.memory for f, _ in self.pairs}) > 1:
             raise ValueError("the position filters of one LiveTick share one law memory")
@@ -685,47 +682,54 @@ class LiveTick:
             fl = [(None, pa.par), (None, pa.qfe), (None, pa.knots), (None, pa.vals)] + \
                 [(pose, a) for a in ("mr", "an", "am", "aj", "law", "cal", "pub", "w", "qs", "out", "t")]
             it = [(pose, "fl"), (pose, "ps"), (pose, "ls"), (None, pose.cols.in_cols), (None, pose.cols.z_cols)]
-            entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
+            self._entries += [(True, o, a) for o, a in fl] + [(False, o, a) for o, a in it]
             w = max(w, pose.cols.in_cols.size, pose.cols.z_cols.size)
-            pmemory = pose.memory
-        cap = int(capacity)
-        entries += [(True, None, np.zeros(2 * cap * w)), (False, None, np.zeros(3 * cap, np.int64)),
-                    (False, None, np.zeros(max(1, len(self.pairs)), np.int64))]
+        self._w = w
+        self._FU = FU
+        self.ages = np.zeros(max(1, len(self.pairs)), np.int64)
+        self._layout(int(capacity))  # (also ``outs``: each instrument's outputs, in the buffers)
+        self._kernel = FU.live_tick
+
+    def _layout(self, cap: int) -> None:
+        """Lay every array out in new buffers (contents kept) with scratch for ``cap`` rows, and point the estimators'
+        attributes at them."""
+        FU, w = self._FU, self._w
+        entries = self._entries + [(True, None, np.zeros(2 * cap * w)), (False, None, np.zeros(3 * cap, np.int64)),
+                                   (False, self, "ages")]
         arrays = [(is_f, o, a, getattr(o, a) if o is not None else a) for is_f, o, a in entries]
         n_f = sum(x.size for is_f, _o, _a, x in arrays if is_f)
         head = FU.DIR + 4 * len(arrays)
         n_i = head + sum(x.size for is_f, _o, _a, x in arrays if not is_f)
-        self.F, self.I = np.zeros(max(1, n_f)), np.zeros(n_i, np.int64)
-        I = self.I
-        I[FU.H_POS], I[FU.H_POSE], I[FU.H_MEM], I[FU.H_PMEM] = len(self.pairs), pose is not None, memory, pmemory
+        F, I = np.zeros(max(1, n_f)), np.zeros(n_i, np.int64)
+        I[FU.H_POS], I[FU.H_POSE] = len(self.pairs), self.pose is not None
+        I[FU.H_MEM] = self.pairs[0][0].memory if self.pairs else 0
+        I[FU.H_PMEM] = self.pose.memory if self.pose is not None else 0
         I[FU.H_CAP], I[FU.H_W] = cap, w
         of, oi = 0, head
-        views = []
         for e, (is_f, o, a, x) in enumerate(arrays):
             if x.ndim > 3 or x.dtype != (np.float64 if is_f else np.int64):
                 raise TypeError(f"{a if isinstance(a, str) else 'an array'}: {x.dtype}, {x.ndim} dimensions")
-            buf, at = (self.F, of) if is_f else (self.I, oi)
+            buf, at = (F, of) if is_f else (I, oi)
             v = buf[at:at + x.size].reshape(x.shape)
             v[...] = x
-            shape = list(x.shape) + [0] * (3 - x.ndim)
-            I[FU.DIR + 4 * e:FU.DIR + 4 * e + 4] = (at, *shape)
+            I[FU.DIR + 4 * e:FU.DIR + 4 * e + 4] = (at, *x.shape, *[0] * (3 - x.ndim))
             if is_f:
                 of += x.size
             else:
                 oi += x.size
-            views.append(v)
             if o is not None:
                 setattr(o, a, v)
         for f, _b in self.pairs:
             f._bind_views()
-        self.ages = views[-1]
-        self.outs = [(f.out, b.zoh, b.dr) for f, b in self.pairs]  # each instrument's outputs (the buffers above)
-        self._kernel = FU.live_tick
+        self.F, self.I, self.cap = F, I, cap
+        self.outs = [(f.out, b.zoh, b.dr) for f, b in self.pairs]
 
     def advance(self, step: int, arr: Arrivals) -> int:
         """Apply the rows ``arr`` holds (packed here, not cleared) and advance every estimator to ``step``; the last
         instrument's age in ticks of the newest sample (each one's in ``ages``)."""
         arr.pack()
+        if arr.n > self.cap:  # a burst (after a stall): room for it, everything laid out again (outputs too)
+            self._layout(max(arr.n, 2 * self.cap))
         return self._kernel(self.F, self.I, step, arr.buf, arr.n)
 
 

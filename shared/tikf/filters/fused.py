@@ -8,12 +8,13 @@ laid out once per trial by :class:`tikf.filters.LiveTick` (which points the esti
 memory, so that they read and start as before); the call takes those two, the tick and the rows. ``I`` starts with
 a header (:data:`H_LEN` ints) and a directory: entry e (:data:`DIR` + 4e) is (offset, d0, d1, d2) of one array, in
 ``F`` or in ``I`` as the entry's place in the layout says. The kernels called are the same functions on the same
-arrays, so the numbers are those of the separate calls, bit for bit.
+arrays, so the numbers are those of the separate calls, bit for bit. Like them it runs without numba's runtime (see
+:mod:`tikf.filters.kernels`): its views count no references, and it allocates nothing — a tick with more rows than
+its scratch holds is refused, :class:`tikf.filters.LiveTick` makes room first.
 """
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
 
 from tikf.filters.kernels import DIMS, ST_K, _view
@@ -67,7 +68,7 @@ def _i1(I, e):
     return _view(I, I[d], (I[d + 1],))
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def live_tick(F, I, k, buf, n):
     """Tick ``k`` of every estimator laid out in ``F``, ``I`` on the first ``n`` wire rows of ``buf`` (as
     :class:`tikf.filters.Arrivals` holds them): each position filter advanced to max(k, its step) with its baselines
@@ -76,12 +77,10 @@ def live_tick(F, I, k, buf, n):
     P = I[H_POS]
     tail = POS_N * P + (POSE_N if I[H_POSE] else 0)
     w = I[H_W]
-    if n <= I[H_CAP]:
-        fs = _f1(F, I, tail + SCR_F)
-        js = _i1(I, tail + SCR_I)
-    else:  # a burst larger than the scratch: this tick's own
-        fs = np.empty(2 * n * w)
-        js = np.empty(3 * n, np.int64)
+    if n > I[H_CAP]:
+        raise ValueError("more rows than the scratch holds (LiveTick grows it before the call)")
+    fs = _f1(F, I, tail + SCR_F)
+    js = _i1(I, tail + SCR_I)
     in_steps, z_seq, z_echo = js[:n], js[n:2 * n], js[2 * n:3 * n]
     ages = _i1(I, tail + AGES)
     age = 0

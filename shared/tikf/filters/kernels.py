@@ -12,6 +12,14 @@ motion is then applied at the next master sample that does arrive.
 Ring buffers (``H`` steps of history, slot ``i % H``) hold, per step i: the posterior ``xs[i]``, ``Ps[i]``,
 the raw input ``rs[i]``, the last known raw input at or before i ``rl[i]``, the measurement ``zs[i]`` and
 flags (bit 0: input known, bit 1: measurement present).
+
+Every kernel that allocates nothing and returns no array is compiled without numba's runtime (``_nrt=False``): the
+arrays it is handed are borrowed from its caller, which keeps them alive, so it counts no references. With the
+runtime each array argument and each view (``xs[s]``) costs an atomic increment and decrement of its buffer's count:
+some 2,000 per live 1 kHz tick, about half of its compiled time on this project's machine. numba refuses to compile
+such a kernel if it would allocate or return an array; array copies are written as loops (:func:`_copy1`), since
+numba's slice assignment may allocate a temporary. The whole-trial runners (``run_*``), which allocate their outputs,
+keep the runtime and call the same kernels.
 """
 
 from __future__ import annotations
@@ -63,7 +71,23 @@ def _view(typingctx, buf, start, shape):
     return retty(buf, start, shape), codegen
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, inline="always")
+def _copy1(dst, src):
+    """dst[:] = src, element by element (numba's array assignment may allocate a temporary for overlapping memory,
+    which the kernels without its runtime cannot do)."""
+    for a in range(dst.shape[0]):
+        dst[a] = src[a]
+
+
+@njit(cache=True, inline="always")
+def _copy2(dst, src):
+    """dst[:, :] = src (2-D), element by element."""
+    for a in range(dst.shape[0]):
+        for b in range(dst.shape[1]):
+            dst[a, b] = src[a, b]
+
+
+@njit(cache=True, fastmath=True, _nrt=False)
 def _predict(A, B, Q, x_prev, P_prev, u, x, P, AP):
     """x = A x_prev + B u ;  P = A P_prev Aᵀ + Q (written into x, P; AP is n×n scratch)."""
     n = A.shape[0]
@@ -93,7 +117,7 @@ def _predict(A, B, Q, x_prev, P_prev, u, x, P, AP):
             P[j, i] = s
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, _nrt=False)
 def _update_sequential(C, Rd, x, P, z, Pc):
     """One scalar update per output dimension i (R diagonal):
     S = c P cᵀ + R_ii ;  K = P cᵀ / S ;  x = x + K (z_i − c x) ;  P = P − K c P."""
@@ -120,7 +144,7 @@ def _update_sequential(C, Rd, x, P, z, Pc):
                 P[b, a] = P[a, b]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _input_vector(B_cols, is_delta, r, r_prev, known, r_last, u):
     """u from the raw master row: increments for delta features, values otherwise; zero/hold when unknown."""
     for j in range(B_cols):
@@ -130,16 +154,16 @@ def _input_vector(B_cols, is_delta, r, r_prev, known, r_last, u):
             u[j] = 0.0 if is_delta[j] else r_last[j]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def tikf_init(xs, Ps, rs, rl, zs, fl, st, x0, P0, r0, step0):
     """Start at ``step0`` with state x0, covariance P0 and master row r0 (all known)."""
     H = xs.shape[0]
     fl[:] = 0
     s = step0 % H
-    xs[s] = x0
-    Ps[s] = P0
-    rs[s] = r0
-    rl[s] = r0
+    _copy1(xs[s], x0)
+    _copy2(Ps[s], P0)
+    _copy1(rs[s], r0)
+    _copy1(rl[s], r0)
     fl[s] = IN_KNOWN
     st[:] = 0
     st[ST_K] = step0
@@ -163,7 +187,7 @@ def tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new,
                np.empty(B.shape[1]), np.empty((n, n)), np.empty(n))
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _insert(steps, vals, ring, fl, flag, st, k_new, oldest, base, start):
     """Put the rows ``vals`` of steps ``steps`` into ``ring`` (flagging them ``flag``): one for a future step, older
     than the history, or for a step that has one is counted and dropped. Returns the earliest step to recompute."""
@@ -180,7 +204,7 @@ def _insert(steps, vals, ring, fl, flag, st, k_new, oldest, base, start):
         if i <= base or fl[s] & flag:
             st[ST_DUP] += 1
             continue
-        ring[s] = vals[e]
+        _copy1(ring[s], vals[e])
         fl[s] |= flag
         if flag == HAS_Z and i > st[ST_NEWEST]:
             st[ST_NEWEST] = i
@@ -189,7 +213,7 @@ def _insert(steps, vals, ring, fl, flag, st, k_new, oldest, base, start):
     return start
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def after(ticks, a, k):
     """The end of the run of events at tick ``k`` that starts at ``a`` (events sorted by tick)."""
     b = a
@@ -198,7 +222,7 @@ def after(ticks, a, k):
     return b
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def first_after_zero(ticks):
     """The first event after tick 0 (the initial state already holds sample 0)."""
     a = 0
@@ -207,7 +231,7 @@ def first_after_zero(ticks):
     return a
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_steps, z_vals,
                u, AP, Pc):
     """:func:`tikf_tick` with caller-owned scratch (u: m, AP: n×n, Pc: n), for loops that tick many times."""
@@ -230,9 +254,9 @@ def _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_s
         known = (fl[s] & IN_KNOWN) != 0
         _input_vector(m, is_delta, rs[s], rl[sp], known, rl[sp], u)
         if known:
-            rl[s] = rs[s]
+            _copy1(rl[s], rs[s])
         else:
-            rl[s] = rl[sp]
+            _copy1(rl[s], rl[sp])
         _predict(A, B, Q, xs[sp], Ps[sp], u, xs[s], Ps[s], AP)
         if fl[s] & HAS_Z:
             _update_sequential(C, Rd, xs[s], Ps[s], zs[s], Pc)
@@ -240,7 +264,7 @@ def _tikf_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, k_new, in_s
     st[ST_K] = k_new
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def tikf_step(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, r, z, has_z, u, AP, Pc):
     """The common case in one call: the next step's master row and (optionally) its own measurement
     (u, AP, Pc: scratch of m, n×n and n)."""
@@ -250,19 +274,19 @@ def tikf_step(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, r, z, has_z,
     sp = (k - 1) % H
     m = B.shape[1]
     _input_vector(m, is_delta, r, rl[sp], True, rl[sp], u)
-    rs[s] = r
-    rl[s] = r
+    _copy1(rs[s], r)
+    _copy1(rl[s], r)
     fl[s] = IN_KNOWN
     _predict(A, B, Q, xs[sp], Ps[sp], u, xs[s], Ps[s], AP)
     if has_z:
-        zs[s] = z
+        _copy1(zs[s], z)
         fl[s] |= HAS_Z
         st[ST_NEWEST] = k
         _update_sequential(C, Rd, xs[s], Ps[s], z, Pc)
     st[ST_K] = k
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _out(C, x, P, y, pv):
     """y = C x ; pv = diag(C P Cᵀ).
 
@@ -366,13 +390,13 @@ def run_tikf(A, B, C, Q, Rd, is_delta, P0, H, raw, Z, in_sample, in_tick, z_samp
     return Y, V, age, st
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def paper_tick(A, B, C, Q, Rd, x, P, u, z, xn, Pn, AP, Pc):
     """One step of Algorithm 1: x = A x + B u ; P = A P Aᵀ + Q ; then one scalar update per dimension of z
     (the caller holds the previous z on loss). xn, Pn, AP, Pc are scratch."""
     _predict(A, B, Q, x, P, u, xn, Pn, AP)
-    x[:] = xn
-    P[:] = Pn
+    _copy1(x, xn)
+    _copy2(P, Pn)
     _update_sequential(C, Rd, x, P, z, Pc)
 
 
@@ -431,7 +455,7 @@ def run_zoh(Z, z_sample, z_tick):
 DIMS = 4
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _views(sf, si):
     n, m, p, H = si[0], si[1], si[2], si[3]
     if (sf.shape[0] < 2 * n * n + n * m + p * n + p + m + H * (n + n * n + 2 * m + p) + m + n * n + n
@@ -448,7 +472,7 @@ def _views(sf, si):
     o += n * n
     Rd = sf[o:o + p]
     o += p
-    isd = sf[o:o + m] > 0.5
+    isd = sf[o:o + m]  # 1.0 / 0.0: read by truth value, as the flags are (a view, not a new array)
     o += m
     xs = _view(sf, o, (H, n))
     o += H * n
@@ -476,7 +500,7 @@ def state_buffer_len(n, m, p, H):
     return H * (n + n * n + 2 * m + p) + m + n * n + n
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def packed_step(sf, si, r, z, has_z):
     """:func:`tikf_step` on the packed buffers."""
     A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, u, AP, Pc, fl, st = _views(sf, si)
@@ -490,7 +514,7 @@ def packed_tick(sf, si, k_new, in_steps, in_vals, z_steps, z_vals):
     tikf_tick(A, B, C, Q, Rd, isd, xs, Ps, rs, rl, zs, fl, st, k_new, in_steps, in_vals, z_steps, z_vals)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def packed_advance(sf, si, k_new, in_steps, in_vals, z_steps, z_vals, y, pv):
     """:func:`packed_tick`, then y = C x, pv = diag(C P Cᵀ) at the new step; returns the age of the newest
     measurement in steps (one compiled call per live tick)."""
@@ -505,7 +529,7 @@ def packed_advance(sf, si, k_new, in_steps, in_vals, z_steps, z_vals, y, pv):
 ROW_VALUES = 3  # an Arrivals row: kind, step, echo, then the values
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp):
     """Split the first ``n`` rows of ``buf`` (kind, step, echo, values…; kind 0 a master row, 1 a PSM row) into the
     master rows' steps and read columns ``in_cols`` and the PSM rows' own steps, echoes and columns ``z_cols``;
@@ -527,7 +551,7 @@ def gather_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp)
     return n_in, n_z
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def packed_advance_rows(sf, si, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, y, pv):
     """:func:`packed_advance` on whole wire rows (:func:`gather_rows`; each PSM row is a measurement at its echo,
     the command index it measures)."""

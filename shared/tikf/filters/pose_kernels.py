@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tikf.filters.kernels import IN_KNOWN, after, first_after_zero, gather_rows
+from tikf.filters.kernels import IN_KNOWN, _copy1, after, first_after_zero, gather_rows
 from tikf.filters.twoway import (
     CAL_GAIN,
     CAL_LOG_MAX,
@@ -92,7 +92,7 @@ def qconj(a, o):
     o[3] = -a[3]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def rot_quat(r, o):
     """The unit quaternion (w ≥ 0) of the 9 row-major values ``r`` of a rotation (Shepperd's method, normalised).
     Returns False (``o`` untouched) when the block is not finite or not orthonormal to ORTHO_TOL."""
@@ -131,7 +131,7 @@ def qlog(q, phi):
     phi[0], phi[1], phi[2] = k * x, k * y, k * z
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def jaw_map(par, knots, vals, i, r, g):
     """Row r of instrument i's jaw map at grip g (r = 0: the static map f, 1 + l: f_l): piecewise-linear through its
     knots, flat beyond them (a saturating map) or extended linearly (``P_FLAT`` 0)."""
@@ -152,7 +152,7 @@ def jaw_map(par, knots, vals, i, r, g):
     return v[n - 1]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def enter_master(qfe, row, i, slot, t):
     """Instrument i's master row (ROW values) as the hypotheses use it: ``slot`` = (q_F ⊗ q(Rm), grip) — the
     master's rotation carried into the patient frame (ũ is filled by :func:`_filter_jaw`). False (``slot``
@@ -164,7 +164,7 @@ def enter_master(qfe, row, i, slot, t):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def master_at(mr, fl, s, k, am, i):
     """The ring slot (:func:`enter_master`) of instrument i's master at step s: the row of s if known, else the
     newest known before it within the ring, else ``am`` (the anchor's)."""
@@ -178,7 +178,7 @@ def master_at(mr, fl, s, k, am, i):
     return am[i]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _filter_jaw(par, knots, vals, mr, fl, ps, s0, k, am):
     """ũ(s) = Σ_l f_l(g(s − l)) into the known steps s of [s0, k] (a row entered late re-filters the steps after it;
     steps before the trial's start read its first row)."""
@@ -198,7 +198,7 @@ def _filter_jaw(par, knots, vals, mr, fl, ps, s0, k, am):
             mr[s % H, i, 5] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def pose_init(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, step0, m0, z0, t):
     """Start at ``step0`` from its master row ``m0`` and PSM row ``z0`` (I × ROW each, their rotations valid): both
     known, the newest sample and the anchor."""
@@ -217,15 +217,15 @@ def pose_init(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, 
     fl[step0 % H] = IN_KNOWN
     _filter_jaw(par, knots, vals, mr, fl, ps, step0, step0, am)
     for i in range(m0.shape[0]):
-        am[i] = mr[step0 % H, i]
-        aj[i] = mr[step0 % H, i]
+        _copy1(am[i], mr[step0 % H, i])
+        _copy1(aj[i], mr[step0 % H, i])
     cal[:] = 0.0
     pub[:] = 0.0
     ls[LS_J] = step0
     ls[LS_C] = step0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _calibrate(par, cal, pub, j, z, k, t):
     """Sample j (PSM row z, I × ROW) against the ``now`` published at tick j: per instrument and component, the share
     of per-axis misses of the ±2σ band moves that component's log λ (``cal[i, 0]`` orientation, ``cal[i, 2]`` jaw;
@@ -253,7 +253,7 @@ def _calibrate(par, cal, pub, j, z, k, t):
             cal[i, 3] += 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _enter_rows(qfe, mr, fl, ps, k_new, in_steps, in_rows, t):
     """Enter this tick's master rows into the ring (one for a future step, older than the ring, the start's or
     already known is left out; one whose rotation is not one is counted in ``ps[PS_BAD]``). Returns the earliest
@@ -278,7 +278,7 @@ def _enter_rows(qfe, mr, fl, ps, k_new, in_steps, in_rows, t):
     return first
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _anchor(par, mr, fl, ps, an, am, aj, k_new, z_seq, z_echo, z_rows, t):
     """The newest usable sample (by its own tick, newer than the anchor) becomes the anchor, with the master rows at
     its echo and at its own tick; a sample whose rotation is not one is counted in ``ps[PS_BAD]``."""
@@ -305,8 +305,8 @@ def _anchor(par, mr, fl, ps, an, am, aj, k_new, z_seq, z_echo, z_rows, t):
             rot_quat(z_rows[best, i, :9], an[i])
         o_old = an[i, 4] - am[i, 5]  # the jaw offset o = jaw − ũ at the previous anchor's echo
         an[i, 4] = z_rows[best, i, 9]
-        am[i] = master_at(mr, fl, ps[PS_AC], k_new, am, i)
-        aj[i] = master_at(mr, fl, ps[PS_AJ], k_new, aj, i)
+        _copy1(am[i], master_at(mr, fl, ps[PS_AC], k_new, am, i))
+        _copy1(aj[i], master_at(mr, fl, ps[PS_AJ], k_new, aj, i))
         gap = ps[PS_AC] - c_old
         if gap > OFFSET_GAP:
             an[i, 5] = 0.0
@@ -314,7 +314,7 @@ def _anchor(par, mr, fl, ps, an, am, aj, k_new, z_seq, z_echo, z_rows, t):
             an[i, 5] = (an[i, 4] - am[i, 5] - o_old) / gap
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def pose_learn(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, k_new, in_steps, in_rows,
                z_seq, z_echo, z_rows, memory, t):
     """What one tick's arrivals teach, before the estimates: each PSM sample calibrates the spreads against the
@@ -339,7 +339,7 @@ def pose_learn(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub,
     _anchor(par, mr, fl, ps, an, am, aj, k_new, z_seq, z_echo, z_rows, t)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _quat_mean(w, qs, n, v, o):
     """o = the principal eigenvector of Σ_e w_e q_e q_eᵀ (w ≥ 0 convention) by power iteration from the sign-aligned
     weighted sum (the hypotheses are close: a few iterations reach 1e-14); ``v`` is 4-long scratch."""
@@ -381,14 +381,14 @@ def _quat_mean(w, qs, n, v, o):
             o[a] = -o[a]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _orientation(i, lo, n, w, qfe, par, mr, fl, ps, an, am, aj, k, cal, pub, qs, out, t):
     """Instrument i's orientation at tick k: now (the mixture), commanded, zoh and dr into ``out[i]``."""
     H = mr.shape[0]
     ac = ps[PS_AC]
     A = t[4]  # every hypothesis is P(m) ⊗ A: A = P(c*)⁻¹ ⊗ q(Rp*) (anchored) or q_E (fixed)
     if par[i, P_FIXED] != 0.0:
-        A[:] = qfe[i, 4:8]
+        _copy1(A, qfe[i, 4:8])
     else:
         qconj(am[i, 0:4], t[0])
         qmul(t[0], an[i, 0:4], A)
@@ -412,7 +412,7 @@ def _orientation(i, lo, n, w, qfe, par, mr, fl, ps, an, am, aj, k, cal, pub, qs,
                 cov[3 * a + b] += w[e] * t[3, a] * t[3, b]
             cov[4 * a] += w[e] * v
     s = k % H
-    pub[s, i, 0:4] = qbar
+    _copy1(pub[s, i, 0:4], qbar)
     lam = np.exp(cal[i, 0])
     for a in range(3):
         pub[s, i, 4 + a] = cov[4 * a]
@@ -425,7 +425,7 @@ def _orientation(i, lo, n, w, qfe, par, mr, fl, ps, an, am, aj, k, cal, pub, qs,
     out[i, O_CMD_COV:O_CMD_COV + 9] = 0.0
     for a in range(3):
         out[i, O_CMD_COV + 4 * a] = v
-    out[i, O_ZOH_Q:O_ZOH_Q + 4] = an[i, 0:4]
+    _copy1(out[i, O_ZOH_Q:O_ZOH_Q + 4], an[i, 0:4])
     qconj(aj[i, 0:4], t[1])  # dr: F Rm(k) Rm(j*)ᵀ Fᵀ Rp* = P(k) ⊗ P(j*)⁻¹ ⊗ q(Rp*)
     qmul(mk[0:4], t[1], t[2])
     qmul(t[2], an[i, 0:4], out[i, O_DR_Q:O_DR_Q + 4])
@@ -449,7 +449,7 @@ def _kappa(rho, h):
     return rho * (1.0 - rho**h) / (1.0 - rho)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out, pred):
     """Instrument i's jaw at tick k: now (the mixture), commanded, zoh and dr into ``out[i]``. The offset o = jaw − ũ
     is carried forward from the anchor with its velocity decaying as the identified AR(1) of its increments
@@ -486,7 +486,7 @@ def _jaw(i, lo, n, w, par, knots, vals, mr, fl, ps, an, am, aj, k, cal, pub, out
                                jaw_map(par, knots, vals, i, 0, aj[i, 4]), jlo, jhi)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def pose_out(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, w, qs, out, t):
     """Every instrument's orientation and jaw at the current tick (``ps[PS_K]``) into ``out`` (I × OUT), from the
     weights of the commands that may be in force (the position's law and formula)."""
@@ -546,7 +546,7 @@ def run_pose(par, qfe, knots, vals, H, M, memory, mrows, zrows, z_seq, z_echo, z
     return outs, cal, ps[PS_BAD]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def pose_advance_rows(par, qfe, knots, vals, mr, fl, ps, an, am, aj, law, ls, cal, pub, w, qs, out, t, k_new,
                       buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, memory):
     """The live tick on whole wire rows (:func:`tikf.filters.kernels.gather_rows` with the instruments' ROW columns

@@ -41,6 +41,7 @@ from numba import njit
 from tikf.filters.kernels import (
     IN_KNOWN,
     ST_K,
+    _copy1,
     _out,
     _tikf_tick,
     _views,
@@ -64,7 +65,7 @@ CAL_GAIN = 0.05  # its step per sample (log λ)
 CAL_LOG_MIN, CAL_LOG_MAX = -4.6, 9.2  # λ within [0.01, 10⁴]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def law_reset(law, ls):
     """The law before any echo: one pseudo-arrival at lag 0 (a perfect link, G ≡ 1); j* = c* = 0 (the trial's start
     is known)."""
@@ -74,14 +75,14 @@ def law_reset(law, ls):
     law_update(law, ls)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _sent(fl, i, k_old):
     """Whether the surgeon side sent command i (its master row is known), as far as the ring still tells."""
     H = fl.shape[0]
     return i <= k_old - H or (fl[i % H] & IN_KNOWN) != 0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def law_learn(law, ls, fl, j, c, k, memory):
     """One echo: PSM sample j (robot tick j) had command c in force. Only a sample newer than every one before (j > j*)
     says something new; each command is counted once, when it is resolved: command c, newly in force, arrived within
@@ -118,7 +119,7 @@ def law_learn(law, ls, fl, j, c, k, memory):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def law_update(law, ls):
     """G(l) = 1 − Π_{l' ≤ l} (1 − d(l') / n(l')) (Kaplan–Meier): d the arrivals at lag l', n the commands still at risk
     at l' (arrived at l' or later, or known not to have arrived by l' or later) — up to the largest lag with a count
@@ -135,7 +136,7 @@ def law_update(law, ls):
         law[G, l] = 1.0 - survive
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _g(law, l, top):
     """G(l): 0 for l < 0, G(top) beyond the largest lag with a count."""
     if l < 0:
@@ -143,7 +144,7 @@ def _g(law, l, top):
     return law[G, l if l < top else top]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def in_force_weights(law, top, j_star, c_star, k, lo, w):
     """w[m − lo] = P(command m is in force at tick k) for m in [lo, k], lo ≥ c* (the mass below lo is folded into
     lo). Returns the number of weights."""
@@ -164,7 +165,7 @@ def in_force_weights(law, top, j_star, c_star, k, lo, w):
     return k - lo + 1
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm, y_k, v_k):
     """``now`` at tick k (the mixture over the command in force) into y, v; ``y_k``, ``v_k``: the output at index k
     (``commanded``, already computed); w, ym (H × p), vm are scratch."""
@@ -183,7 +184,8 @@ def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm, y_k, v_k):
         if w[e] < W_MIN:
             continue
         if lo + e == k:
-            ym[e], vm[e] = y_k, v_k
+            _copy1(ym[e], y_k)
+            _copy1(vm[e], v_k)
         else:
             s = (lo + e) % H
             _out(C, xs[s], Ps[s], ym[e], vm[e])
@@ -197,7 +199,7 @@ def now_estimate(C, xs, Ps, k, law, ls, y, v, w, ym, vm, y_k, v_k):
             v[a] += w[e] * (vm[e, a] + d * d)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def calibrate(cal, pub, Rd, j, z, k):
     """Sample j (value z) against the ``now`` published at tick j (``pub[j % H]``: y then unscaled variance): move
     log λ (``cal[0]``) towards a CAL_MISS share of per-axis misses of the ±2σ band (λ·var + R). A sample older than
@@ -256,7 +258,7 @@ def loop_out(C, xs, Ps, st, law, ls, cal, pub, y_now, v_now, y_cmd, v_cmd, w, ym
     return k - ls[LS_J]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def loop_tick(A, B, C, Q, Rd, is_delta, xs, Ps, rs, rl, zs, fl, st, law, ls, cal, pub, k_new, in_steps, in_vals,
               z_seq, z_echo, z_vals, memory, learn, u, AP, Pc, y_now, v_now, y_cmd, v_cmd, w, ym, vm):
     """One surgeon-side tick: master rows by their step; PSM samples (own tick ``z_seq``, echo ``z_echo``, values)
@@ -349,7 +351,7 @@ def known_law(delay_ns: np.ndarray, lost: np.ndarray, dt_ns: int, M: int, phase:
     return law
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def surgeon_advance_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo,
                          z_tmp, memory, out, w, ym, vm):
     """The live tick on whole wire rows: :func:`loop_tick` on the packed model and ring (``sf``, ``si`` as
@@ -362,7 +364,7 @@ def surgeon_advance_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_co
                      out[2], out[3], w, ym, vm)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def baselines_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain,
                    is_delta, zoh, dr):
     """zoh (the newest sample received, by its own tick) and dr (it plus the model's static gain × the master's
@@ -371,7 +373,7 @@ def baselines_rows(buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo, z_t
     _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain, is_delta, zoh, dr)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def surgeon_baselines_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_cols, in_steps, in_tmp, z_seq, z_echo,
                            z_tmp, memory, out, w, ym, vm, k, raws, state, z_best, gain, is_delta, zoh, dr):
     """:func:`surgeon_advance_rows` and :func:`baselines_rows` (at tick ``k``) on the same rows, gathered once, in
@@ -386,7 +388,7 @@ def surgeon_baselines_rows(sf, si, law, ls, cal, pub, k_new, buf, n, in_cols, z_
     return age
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state, z_best, gain, is_delta, zoh, dr):
     """The baselines' tick on gathered rows: ``raws`` (H × m) rings the master rows by step; ``state`` holds the
     newest sample's tick and the newest master step; ``z_best`` its value."""
@@ -394,14 +396,14 @@ def _baselines(n_in, n_z, in_steps, in_tmp, z_seq, z_echo, z_tmp, k, raws, state
     for e in range(n_in):
         s = in_steps[e]
         if k - H < s <= k:
-            raws[s % H] = in_tmp[e]
+            _copy1(raws[s % H], in_tmp[e])
             if s > state[1]:
                 state[1] = s
     for e in range(n_z):
         j = z_seq[e]
         if j > state[0] and 0 <= z_echo[e] <= j <= k:
             state[0] = j
-            z_best[:] = z_tmp[e]
+            _copy1(z_best, z_tmp[e])
     ref = state[0] if state[0] > k - H else k - H + 1
     now = state[1]
     p = z_best.shape[0]
