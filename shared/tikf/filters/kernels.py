@@ -99,17 +99,28 @@ def _predict(A, B, Q, x_prev, P_prev, u, x, P, AP):
         for j in range(m):
             s += B[i, j] * u[j]
         x[i] = s
-    # AP = A P_prev, skipping A's zeros (identified models are companion-like and mostly zero)
+    # AP = A P_prev, skipping A's zeros (identified models are companion-like and mostly zero); zr: A's rows that
+    # are all zero (bit i; rows from 63 on are not marked)
     AP[:, :] = 0.0
+    zr = 0
     for i in range(n):
+        zero = True
         for l in range(n):
             a = A[i, l]
             if a != 0.0:
+                zero = False
                 for j in range(n):
                     AP[i, j] += a * P_prev[l, j]
-    # P = AP Aᵀ + Q, lower triangle then mirrored (P stays exactly symmetric)
+        if zero and i < 63:
+            zr |= 1 << i
+    # P = AP Aᵀ + Q, lower triangle then mirrored (P stays exactly symmetric). Where row i or j of A is zero every
+    # term of the sum is ±0 (AP's row i is exactly zero, or A's row j), so P[i, j] is Q[i, j] in any order of summation
     for i in range(n):
         for j in range(i + 1):
+            if (i < 63 and (zr >> i) & 1) or (j < 63 and (zr >> j) & 1):
+                P[i, j] = Q[i, j]
+                P[j, i] = Q[i, j]
+                continue
             s = Q[i, j]
             for l in range(n):
                 s += AP[i, l] * A[j, l]
@@ -124,12 +135,22 @@ def _update_sequential(C, Rd, x, P, z, Pc):
     n = x.shape[0]
     p = C.shape[0]
     for i in range(p):
-        # Pc = P cᵀ  (P symmetric)
-        for a in range(n):
-            s = 0.0
-            for b in range(n):
-                s += P[a, b] * C[i, b]
-            Pc[a] = s
+        # Pc = P cᵀ  (P symmetric). When c has a single non-zero c_j (C selects a state, as identified models' does)
+        # every other term is ±0 and Pc[a] = P[a, j] c_j in any order of summation
+        col = -1
+        for b in range(n):
+            if C[i, b] != 0.0:
+                col = b if col == -1 else -2
+        if col >= 0:
+            c = C[i, col]
+            for a in range(n):
+                Pc[a] = P[a, col] * c
+        else:
+            for a in range(n):
+                s = 0.0
+                for b in range(n):
+                    s += P[a, b] * C[i, b]
+                Pc[a] = s
         S = Rd[i]
         y = z[i]
         for a in range(n):
