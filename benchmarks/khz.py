@@ -5,8 +5,8 @@ temporary folder; its time is not counted), then runs ``benchmarks/live.py --rat
 network-shaper, patient-robot, patient-estimator and surgeon-console as processes (``--profile two-way``: both
 links impaired), their real-time loops under SCHED_FIFO
 where permitted, the estimator on a CPU of its own (live.py's ``--pin``). Targets: mean rate within 0.1 %,
-≥ 99 % of ticks within 1 ms of schedule, estimator compute per tick p99 under 100 µs, zero lost messages
-beyond the injected ones.
+≥ 99 % of ticks within 1 ms of schedule, estimator compute per tick p99 under 100 µs (and at most 80 µs: the margin
+for a full instrument state), zero lost messages beyond the injected ones.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ def targets(res: dict) -> dict:
         "ticks_within_1ms_at_least_99_percent": (res["ticks_within_1ms"] or 0) >= 0.99,
         "compute_p99_under_100us": res["estimator_compute_ms"]["p99"] is not None
         and res["estimator_compute_ms"]["p99"] < 0.1,
+        "compute_p99_at_most_80us": res["estimator_compute_ms"]["p99"] is not None  # issue 19's margin
+        and res["estimator_compute_ms"]["p99"] <= 0.08,
         "no_loss_beyond_injected": res["trial_ended"] and not any(lost.values()),
     }
 

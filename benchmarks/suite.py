@@ -16,6 +16,14 @@ with its baseline, interleaved where the two are short.
 3. **Pipeline** (unless ``--no-live``): ``benchmarks/live.py`` (30 Hz end-to-end
    latency beside a raw TCP socket), ``benchmarks/khz.py`` (one session at 1 kHz) and
    ``benchmarks/sessions.py`` (sessions per patient-estimator), each ``--json`` in a subprocess.
+
+**Stages are isolated** (``stages`` in the JSON document, a line under each section of the table): before a stage the
+processes of the stages before it must be gone — every process a stage starts carries ``TIKF_BENCH_STAGE`` in its
+environment, so what outlives its stage is found (and, after a grace period, ended) by that mark alone; the kernels
+are compiled and loaded before anything is timed (each stage warms up first; before the pipeline stages the live
+kernels are loaded into numba's cache in a process of their own, timed); and the machine's load average and the share
+of its CPU that was busy just before are recorded beside the stage's figures. A stage whose preconditions do not hold
+is reported as ``not_measured`` with the reason, never with a figure.
 """
 
 from __future__ import annotations
@@ -71,6 +79,141 @@ def default_data() -> Path | None:
 
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+# ------------------------------------------------------------------------------------------- stages
+STAGE_ENV = "TIKF_BENCH_STAGE"  # marks every process a stage starts (inherited by its children and theirs)
+RUN = f"{os.getpid()}.{time.time_ns()}"  # this suite run: its stages' marks are RUN:name; another run's are not ours
+GRACE_S = 10.0  # how long a stage's processes may take to end after it before they are ended
+
+
+def stage_processes(token: str | None = None) -> list[int]:
+    """The live processes (other than this one) whose environment carries ``TIKF_BENCH_STAGE`` — of stage ``token``
+    (exactly), or of any stage of this run when None. Empty where /proc cannot be read."""
+    mark = (f"{STAGE_ENV}={RUN}:" if token is None else f"{STAGE_ENV}={token}").encode()
+    pids = []
+    for d in Path("/proc").glob("[0-9]*"):
+        pid = int(d.name)
+        if pid == os.getpid():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue  # gone, or not ours to read
+        if state != "Z" and any(v == mark or (token is None and v.startswith(mark)) for v in env.split(b"\0")):
+            pids.append(pid)
+    return sorted(pids)
+
+
+def end_stage(token: str, grace_s: float | None = None) -> dict:
+    """Wait up to ``grace_s`` (default :data:`GRACE_S`) for stage ``token``'s processes to end, then end what is left
+    (SIGTERM, then SIGKILL): the pids that outlived the stage and any that could not be ended."""
+    import signal
+
+    grace_s = GRACE_S if grace_s is None else grace_s
+    t0 = time.monotonic()
+    left = stage_processes(token)
+    while left and time.monotonic() - t0 < grace_s:
+        time.sleep(0.2)
+        left = stage_processes(token)
+    outlived = list(left)
+    for sig, wait_s in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
+        for pid in left:
+            try:
+                os.kill(pid, sig)
+            except OSError:
+                pass
+        t1 = time.monotonic()
+        while left and time.monotonic() - t1 < wait_s:
+            time.sleep(0.1)
+            left = stage_processes(token)
+        if not left:
+            break
+    return {"outlived_stage": outlived, "still_running": left, "waited_s": round(time.monotonic() - t0, 2)}
+
+
+def cpu_busy(seconds: float = 1.0) -> float | None:
+    """The share of all CPUs' time that was busy over the next ``seconds`` (/proc/stat), or None."""
+    def read():
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        idle = v[3] + (v[4] if len(v) > 4 else 0)
+        return sum(v), idle
+
+    try:
+        t0, i0 = read()
+        time.sleep(seconds)
+        t1, i1 = read()
+    except (OSError, ValueError, IndexError):
+        return None
+    return 1.0 - (i1 - i0) / (t1 - t0) if t1 > t0 else None
+
+
+def machine_state() -> dict:
+    """The load average (1, 5, 15 min) and the CPU's busy share over the last second: recorded beside a figure."""
+    return {"load_avg": [round(x, 2) for x in os.getloadavg()], "cpu_busy": cpu_busy()}
+
+
+class Stage:
+    """One stage of the suite: its preconditions checked first (no process of an earlier stage left, the kernels
+    warm), the machine's state before and after, and what outlived it ended. ``record`` is the stage's entry of the
+    document's ``stages``; ``failed`` says which precondition did not hold (None: the figures stand)."""
+
+    def __init__(self, name: str, warm: dict | None = None):
+        self.name, self.token = name, f"{RUN}:{name}"
+        self.record: dict = {"name": name}
+        self.failed: str | None = None
+        left = stage_processes()
+        if left:  # an earlier stage's processes (this run's only): given the grace period, then ended
+            tokens = {}
+            for pid in left:
+                try:
+                    env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+                    tokens[pid] = next(v.decode()[len(STAGE_ENV) + 1:] for v in env if v.startswith(STAGE_ENV.encode()))
+                except (OSError, StopIteration):
+                    continue
+            ended = [end_stage(t) for t in sorted(set(tokens.values()))]
+            self.record["earlier_processes"] = {"found": left, "ended": ended}
+            still = stage_processes()
+            if still:
+                self.failed = f"processes of an earlier stage still running (pids {', '.join(map(str, still))})"
+        if warm is not None:
+            self.record["warm_up"] = warm
+            if not warm.get("ok"):
+                self.failed = self.failed or f"the kernels could not be loaded first: {warm.get('error', '?')}"
+        self.record["before"] = machine_state()
+
+    def env(self) -> dict:
+        """The environment for this stage's processes (marked)."""
+        return {**os.environ, STAGE_ENV: self.token}
+
+    def done(self) -> dict:
+        """After the stage: the machine's state and what of its processes had to be ended."""
+        self.record["after"] = {"load_avg": [round(x, 2) for x in os.getloadavg()]}
+        left = end_stage(self.token)
+        if left["outlived_stage"] or left["still_running"]:
+            self.record["outlived"] = left
+        if self.failed:
+            self.record["not_measured"] = self.failed
+        return self.record
+
+
+def warm_live_kernels() -> dict:
+    """Compile (or load from numba's cache) every kernel the live services call, in a process of its own, before
+    the pipeline stages: their services then load them from the cache instead of compiling at start. How long it
+    took (a second or two when the cache already held them)."""
+    code = ("from tikf.filters import warm_up\nfrom tikf.model import load_full\nm = load_full(None)\n"
+            "for f in ('tikf', 'paper', 'zoh'):\n    warm_up(f, m)\n")
+    t = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    except subprocess.TimeoutExpired:
+        return {"ok": False, "error": "no result within 600 s"}
+    out = {"ok": p.returncode == 0, "seconds": round(time.perf_counter() - t, 2)}
+    if p.returncode != 0:
+        out["error"] = (p.stderr.strip().splitlines() or ["(no output)"])[-1]
+    return out
 
 
 # ------------------------------------------------------------------------------------------- filter step
@@ -260,8 +403,9 @@ LIVE = {
 }
 
 
-def bench_script(name: str, enabled: bool, quick: bool = False) -> dict:
-    """One pipeline benchmark (``benchmarks/<script> --json``) in a subprocess, from a source checkout."""
+def bench_script(name: str, enabled: bool, quick: bool = False, stage: Stage | None = None) -> dict:
+    """One pipeline benchmark (``benchmarks/<script> --json``) in a subprocess, from a source checkout; with a
+    ``stage``, its processes marked as that stage's, and not run at all when the stage's preconditions failed."""
     if not enabled:
         return {"skipped": "--no-live"}
     root = source_root()
@@ -269,10 +413,13 @@ def bench_script(name: str, enabled: bool, quick: bool = False) -> dict:
     script = root / "benchmarks" / script_name if root is not None else None
     if script is None or not script.is_file():
         return {"skipped": "run from a source checkout"}
+    if stage is not None and stage.failed:
+        return {"not_measured": stage.failed}
     cmd = [sys.executable, str(script), "--json"] + (short if quick else full)
     limit = (seconds / 4 if quick else seconds) + 180
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=limit)
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=limit,
+                           env=stage.env() if stage is not None else None)
     except subprocess.TimeoutExpired:
         return {"error": f"{' '.join(cmd[1:])} did not finish within {limit:g} s"}
     if p.returncode != 0:
@@ -306,10 +453,18 @@ def run(args) -> int:
            "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
            "filterpy": filterpy.__version__, "quick": bool(args.quick)}
     kw = {"steps": 2_000, "repeats": 3, "verify_steps": 500} if args.quick else {}
-    res["step"] = [bench_step(n, **kw) for n in STEP_SIZES]
-    res["reproduce"] = bench_reproduce(data, seeds, quick=args.quick)
+    stages = res["stages"] = {}
+    st = Stage("step")
+    res["step"] = [] if st.failed else [bench_step(n, **kw) for n in STEP_SIZES]  # each warms up first
+    stages["step"] = st.done()
+    st = Stage("reproduce")
+    res["reproduce"] = {"not_measured": st.failed} if st.failed else bench_reproduce(data, seeds, quick=args.quick)
+    stages["reproduce"] = st.done()
+    warm = warm_live_kernels() if not args.no_live and source_root() is not None else None
     for name in LIVE:
-        res[name] = bench_script(name, not args.no_live, quick=args.quick)
+        st = Stage(name, warm)
+        res[name] = bench_script(name, not args.no_live, quick=args.quick, stage=st)
+        stages[name] = st.done()
     if args.json:
         print(json.dumps(res, indent=1))
     else:
@@ -319,6 +474,9 @@ def run(args) -> int:
 
 def ok(res: dict) -> bool:
     """Every agreement check held (filterpy to 1e-9, threads identical to one thread) and no section failed."""
+    if any("not_measured" in v for v in res.get("stages", {}).values()) or "not_measured" in res["reproduce"] \
+            or not res["step"]:
+        return False
     r = res["reproduce"]
     return (all(s["max_abs_diff"] <= TOL for s in res["step"])
             and max(r["agreement"]["paper_max_abs_diff"], r["agreement"]["tikf_max_abs_diff"]) <= TOL
@@ -330,14 +488,36 @@ def _yes(flag) -> str:
     return "yes" if flag else "NO"
 
 
+def _stage_line(res: dict, name: str) -> list[str]:
+    """The machine beside a stage's figures: load average and busy CPU just before it, load after it, and what
+    of an earlier stage had to be ended first or outlived it."""
+    st = res.get("stages", {}).get(name)
+    if not st or "before" not in st:
+        return []
+    b = st["before"]
+    busy = f", CPU {100 * b['cpu_busy']:.0f} % busy" if b.get("cpu_busy") is not None else ""
+    line = (f"  machine: load {'/'.join(f'{x:.2f}' for x in b['load_avg'])} (1/5/15 min){busy} before; load "
+            f"{st['after']['load_avg'][0]:.2f} after")
+    if st.get("warm_up", {}).get("seconds") is not None:
+        line += f"; kernels loaded first in {st['warm_up']['seconds']:.1f} s"
+    if st.get("earlier_processes"):
+        line += f"; ended {len(st['earlier_processes']['found'])} process(es) of an earlier stage first"
+    if st.get("outlived"):
+        line += f"; {len(st['outlived']['outlived_stage'])} of its processes outlived it (ended)"
+    return [line]
+
+
 def _live_lines(res: dict, w: int) -> list[str]:
     """The pipeline rows: 30 Hz latency beside the raw-socket floor, 1 kHz targets, sessions per estimator."""
     lines = []
     for name, title in (("live", "end to end at 30 Hz"), ("khz", "1 kHz, one session"),
                         ("sessions", "sessions per patient-estimator")):
         r = res.get(name, {"skipped": "not run"})
-        if "skipped" in r or "error" in r:
-            lines.append(f"{title:<{w}} " + (f"skipped ({r['skipped']})" if "skipped" in r else f"ERROR: {r['error']}"))
+        if "skipped" in r or "error" in r or "not_measured" in r:
+            lines.append(f"{title:<{w}} " + (f"skipped ({r['skipped']})" if "skipped" in r else
+                                             f"NOT MEASURED: {r['not_measured']}" if "not_measured" in r else
+                                             f"ERROR: {r['error']}"))
+            lines += _stage_line(res, name)
             continue
         if name == "live":
             a, f = r["added_latency_ms"], r["raw_tcp_one_way_ms"]
@@ -360,7 +540,9 @@ def _live_lines(res: dict, w: int) -> list[str]:
             lines.append(f"{'  ticks within 1 ms of schedule':<{w}} {100 * r['ticks_within_1ms']:11.2f} %"
                          f"{'':>31}  ≥ 99 %: {_yes(t['ticks_within_1ms_at_least_99_percent'])}")
             lines.append(f"{'  estimator compute per tick (CPU) p50 / p99':<{w}} {1000 * c['p50']:11.1f} µs "
-                         f"{1000 * c['p99']:16.1f} µs {'':>8}  p99 < 100 µs: {_yes(t['compute_p99_under_100us'])}")
+                         f"{1000 * c['p99']:16.1f} µs {'':>8}  p99 < 100 µs: {_yes(t['compute_p99_under_100us'])}"
+                         + (f", ≤ 80 µs: {_yes(t['compute_p99_at_most_80us'])}" if "compute_p99_at_most_80us" in t
+                            else ""))
             lines.append(f"{'  lost beyond the injected losses':<{w}} {str(r['lost_beyond_injected']):>14}"
                          f"{'':>31}  none: {_yes(t['no_loss_beyond_injected'])}")
         else:
@@ -373,6 +555,7 @@ def _live_lines(res: dict, w: int) -> list[str]:
                              f"p99 {row['late_p99_ms']:.2f} ms, min {row['estimates_per_session_s_min']:.1f} "
                              f"estimates/s per session, CPU % estimator/router/load "
                              f"{c.get('estimator', 0):.0f}/{c.get('router', 0):.0f}/{c.get('load', 0):.0f}")
+        lines += _stage_line(res, name)
     return lines
 
 
@@ -388,7 +571,15 @@ def format_report(res: dict) -> str:
         lines.append(f"{'filter step, n = ' + str(s['n']) + ' (predict + 3-D update)':<{w}} "
                      f"{s['tikf_us']:11.2f} µs {s['filterpy_us']:19.2f} µs {s['ratio']:7.1f}×  "
                      f"max |Δ| {s['max_abs_diff']:.1e} over {s['verified_steps']:,} steps: {ok}")
+    if not res["step"]:
+        lines.append(f"{'filter step':<{w}} NOT MEASURED: {res['stages']['step'].get('not_measured', '?')}")
+    lines += _stage_line(res, "step")
     r = res["reproduce"]
+    if "not_measured" in r:
+        lines.append(f"{'offline Monte Carlo':<{w}} NOT MEASURED: {r['not_measured']}")
+        lines += _stage_line(res, "reproduce")
+        lines += _live_lines(res, w)
+        return "\n".join(lines)
     t, fp, sub, ag, th = r["tikf"], r["filterpy"], r["subset"], r["agreement"], r["threads"]
     ok = "OK" if max(ag["paper_max_abs_diff"], ag["tikf_max_abs_diff"]) <= TOL else "DIFFERS"
     lines += [
@@ -401,6 +592,7 @@ def format_report(res: dict) -> str:
         f"{th['parallel_s']:12.2f} s {th['serial_s']:10.2f} s, 1 thread {th['speedup']:7.2f}×  runs identical: "
         f"{'yes' if th['identical'] else 'NO'}",
     ]
+    lines += _stage_line(res, "reproduce")
     lines += _live_lines(res, w)
     lines += [
         "",

@@ -61,7 +61,11 @@ def test_bench_quick_json():
     lost = khz["lost_beyond_injected"]
     assert set(lost) == {"psm", "mtm", "mtm_local"} and all(v >= 0 for v in lost.values()) and set(khz["targets"]) == {
         "rate_within_0.1_percent", "ticks_within_1ms_at_least_99_percent", "compute_p99_under_100us",
-        "no_loss_beyond_injected"}
+        "compute_p99_at_most_80us", "no_loss_beyond_injected"}
+    # every stage isolated: the machine recorded beside it, none of them refused
+    assert set(doc["stages"]) == {"step", "reproduce", "live", "khz", "sessions"}
+    assert all("not_measured" not in st and len(st["before"]["load_avg"]) == 3 for st in doc["stages"].values())
+    assert doc["stages"]["khz"]["warm_up"]["ok"]
     assert [row["sessions"] for row in ses["rows"]] == [10, 50]
     assert all(row["estimates_per_session_s_min"] > 0 for row in ses["rows"])
     text = bench.format_report(doc)
@@ -176,3 +180,49 @@ def test_live_benchmark_refuses_bad_flags(args, needle, tmp_path):
                        timeout=120)
     assert p.returncode == 2
     assert needle in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_stage_ends_what_outlived_the_stage_before_and_records_the_machine(monkeypatch):
+    """A process of a stage that outlives it (here a grandchild in a session of its own, as the services are
+    started) is found by its stage's mark and ended — after the grace period — by the next stage, which records it
+    with the load average and busy CPU before it; a process of another run is left alone."""
+    monkeypatch.setattr(bench, "GRACE_S", 0.5)
+    first = bench.Stage("first")
+    code = ("import subprocess, sys; subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], "
+            "start_new_session=True)")
+    subprocess.run([sys.executable, "-c", code], env=first.env(), check=True)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"],
+                             env={**os.environ, bench.STAGE_ENV: "another-run:first"})
+    try:
+        left = bench.stage_processes(first.token)
+        assert len(left) == 1 and other.pid not in bench.stage_processes()
+        nxt = bench.Stage("next")
+        assert nxt.failed is None and nxt.record["earlier_processes"]["found"] == left
+        assert bench.stage_processes() == [] and other.poll() is None
+        rec = nxt.done()
+        assert len(rec["before"]["load_avg"]) == 3 and 0.0 <= rec["before"]["cpu_busy"] <= 1.0
+        assert "not_measured" not in rec and "outlived" not in rec
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_a_stage_whose_preconditions_fail_reports_no_figure(monkeypatch):
+    """When an earlier stage's processes cannot be ended, or the kernels could not be loaded first, the stage is
+    not run: the document says why (``not_measured``), the table says NOT MEASURED, and the suite fails."""
+    monkeypatch.setattr(bench, "end_stage", lambda token, grace_s=0: {"outlived_stage": [4242],
+                                                                      "still_running": [4242], "waited_s": 0})
+    monkeypatch.setattr(bench, "stage_processes", lambda token=None: [4242])
+    st = bench.Stage("khz", warm={"ok": True, "seconds": 1.0})
+    assert st.failed and "4242" in st.failed
+    r = bench.bench_script("khz", True, stage=st)
+    assert r == {"not_measured": st.failed}
+    cold = bench.Stage("live", warm={"ok": False, "error": "boom"})
+    assert "4242" in cold.failed or "boom" in cold.failed
+    doc = {"date": "d", "machine": "m", "cores": 2, "python": "3", "numpy": "n", "numba": "n", "filterpy": "f",
+           "quick": True, "step": [], "reproduce": {"not_measured": st.failed}, "live": {"skipped": "--no-live"},
+           "khz": r, "sessions": {"skipped": "--no-live"},
+           "stages": {"step": {**st.done(), "not_measured": st.failed}, "reproduce": st.record, "khz": st.record}}
+    text = bench.format_report(doc)
+    assert text.count("NOT MEASURED") >= 3 and "load" in text
+    assert not bench.ok(doc)
