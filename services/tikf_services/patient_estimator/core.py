@@ -294,6 +294,8 @@ class EstimatorCore:
         arr = self.arrivals
         if self.live is not None:  # every estimator in one compiled call
             age = self.live.advance(k, arr)
+            if self.given:
+                self.fed = arr.added()
             arr.clear()
             return self.live.outs, self.pose.out if self.pose is not None else None, age, time.thread_time_ns() - t
         outs, age = [], 0

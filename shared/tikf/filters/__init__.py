@@ -125,7 +125,7 @@ class Arrivals:
 
     def added(self) -> list[tuple]:
         """The rows added since the last :meth:`clear`, in order: (kind, step, echo, *values) each (a new list)."""
-        return list(self._added)
+        return [(kind, step, echo, *row) for kind, step, echo, row in self._added]
 
     def clear(self) -> None:
         self._added.clear()
