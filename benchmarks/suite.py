@@ -397,7 +397,8 @@ def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers:
 # The pipeline benchmarks start a router and the services as processes and print one JSON document each.
 LIVE = {
     "live": ("live.py", ["--duration-s", "60"], ["--duration-s", "5"], 60.0),
-    "khz": ("khz.py", ["--duration-s", "60"], ["--duration-s", "5"], 90.0),
+    # (khz.py identifies its 1 kHz model first, not timed: 1.5–4 min on the shared 2-core machine)
+    "khz": ("khz.py", ["--duration-s", "60"], ["--duration-s", "5"], 400.0),
     "sessions": ("sessions.py", ["--counts", "50,100,200,300,400", "--seconds", "20"],
                  ["--counts", "10,50", "--seconds", "3"], 200.0),
 }
