@@ -660,7 +660,7 @@ class LiveTick:
     before (``filter.out``, ``baselines.zoh``/``dr``, ``pose.out``; ``outs`` lists the first three per instrument).
     ``capacity``: rows a tick's scratch holds; a tick with more lays everything out again with room for them."""
 
-    def __init__(self, pairs: list, pose: PoseEstimator | None = None, capacity: int = 64):
+    def __init__(self, pairs: list, pose: PoseEstimator | None = None, capacity: int = 16):
         from tikf.filters import fused as FU
 
         self.pairs, self.pose = list(pairs), pose
