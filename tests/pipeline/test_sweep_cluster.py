@@ -116,7 +116,9 @@ def test_results_on_a_cluster_give_the_same_runs(tmp_path):
     for profile in ("paper", "two-way"):
         a, b = (json.loads(Path(tmp_path, w, "Synthetic", f"{profile}-table1-wan", "reproduce.json").read_text())
                 for w in ("local", "cluster"))
-        for d in (a, b):
+        for d in (a, b):  # every number but the timings
             d.pop("seconds")
             d["figure"] = d["figure_conditions"] = None
+            for e in d["estimators"].values():
+                e.pop("seconds"), e.pop("us_per_tick")
         assert a == b
