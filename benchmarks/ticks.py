@@ -119,7 +119,7 @@ def one_pass(model, cfg, control, ticks, Counters, parts: bool = False, cg=None)
             t = clock()
             arr.pack()
             t1 = clock()
-            live._kernel(live.F, live.I, k, arr.buf, arr.n)
+            live.advance(k, arr)  # (packed already: what is left is the call, and room made for a burst)
             t2 = clock()
             part[k] = t1 - t, t2 - t1
             arr.clear()
