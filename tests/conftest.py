@@ -6,6 +6,15 @@ import pytest
 from support import JIGSAWS
 
 
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist (``-n 2 --dist loadgroup``): every pipeline test on one worker, one after the other (they
+    start real processes and measure their timing), and each unit-test module whole on either worker (its
+    module-scoped fixtures computed once)."""
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        item.add_marker(pytest.mark.xdist_group("pipeline" if path.startswith("tests/pipeline/") else path))
+
+
 @pytest.fixture(scope="session")
 def jigsaws_dir():
     """The real JIGSAWS root (TIKF_JIGSAWS or ../shared/jigsaws); the test is skipped, saying so, without it."""
