@@ -361,7 +361,7 @@ def bench_reproduce(data: Path | None, seeds: int, quick: bool = False, workers:
         e1 = evaluate(get, few, conds, n_seeds=par_seeds, workers=1)
         en = evaluate(get, few, conds, n_seeds=par_seeds, workers=workers)
         pairs.append((e1.seconds, en.seconds))
-        identical &= [vars(r) for r in e1.runs] == [vars(r) for r in en.runs]
+        identical &= e1.runs == en.runs  # every figure of every run (RunResult leaves its timings out)
     return {
         "data": source, "bad_files_skipped": bad_files, "trials": len(trials), "conditions": len(conds),
         "seeds": seeds, "base_seed": base_seed, "runs": len(ev.runs), "filter_steps_per_filter": steps,

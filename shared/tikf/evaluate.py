@@ -68,7 +68,8 @@ class RunResult:
     forward_loss: float
     mean_age_steps: float
     replayed_steps: int
-    seconds: dict = field(default_factory=dict)  # per estimator, the wall time of its estimates of this run
+    # per estimator, the wall time of its estimates of this run (a measurement, not a result: not compared)
+    seconds: dict = field(default_factory=dict, compare=False)
     ticks: int = 0
 
     @property
