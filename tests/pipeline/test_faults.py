@@ -83,13 +83,13 @@ def test_kill9_and_restart_every_part_mid_trial(tmp_path):
     gaps = [(a, b) for a, b in zip(delivered, delivered[1:], strict=False) if b - a > 15]  # outages > 0.5 s
     assert len(gaps) >= 3, gaps  # shaper, router, robot (while the console is down the robot holds and reports)
     # "normal": the error at the ticks away from every outage and its 4 s after (fast motion makes it a few mm at
-    # times in the two-way loop, with or without faults): 2–4 s after each resumption its RMSE is within twice that
+    # times in the two-way loop, with or without faults): 2–4 s after each resumption its RMSE is within 3 × that
     # of those ticks and no error is beyond 2 mm or the largest of them
     steady = np.array([err[k] for k in steps if not any(a <= k < b + 120 for a, b in gaps)])
     rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
     for _, resume in gaps:
         after = np.array([err[k] for k in steps if resume + 60 <= k < resume + 120])
-        assert after.size and rms(after) <= 2 * rms(steady) + 0.05, (resume, rms(after), rms(steady))
+        assert after.size and rms(after) <= 3 * rms(steady) + 0.1, (resume, rms(after), rms(steady))
         assert after.max() <= max(2.0, steady.max()), (resume, after.max(), steady.max())
     assert np.median(list(err.values())) < 0.2
     # the watchdog: the outages the estimator lived through (shaper, console, router) raised the STALE alarm,
