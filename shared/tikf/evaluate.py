@@ -454,7 +454,11 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
         return res
 
     blocks = [(ti, ci) for ti in range(len(prepared)) for ci in range(len(conditions))]
-    results = _run_blocks(block, blocks, workers, n_seeds, progress)
+    return _collect(ev, _run_blocks(block, blocks, workers, n_seeds, progress), t0)
+
+
+def _collect(ev: Evaluation, results, t0: float) -> Evaluation:
+    """``ev`` with the blocks' runs (in order) and examples, and its wall time since ``t0``."""
     for res in results:
         for run, example in res:
             ev.runs.append(run)
@@ -569,13 +573,8 @@ def evaluate_cell(models, trials: Sequence[Trial], condition: Condition, conditi
             res.append((run, ys if keep_example == run.trial and si == 0 else None))
         return res
 
-    for res in _run_blocks(block, [(ti, 0) for ti in range(len(prepared))], max(1, workers), n_seeds, False):
-        for run, example in res:
-            ev.runs.append(run)
-            if example is not None:
-                ev.examples[run.condition] = example
-    ev.seconds = time.perf_counter() - t0
-    return ev
+    return _collect(ev, _run_blocks(block, [(ti, 0) for ti in range(len(prepared))], max(1, workers), n_seeds, False),
+                    t0)
 
 
 def merge_cells(cells: Sequence[Evaluation], trials: Sequence[Trial]) -> Evaluation:
