@@ -229,8 +229,9 @@ def test_shaper_queue_is_bounded_under_a_flood():
         flood = [sh.sample(k) for k in range(1, 20_001)]
         for b in flood:
             sh.pub.put(b)
-        # every sample (the probes, which came first, may be counted as stale or received) is counted once
-        counted = ("received_psm", "dropped_overflow", "rejected_stale")
+        # every sample is counted once: the probes, which came first, may be counted as received, stale, or as
+        # skipped when one arrived before the shaper had taken the trial's start (a CI run: one such probe)
+        counted = ("received_psm", "dropped_overflow", "rejected_stale", "skipped_no_trial_psm")
         got = lambda: sum(sh.stats.get(c, 0) for c in counted)  # noqa: E731
         sh.wait_for(lambda: got() >= len(flood) + sh.probes, 15)
         assert sh.stats.get("dropped_overflow", 0) > 0, f"no overflow counted: {sh.stats}"
