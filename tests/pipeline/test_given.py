@@ -45,7 +45,8 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
     learned predictor's received estimates equal, to 1e-9, their offline per-tick path fed the arrivals the live
     ones recorded, and their live RMSE is within 25 % of offline's on the same draws; the failing one's 10 ticks come
     STALE | FAILED, counted and alarmed in the report; the built-in estimator still agrees with offline and no
-    sample is unaccounted."""
+    sample is unaccounted; the session's recording holds estimate/given, and its report scores every given
+    estimator exactly as the live monitor did."""
     bad = tmp_path / "bad.py"
     bad.write_text(textwrap.dedent(BAD))
     from tikf.data.synthetic import generate_dataset
@@ -58,7 +59,7 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
                                 max_rows=20_000).to_json())
     port, out = free_port(), tmp_path / "demo"
     demo = subprocess.Popen([*TIKF, "demo", "--insecure", "--json", "--listen", f"127.0.0.1:{port}", "--duration-s",
-                             "8", "--out", str(out), "--estimator", EXAMPLE, "--estimator", f"{bad}:Bad",
+                             "8", "--out", str(out), "--record", str(tmp_path / "d.mcap"), "--estimator", EXAMPLE, "--estimator", f"{bad}:Bad",
                              "--learned", str(lf),
                              "--agree-rel", "10", "--agree-deg", "10"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -111,6 +112,13 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
     counters = doc["live"]["services"]["patient-estimator"]["counters"]
     assert counters["given_failed_bad"] == 10 and counters.get("given_failed_cv", 0) == 0
     assert "**ALARM**" in (out / "report.md").read_text()
+
+    from tikf_services.monitor.recorder import report_from_recording
+
+    replayed = report_from_recording(tmp_path / "d.mcap")["given"]
+    assert sorted(replayed) == ["bad", "cv", "learned"]
+    for name, g in replayed.items():
+        assert g == doc["given"][name]["live"], name
 
 
 def test_demo_refuses_an_estimator_it_cannot_import_in_one_line():

@@ -62,3 +62,27 @@ def test_failed_ticks_raise_the_alarm_in_the_snapshot_and_the_report():
     rep = core.report()
     assert rep["given"]["mine"]["ticks"] == 50 and rep["samples"]["rejected"].get("estimate/given:duplicate") == 1
     assert "### mine: **ALARM** — 50 ticks (50 scored), failed 3" in _markdown(rep)
+
+
+def test_metrics_carry_each_given_estimators_counts_and_alarm():
+    """/metrics has, per given estimator (label ``estimator``), its estimates, failed, no-estimate, over-budget and
+    STALE counters and its alarm, with the snapshot's values; promtool accepts the page where it is installed."""
+    import threading
+
+    from prometheus_client import CollectorRegistry, generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from procs import PROMTOOL, check_metrics
+    from tikf_services.monitor.metrics import Collector
+
+    registry = CollectorRegistry()
+    registry.register(Collector(_core(flags=lambda k: wire.STALE | wire.FAILED if k < 4 else 0), threading.Lock(), S))
+    text = generate_latest(registry).decode()
+    got = {(s.name, s.labels.get("estimator")): s.value for f in text_string_to_metric_families(text)
+           for s in f.samples if s.name.startswith("tikf_given_")}
+    assert got == {("tikf_given_estimates_total", "mine"): 50.0, ("tikf_given_failed_ticks_total", "mine"): 4.0,
+                   ("tikf_given_no_estimate_ticks_total", "mine"): 0.0,
+                   ("tikf_given_over_budget_ticks_total", "mine"): 0.0,
+                   ("tikf_given_stale_estimates_total", "mine"): 4.0, ("tikf_given_alarm", "mine"): 1.0}
+    if PROMTOOL is not None:
+        check_metrics(text)

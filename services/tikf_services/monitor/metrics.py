@@ -108,7 +108,31 @@ class Collector:
         out.append(window)
         out += self._accuracy(snap, lab, values)
         out += self._histograms(lab, values)
+        out += self._given(snap, lab, values)
         return out
+
+    # (family, help, key in the snapshot's given.<estimator>)
+    GIVEN = (("tikf_given_estimates_total", "a given estimator's (estimate/given) estimates received this trial",
+              "ticks"),
+             ("tikf_given_failed_ticks_total", "a given estimator's ticks that failed (raised, a wrong shape, NaN)",
+              "failed"),
+             ("tikf_given_no_estimate_ticks_total", "a given estimator's ticks without an estimate", "no_estimate"),
+             ("tikf_given_over_budget_ticks_total", "a given estimator's ticks whose compute overran its budget",
+              "over_budget"),
+             ("tikf_given_stale_estimates_total", "a given estimator's estimates flagged STALE", "stale"))
+
+    def _given(self, snap: dict, lab: list[str], values: list[str]) -> list:
+        """Per given estimator (label ``estimator``) its counts and its alarm (failed or over budget at least once)
+        this trial; their accuracy is in the report (scored at its end)."""
+        labels = [*lab, "estimator"]
+        fams = [CounterMetricFamily(name, help_, labels=labels) for name, help_, _ in self.GIVEN]
+        alarm = GaugeMetricFamily("tikf_given_alarm", "1 once a given estimator failed or overran its budget this "
+                                  "trial", labels=labels)
+        for name, g in snap["given"].items():
+            for fam, (*_, key) in zip(fams, self.GIVEN, strict=True):
+                fam.add_metric([*values, name], float(g[key]))
+            alarm.add_metric([*values, name], 1.0 if g["alarm"] else 0.0)
+        return [*fams, alarm]
 
     # (family, help, component, key in the snapshot's instruments.<side>.<component>.<estimate>, scale to base units)
     GAUGES = (("tikf_fit_ratio", "fit of the position estimate over the trial so far (1: perfect)", "position",

@@ -28,9 +28,6 @@ log = logging.getLogger("tikf.recorder")
 
 REORDER_WINDOW_NS = 1_000_000_000  # messages are written in receive order, give or take threads: 1 s is plenty
 MAX_TRIAL_SHIFTS = 1024  # a replay remembers the start-time shift of this many trials (the newest)
-_STREAMS = {wire.PSM_RAW: wire.PsmSample, wire.PSM_NET: wire.PsmSample, wire.TRUTH: wire.Truth,
-            wire.ESTIMATE: wire.Estimate,
-            wire.CONTROL: wire.TrialControl, wire.SHAPER_SET: wire.ShaperSet}
 
 
 def split_key(key: str) -> tuple[str, str] | None:
@@ -42,14 +39,11 @@ def split_key(key: str) -> tuple[str, str] | None:
 
 
 def model_for(stream: str):
-    """The wire model of a stream (``psm/raw``, ``mtm/net``, ``stats/<service>``, …), or None."""
-    if stream in _STREAMS:
-        return _STREAMS[stream]
-    if stream.startswith("mtm/") and stream.count("/") == 1:
-        return wire.MtmSample
-    if stream.startswith(f"{wire.STATS}/"):
-        return wire.ServiceStats
-    return None
+    """The wire model of a stream (``psm/raw``, ``mtm/net``, ``estimate/given``, ``stats/<service>``, …), or None."""
+    try:
+        return wire.message_of(stream)
+    except KeyError:
+        return None
 
 
 @cache
@@ -237,6 +231,8 @@ def _feed(core, stream: str, msg, recv_ns: int) -> None:
         core.on_net_mtm(msg, recv_ns)
     elif stream == wire.ESTIMATE:
         core.on_estimate(msg, recv_ns)
+    elif stream == wire.GIVEN_ESTIMATE:
+        core.on_given(msg, recv_ns)
     elif stream == wire.CONTROL:
         core.on_control(msg, recv_ns)
     elif stream.startswith(f"{wire.STATS}/"):
