@@ -59,7 +59,8 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
                                 max_rows=20_000).to_json())
     port, out = free_port(), tmp_path / "demo"
     demo = subprocess.Popen([*TIKF, "demo", "--insecure", "--json", "--listen", f"127.0.0.1:{port}", "--duration-s",
-                             "8", "--out", str(out), "--record", str(tmp_path / "d.mcap"), "--estimator", EXAMPLE, "--estimator", f"{bad}:Bad",
+                             "8", "--out", str(out), "--record", str(tmp_path / "d.mcap"), "--estimator", EXAMPLE,
+                             "--estimator", f"{bad}:Bad",
                              "--learned", str(lf),
                              "--agree-rel", "10", "--agree-deg", "10"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

@@ -69,10 +69,10 @@ def test_metrics_carry_each_given_estimators_counts_and_alarm():
     STALE counters and its alarm, with the snapshot's values; promtool accepts the page where it is installed."""
     import threading
 
+    from procs import PROMTOOL, check_metrics
     from prometheus_client import CollectorRegistry, generate_latest
     from prometheus_client.parser import text_string_to_metric_families
 
-    from procs import PROMTOOL, check_metrics
     from tikf_services.monitor.metrics import Collector
 
     registry = CollectorRegistry()
