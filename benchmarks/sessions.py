@@ -9,7 +9,10 @@ each session on its own phase (sample k of session i at its start + k periods, t
 period), sent in 1 ms groups. Measured from every session's estimates: tick lateness p50/p99, estimates per
 session and second, the estimator's resident memory (per session: the slope over N) and the CPU share of the
 estimator, the router and the load generator. Run as root, the estimator's loop runs under SCHED_FIFO
-(--rt-priority 10). Target: p99 lateness under 5 ms.
+(--rt-priority 10). As in ``live.py`` (``--pin``, default with ≥ 2 CPUs) the estimator runs on a CPU of its own and
+the router and the load generator — the consoles and the robots of other hosts — on the rest, so that what is
+measured is what one estimator process serves, not how the three share the machine. Target: p99 lateness under
+5 ms.
 """
 
 from __future__ import annotations
@@ -144,8 +147,22 @@ def wait_lanes(s, n: int, timeout_s: float = 60) -> None:
         time.sleep(0.2)
 
 
-def one(n: int, seconds: float, estimator: list[str] | None = None) -> dict:
-    """Measure one count: a router, one estimator serving ``n`` sessions, the load for ``seconds``."""
+def pin_process(cpus: list[int]) -> set[int]:
+    """Every thread of this process on ``cpus`` (empty: left alone); the CPUs it had before."""
+    before = os.sched_getaffinity(0)
+    if cpus:
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except OSError:  # a thread that has just ended
+                pass
+    return before
+
+
+def one(n: int, seconds: float, estimator: list[str] | None = None, own: list[int] | None = None,
+        rest: list[int] | None = None) -> dict:
+    """Measure one count: a router, one estimator serving ``n`` sessions, the load for ``seconds``; the estimator
+    on CPUs ``own``, the router and this process on ``rest`` (None: anywhere)."""
     from tikf_services.config import ServiceConfig
     from tikf_services.launch import Children, free_port
     from tikf_services.patient_estimator import EstimatorConfig
@@ -156,11 +173,14 @@ def one(n: int, seconds: float, estimator: list[str] | None = None) -> dict:
     names = [f"s{i}" for i in range(n)]
     kids = Children()
     s = sub = None
+    before = None
     try:
-        router = kids.start("router", "router", RouterConfig(listen=[ep]))
+        router = kids.start("router", "router", RouterConfig(listen=[ep], cpus=rest or []))
         time.sleep(1.0)
-        cfg = EstimatorConfig(connect=[ep], rt_priority=RT_PRIORITY, sessions=names, estimator=list(estimator or []))
+        cfg = EstimatorConfig(connect=[ep], rt_priority=RT_PRIORITY, sessions=names, estimator=list(estimator or []),
+                              cpus=own or [])
         est = kids.start("estimator", "patient-estimator", cfg)
+        before = pin_process(rest or [])  # this process (the load) too, once its children have their own
         s = open_session(ServiceConfig(connect=[ep], connect_timeout_s=20))
         load = Load(s, names, seconds)
         got = Estimates(load.n_steps)
@@ -182,13 +202,15 @@ def one(n: int, seconds: float, estimator: list[str] | None = None) -> dict:
         if s is not None:
             s.close()
         kids.stop_all(5.0)
+        if before is not None:
+            pin_process(sorted(before))
     lat = np.asarray(got.late, dtype=float) / 1e6
     per = np.array([got.counts.get(nm, 0) for nm in names]) / seconds
     return {"sessions": n, "estimates": int(lat.size),
             "late_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "late_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
             "estimates_per_session_s_min": float(per.min()), "estimator_rss_mb": rss1, "estimator_rss_mb_start": rss0,
-            "cpu_percent": cpu}
+            "cpu_percent": cpu, "cpus": {"patient-estimator": own or "any", "others": rest or "any"}}
 
 
 def main(argv=None) -> int:
@@ -197,9 +219,16 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--estimator", action="append", default=[], metavar="MODULE:CLASS",
                    help="also run this given estimator in every session (tikf.estimators; repeatable)")
+    p.add_argument("--pin", action=argparse.BooleanOptionalAction, default=None, help="the estimator on a CPU of "
+                   "its own, the router and the load generator on the rest (default: with 2 or more CPUs)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    rows = [one(int(c), a.seconds, a.estimator) for c in a.counts.split(",")]
+    cpus = sorted(os.sched_getaffinity(0))
+    pin = a.pin if a.pin is not None else len(cpus) >= 2
+    if pin and len(cpus) < 2:
+        p.error(f"--pin needs 2 CPUs or more; this process may use {len(cpus)}")
+    own, rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
+    rows = [one(int(c), a.seconds, a.estimator, own, rest) for c in a.counts.split(",")]
     ok = [r["sessions"] for r in rows if r["late_p99_ms"] is not None and r["late_p99_ms"] < 5.0
           and r["estimates_per_session_s_min"] > 0.9 * RATE]
     if len(rows) >= 2:
@@ -207,12 +236,13 @@ def main(argv=None) -> int:
     else:
         slope = None
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rate_hz": RATE, "seconds": a.seconds,
-           "estimators": a.estimator,
+           "estimators": a.estimator, "cpus": {"patient-estimator": own or "any", "others": rest or "any"},
            "rows": rows, "largest_ok": max(ok) if ok else 0, "memory_per_session_mb": slope}
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
-    print(f"sessions served by one patient-estimator at {RATE:g} Hz, {a.seconds:g} s each — {res['date']}")
+    print(f"sessions served by one patient-estimator at {RATE:g} Hz, {a.seconds:g} s each — {res['date']}; CPUs: "
+          f"estimator {res['cpus']['patient-estimator']}, router and load {res['cpus']['others']}")
     print(f"{'sessions':>8} {'late p50 ms':>12} {'late p99 ms':>12} {'min est/s':>10} {'RSS MB':>8} "
           f"{'CPU % est/router/load':>22}")
     for r in rows:
