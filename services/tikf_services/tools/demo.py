@@ -131,14 +131,15 @@ def realized_of(path: Path, n: int) -> dict | None:
 
 
 def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float,
-            latency_ms: tuple[float, float] = (0.0, 0.0), realized: dict | None = None) -> dict:
+            latency_ms: tuple[float, float] = (0.0, 0.0), realized: dict | None = None, given: bool = True) -> dict:
     """The offline evaluation of the same trial, condition, seeds, tick phases and instruments as the live
     children's: each link drawn from the same seed as the live shaper's, its packets delayed by the transport
     latency the live run measured too (``latency_ms``) — or, given ``realized`` (:func:`realized_of`), both links
     as the live run realized them (the robot's commands in force, the feedback's arrivals: the hops' and the host's
     latency tails included, which move a packet across a tick), which replays the live run offline:
     the leading instrument's position figures by estimate (``fit_percent``, ``rmse_mm``, …) and
-    ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`)."""
+    ``instruments.<side>.{position,orientation,jaw}.<estimate>`` (:meth:`tikf.evaluate.Evaluation.summary`);
+    ``given``: the given estimators (``--estimator``, ``--learned``) beside the built-ins."""
     from tikf.evaluate import evaluate
     from tikf.network import Condition
 
@@ -150,7 +151,7 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
     from tikf_services.patient_estimator.core import given_specs
 
     rz = realized or {}
-    specs, errors = given_specs(cfg.estimator, cfg.learned), {}
+    specs, errors = given_specs(cfg.estimator, cfg.learned) if given else [], {}
     while True:  # a given estimator that fails offline is left out of it, its error kept (live, it is counted)
         try:
             ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
@@ -373,8 +374,9 @@ class Demo:
         cfg, trial = self.cfg, self.trial
         report = json.loads(self.report_path.read_text())
         lat = transport_ms(report)
-        drawn = offline(cfg, trial, self.model, *self.phases, latency_ms=lat)
         rz = realized_of(self.report_path.parent / "in-force.json", len(trial))
+        # the given estimators offline once: on the replay when there is one (the draws' figures are informative)
+        drawn = offline(cfg, trial, self.model, *self.phases, latency_ms=lat, given=not rz)
         off = offline(cfg, trial, self.model, *self.phases, latency_ms=lat, realized=rz) if rz else drawn
         given = given_results(cfg, self.model, report, off, self.out / "given")
         return {"tikf_demo": 1, "endpoint": self.endpoint, "session": cfg.session, "secure": cfg.secure,
