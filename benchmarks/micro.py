@@ -77,29 +77,15 @@ def tick_us(n: int = 3000) -> float:
     from tikf.data.source import select_trial
     from tikf.model import load_full
     from tikf_services import wire
-    from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane
-    from tikf_services.runtime import Counters
+    from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane, LocalService
 
     class Pub:
         def put(self, b):
             pass
 
-    class Svc:
-        def __init__(self):
-            self.counters, self.gauges = Counters(), {}
-
-        def maybe_publish_stats(self, force=False):
-            pass
-
-        def stats_due(self):
-            return False
-
-        def begin_trial(self, *a):
-            pass
-
     trial = select_trial(duration_s=n / 30 + 5)
     kin, now = trial.kin, time.time_ns()
-    cfg, svc = EstimatorConfig(session="s"), Svc()
+    cfg, svc = EstimatorConfig(session="s"), LocalService()
     core = EstimatorCore(cfg, load_full(None), svc.counters)  # both instruments, position, orientation, jaw
     lane = Lane(cfg, svc, core, Pub())
     core.on_control(wire.TrialControl(session="s", event="start", trial=trial.name, rate_hz=30.0, n_samples=len(kin),

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import textwrap
 import threading
 
 from procs import wait_listening
@@ -19,24 +18,7 @@ from tikf_services.launch import TIKF, free_port
 from tikf_services.patient_estimator.given import replay_record
 
 EXAMPLE = "examples/estimators/cv_filterpy.py:ConstantVelocity"
-BAD = """
-class Bad:
-    name = "bad"
-
-    def start(self, trial, model):
-        self.sides = trial.sides
-
-    def on_command(self, seq, row):
-        pass
-
-    def on_sample(self, sample):
-        pass
-
-    def tick(self, k):
-        if 10 <= k < 20:
-            raise RuntimeError("diverged")
-        return {s: {"now": [0.1, 0.2, 0.3]} for s in self.sides}
-"""
+BAD = f"{ROOT / 'tests' / 'bad_estimator.py'}:Bad"  # raises on ticks 10–19
 
 
 def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_counted(tmp_path):
@@ -47,8 +29,6 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
     STALE | FAILED, counted and alarmed in the report; the built-in estimator still agrees with offline and no
     sample is unaccounted; the session's recording holds estimate/given, and its report scores every given
     estimator exactly as the live monitor did."""
-    bad = tmp_path / "bad.py"
-    bad.write_text(textwrap.dedent(BAD))
     from tikf.data.synthetic import generate_dataset
     from tikf.estimators import learned
     from tikf.network import Condition
@@ -60,7 +40,7 @@ def test_demo_given_estimators_live_equal_offline_per_tick_and_a_failing_one_is_
     port, out = free_port(), tmp_path / "demo"
     demo = subprocess.Popen([*TIKF, "demo", "--insecure", "--json", "--listen", f"127.0.0.1:{port}", "--duration-s",
                              "8", "--out", str(out), "--record", str(tmp_path / "d.mcap"), "--estimator", EXAMPLE,
-                             "--estimator", f"{bad}:Bad",
+                             "--estimator", BAD,
                              "--learned", str(lf),
                              "--agree-rel", "10", "--agree-deg", "10"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

@@ -19,27 +19,10 @@ from tikf.loop import simulate
 from tikf.model import Model, load_full, output_column
 from tikf.network import Condition
 from tikf_services import wire
-from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane
+from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane, LocalService
 from tikf_services.patient_estimator.core import FIELDS
-from tikf_services.runtime import Counters
 
 TOL = 1e-12
-
-
-class _Svc:
-    """The part of a Service a Lane uses."""
-
-    def __init__(self):
-        self.counters, self.gauges = Counters(), {}
-
-    def maybe_publish_stats(self, force=False):
-        pass
-
-    def stats_due(self):
-        return True
-
-    def begin_trial(self, *a):
-        self.counters.new_trial()
 
 
 class _Pub:
@@ -58,9 +41,9 @@ def _control(trial, arm="both", start_in_s=5.0, **kw) -> wire.TrialControl:
                              **kw)
 
 
-def _lane(model: Model | None = None, **cfg) -> tuple[Lane, _Svc, _Pub]:
+def _lane(model: Model | None = None, **cfg) -> tuple[Lane, LocalService, _Pub]:
     cfg = EstimatorConfig(session="s", **cfg)
-    svc, pub = _Svc(), _Pub()
+    svc, pub = LocalService(stats_due=True), _Pub()
     core = EstimatorCore(cfg, model or load_full(None), svc.counters)
     return Lane(cfg, svc, core, pub), svc, pub
 

@@ -5,11 +5,11 @@ budget is counted and flagged while every tick of it and of the built-in estimat
 from __future__ import annotations
 
 import json
-import textwrap
 
 import msgpack
 import numpy as np
 import pytest
+from support import ROOT
 
 from tikf.data.source import select_trial
 from tikf.estimators import load, offline_run, run_per_tick
@@ -17,24 +17,9 @@ from tikf.loop import simulate
 from tikf.model import load_full
 from tikf.network import Condition
 from tikf_services import wire
-from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane
-from tikf_services.runtime import Counters
+from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane, LocalService
 
 EXAMPLE = "examples/estimators/cv_filterpy.py:ConstantVelocity"
-
-
-class _Svc:
-    def __init__(self):
-        self.counters, self.gauges = Counters(), {}
-
-    def maybe_publish_stats(self, force=False):
-        pass
-
-    def stats_due(self):
-        return False
-
-    def begin_trial(self, *a):
-        self.counters.new_trial()
 
 
 def _control(trial) -> wire.TrialControl:
@@ -50,7 +35,7 @@ def _live(specs, trial, run, **cfg):
     """A lane with the given estimators fed, tick by tick on a fake clock, master row k then the samples arriving at
     k (each the recording at its echo); (the decoded built-in estimates, the given ones by name, the counters)."""
     cfg = EstimatorConfig(session="s", **cfg)
-    svc = _Svc()
+    svc = LocalService()
     core = EstimatorCore(cfg, load_full(None), svc.counters, [load(s) for s in specs])
     lane = Lane(cfg, svc, core, pub=None, pub_given=None)
     core.on_control(_control(trial))
@@ -116,47 +101,16 @@ def test_live_given_estimates_equal_the_offline_per_tick_path(trial_run):
     assert counters.snapshot().get(f"given_failed_{spec.name}", 0) == 0
 
 
-BAD = """
-    import numpy as np
-
-    class Bad:
-        name = "bad"
-        mode = "raise"
-
-        def start(self, trial, model):
-            self.sides = trial.sides
-
-        def on_command(self, seq, row):
-            pass
-
-        def on_sample(self, sample):
-            pass
-
-        def tick(self, k):
-            if 10 <= k < 20:
-                if self.mode == "raise":
-                    raise RuntimeError("diverged")
-                if self.mode == "shape":
-                    return {s: {"now": [0.0, 0.0]} for s in self.sides}
-                if self.mode == "nan":
-                    return {s: {"now": [0.0, float("nan"), 0.0]} for s in self.sides}
-            if self.mode == "slow":
-                t = __import__("time").thread_time()
-                while __import__("time").thread_time() - t < 0.002:
-                    pass
-            return {s: {"now": [0.1, 0.2, 0.3], "var": [1e-6] * 3} for s in self.sides}
-"""
+BAD = str(ROOT / "tests" / "bad_estimator.py")  # its classes misbehave on ticks 10–19 (Slow: every tick)
 
 
-@pytest.mark.parametrize("mode", ["raise", "shape", "nan"])
-def test_a_failing_given_estimator_is_counted_and_its_ticks_published_stale(tmp_path, trial_run, mode):
+@pytest.mark.parametrize("cls", ["Bad", "BadShape", "BadNan"])
+def test_a_failing_given_estimator_is_counted_and_its_ticks_published_stale(trial_run, cls):
     """An estimator raising (or answering a wrong shape, or NaN) on ticks 10–19: those 10 ticks counted failed and
     published STALE | FAILED with the newest sample received and its last variance; every tick of it and of the
     built-in estimator published, the others as it answered."""
     trial, run = trial_run
-    f = tmp_path / "bad.py"
-    f.write_text(textwrap.dedent(BAD).replace('mode = "raise"', f'mode = "{mode}"'))
-    builtin, given, counters = _live([f"{f}:Bad"], trial, run, estimator_budget_ms=10_000)
+    builtin, given, counters = _live([f"{BAD}:{cls}"], trial, run, estimator_budget_ms=10_000)
     got = given["bad"]
     assert len(got) == len(builtin) == len(trial)
     assert counters["given_failed_bad"] == 10
@@ -172,13 +126,11 @@ def test_a_failing_given_estimator_is_counted_and_its_ticks_published_stale(tmp_
             assert g.flags == 0 and e.pos == [0.1, 0.2, 0.3]
 
 
-def test_a_given_estimator_over_its_budget_is_flagged_and_counted(tmp_path, trial_run):
+def test_a_given_estimator_over_its_budget_is_flagged_and_counted(trial_run):
     """An estimator that spends 2 ms of CPU per tick against a 1-ms budget: every tick published as it answered,
     flagged OVER_BUDGET, counted, with its compute (≥ 2 ms) in the message."""
     trial, run = trial_run
-    f = tmp_path / "slow.py"
-    f.write_text(textwrap.dedent(BAD).replace('mode = "raise"', 'mode = "slow"'))
-    _b, given, counters = _live([f"{f}:Bad"], trial, run, estimator_budget_ms=1.0)
+    _b, given, counters = _live([f"{BAD}:Slow"], trial, run, estimator_budget_ms=1.0)
     got = given["bad"]
     assert len(got) == len(trial) and all(g.flags == wire.OVER_BUDGET for g in got)
     assert all(g.compute_ns >= 2_000_000 for g in got)

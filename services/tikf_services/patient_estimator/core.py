@@ -352,6 +352,26 @@ def instrument_fields(ins: Instrument, p, r) -> dict:
             "dr_jaw": r[39] if jaw else None}
 
 
+class LocalService:
+    """The part of a :class:`~tikf_services.runtime.Service` a :class:`Lane` uses, without Zenoh: its counters and
+    gauges kept here, stats never published — for driving a Lane in-process (tests, benchmarks). ``stats_due``:
+    whether each tick computes the gauges a published stats message would carry."""
+
+    def __init__(self, stats_due: bool = False):
+        from tikf_services.runtime import Counters
+
+        self.counters, self.gauges, self._due = Counters(), {}, stats_due
+
+    def maybe_publish_stats(self, force: bool = False) -> None:
+        pass
+
+    def stats_due(self) -> bool:
+        return self._due
+
+    def begin_trial(self, *_trial) -> None:
+        self.counters.new_trial()
+
+
 class Lane:
     """One session served by the estimator: its core, its Service (stats, liveliness), its publisher and the
     schedule of its current trial (tick k at start + (k + phase)·dt estimates tick k)."""
