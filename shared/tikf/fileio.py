@@ -1,4 +1,4 @@
-"""Writing files so that a failure leaves nothing that looks complete.
+"""Writing files so that a failure leaves nothing that looks complete; reading a JSON object with one clear error.
 
 A file is written under a temporary name in its own folder (``.<name>.<random>.tmp``) and renamed into place
 (``os.replace``) once whole; on any failure the temporary is removed and an old file of that name is left as it
@@ -139,3 +139,20 @@ def repair_lines(path) -> int:
     with open(p, "r+b") as f:
         f.truncate(keep)
     return len(data) - keep
+
+
+def read_json_object(path, what: str, error: type[Exception]) -> dict:
+    """The JSON object in file ``path`` (a ``what``, e.g. ``model file``); ``error`` naming the path otherwise: no
+    such file, unreadable or not JSON, or JSON that is not an object."""
+    import json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{path}: not a readable JSON {what} ({e})") from None
+    if not isinstance(doc, dict):
+        raise error(f"{path}: a {what} holds a JSON object, found {type(doc).__name__}")
+    return doc

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serial
 
 from tikf.errors import ModelError
 from tikf.features import feature_width
-from tikf.fileio import write_text_atomic
+from tikf.fileio import read_json_object, write_text_atomic
 
 SCHEMA = "tikf.model/1"
 SCHEMA_V2 = "tikf.model/2"
@@ -112,14 +112,7 @@ class StateSpaceModel(BaseModel):
     @classmethod
     def load(cls, path: str | Path) -> StateSpaceModel:
         path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ModelError(f"{path}: no such model file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ModelError(f"{path}: not a readable JSON model file ({e})") from None
-        if not isinstance(doc, dict):
-            raise ModelError(f"{path}: a model file holds a JSON object, found {type(doc).__name__}")
+        doc = _read_doc(path)
         if doc.get("schema") == SCHEMA_V2:
             raise ModelError(f"{path}: a {SCHEMA_V2} file (instruments with orientation and jaw): read it with "
                              "tikf.model.load_model(path, arm) or Model.load(path)")
@@ -363,15 +356,7 @@ def _validated(cls, doc: dict, path):
 
 
 def _read_doc(path: Path) -> dict:
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: no such model file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelError(f"{path}: not a readable JSON model file ({e})") from None
-    if not isinstance(doc, dict):
-        raise ModelError(f"{path}: a model file holds a JSON object, found {type(doc).__name__}")
-    return doc
+    return read_json_object(path, "model file", ModelError)
 
 
 class Model(BaseModel):

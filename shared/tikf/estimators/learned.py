@@ -34,6 +34,7 @@ import numpy as np
 from tikf.data.columns import column_slice
 from tikf.errors import ModelError
 from tikf.estimators import OfflineRun, Sample, TrialInfo
+from tikf.fileio import read_json_object
 
 SCHEMA = "tikf.learned/1"
 LAGS = (0, 1, 2, 3, 4, 6, 8, 12)
@@ -121,15 +122,9 @@ def _ridge_of(doc, where: str) -> Ridge:
 def load(path: str | Path) -> LearnedFile:
     """A ``tikf.learned/1`` file, checked; ModelError naming the file and the first thing wrong."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: no such learned-predictor file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelError(f"{path}: not a readable JSON file ({e})") from None
-    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
-        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise ModelError(f"{path}: schema {got!r}, expected {SCHEMA!r} (made by `tikf learn`)")
+    doc = read_json_object(path, "learned-predictor file", ModelError)
+    if doc.get("schema") != SCHEMA:
+        raise ModelError(f"{path}: schema {doc.get('schema')!r}, expected {SCHEMA!r} (made by `tikf learn`)")
     if doc.get("lags") != list(LAGS) or doc.get("max_age") != MAX_AGE:
         raise ModelError(f"{path}: features (lags {doc.get('lags')}, max_age {doc.get('max_age')}) are not this "
                          f"version's ({list(LAGS)}, {MAX_AGE})")
