@@ -162,12 +162,17 @@ def parse(argv=None) -> argparse.Namespace:
     if a.duration_s <= 0 or a.rate_hz <= 0:
         p.error("--duration-s and --rate-hz must be positive")
     a.rt = a.rt_priority if a.rt_priority is not None else (20 if os.geteuid() == 0 else 0)
+    a.own, a.rest = cpu_split(a.pin, p)
+    return a
+
+
+def cpu_split(pin: bool | None, p: argparse.ArgumentParser) -> tuple[list[int], list[int]]:
+    """``--pin``'s CPUs: (the estimator's own, the rest), both empty when not pinning (None: pin with ≥ 2 CPUs)."""
     cpus = sorted(os.sched_getaffinity(0))
-    pin = a.pin if a.pin is not None else len(cpus) >= 2
+    pin = pin if pin is not None else len(cpus) >= 2
     if pin and len(cpus) < 2:
         p.error(f"--pin needs 2 CPUs or more; this process may use {len(cpus)}")
-    a.own, a.rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
-    return a
+    return (cpus[-1:], cpus[:-1]) if pin else ([], [])
 
 
 class Pipeline:

@@ -223,11 +223,9 @@ def main(argv=None) -> int:
                    "its own, the router and the load generator on the rest (default: with 2 or more CPUs)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    cpus = sorted(os.sched_getaffinity(0))
-    pin = a.pin if a.pin is not None else len(cpus) >= 2
-    if pin and len(cpus) < 2:
-        p.error(f"--pin needs 2 CPUs or more; this process may use {len(cpus)}")
-    own, rest = (cpus[-1:], cpus[:-1]) if pin else ([], [])
+    from live import cpu_split  # this folder's
+
+    own, rest = cpu_split(a.pin, p)
     rows = [one(int(c), a.seconds, a.estimator, own, rest) for c in a.counts.split(",")]
     ok = [r["sessions"] for r in rows if r["late_p99_ms"] is not None and r["late_p99_ms"] < 5.0
           and r["estimates_per_session_s_min"] > 0.9 * RATE]
