@@ -142,9 +142,9 @@ _WIRE = {"now": "pos", "commanded": "commanded_pos"}
 def _wire_fields(d: dict) -> dict:
     """An estimate's fields as GivenInstrumentEstimate's (lists and floats)."""
     out = {}
-    for f, v in d.items():
-        a = np.asarray(v, dtype=np.float64)
-        out[_WIRE.get(f, f)] = a.ravel().tolist() if a.ndim else float(a)
+    for f, v in d.items():  # the checked answer's float arrays (held ones too); anything else converted
+        a = v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64)
+        out[_WIRE.get(f, f)] = (a.tolist() if a.ndim == 1 else a.ravel().tolist()) if a.ndim else float(a)
     return out
 
 

@@ -314,9 +314,10 @@ def _fields(who: str, where: str, d: Mapping) -> dict[str, np.ndarray]:
         for f, a in res.items():
             if not np.all(np.isfinite(a)):
                 raise EstimatorError(f"estimator {who}: {where}: {f} is not finite ({a.tolist()})")
-    for f in _NONNEG.intersection(res):
-        if np.any(res[f] < 0):
-            raise EstimatorError(f"estimator {who}: {where}: {f} is negative ({res[f].tolist()})")
+    nonneg = [f for f in res if f in _NONNEG]
+    if nonneg and np.concatenate([res[f].ravel() for f in nonneg]).min() < 0:  # one look at every variance
+        f = next(f for f in nonneg if np.any(res[f] < 0))
+        raise EstimatorError(f"estimator {who}: {where}: {f} is negative ({res[f].tolist()})")
     for var, of in VARIANCE_OF.items():
         if var in res and of not in res:
             raise EstimatorError(f"estimator {who}: {where}: {var} without {of}")
