@@ -20,7 +20,9 @@ from tikf.filters import (
     LIVE,
     Arrays,
     Arrivals,
+    Baselines,
     Columns,
+    LiveTick,
     PoseArrays,
     PoseEstimator,
     run_loop,
@@ -91,8 +93,7 @@ class _Builtin:
         self.arr.add(PSM, int(sample.seq), sample.row, echo=int(sample.echo))
 
     def tick(self, k: int) -> dict:
-        pos = self._tick_positions(k)
-        r = self.pose.advance(k, self.arr) if self.pose is not None else None
+        pos, r = self._tick_all(k)
         self.arr.clear()
         out = {}
         for i, side in enumerate(self.sides):
@@ -103,6 +104,11 @@ class _Builtin:
                     d.update({f: np.array(v) for f, v in _pose_fields(which, prefix, r[i], rot, jaw).items()})
             out[side] = d
         return out
+
+    def _tick_all(self, k: int) -> tuple[dict, np.ndarray | None]:
+        """Tick k of the positions (per side its fields) and of the pose estimator (its outputs, or None)."""
+        pos = self._tick_positions(k)
+        return pos, self.pose.advance(k, self.arr) if self.pose is not None else None
 
     def _tick_positions(self, k: int) -> dict:
         raise NotImplementedError
@@ -186,12 +192,25 @@ class Tikf(_Filtered):
     live = "tikf"
     pose_estimates = ("now", "commanded")
 
-    def _tick_positions(self, k: int) -> dict:
-        out = {}
+    def _start_positions(self, trial: TrialInfo) -> None:
+        """The filters, and with them every instrument's baselines and the pose estimator in one compiled call per
+        tick (:class:`tikf.filters.LiveTick`), as the live estimator ticks them: the same numbers as the separate
+        calls, bit for bit."""
+        super()._start_positions(trial)
+        mrow, prow = (np.asarray(r, dtype=np.float64) for r in (trial.initial_mtm, trial.initial_psm))
+        pairs = []
         for side, f in self.filters.items():
-            o, _age = f.advance_loop(max(k, f.k), self.arr)
+            b = Baselines(self.model.instruments[side].position, history=self.H, columns=f.cols)
+            b.start(0, mrow[f.cols.in_cols], prow[f.cols.z_cols])
+            pairs.append((f, b))
+        self.live = LiveTick(pairs, self.pose)
+
+    def _tick_all(self, k: int) -> tuple[dict, np.ndarray | None]:
+        self.live.advance(k, self.arr)
+        out = {}
+        for side, (o, _zoh, _dr) in zip(self.filters, self.live.outs, strict=True):
             out[side] = {"now": o[0].copy(), "var": o[1].copy(), "commanded": o[2].copy(), "commanded_var": o[3].copy()}
-        return out
+        return out, self.pose.out if self.pose is not None else None
 
     def _positions(self, run, model, side) -> dict:
         t = _loop(run, model, side, "tikf")
