@@ -2,7 +2,9 @@
 
 - a Zenoh put through a local router, alone (200 µs apart) and in a burst (back to back);
 - one full garbage collection of what a service process holds after start (numba, scipy, Zenoh, pydantic);
-- one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate);
+- one estimator tick in a tight loop (decode two samples, arrays, the compiled tick, encode the estimate), alone and
+  with a given estimator of the built-in's cost beside it (``examples/estimators/tikf_again.py``: its per-tick path,
+  checks and estimate/given message); alone: ``python benchmarks/micro.py tick``;
 - how late a timed wait of 7 ms returns, 30 times a second (what the network-shaper's early wake learns);
 - after a killed router restarts, how soon two services' sessions deliver again (tikf's ``reconnect_max_ms``
   against Zenoh's default retry); alone: ``python benchmarks/micro.py reconnect``;
@@ -17,6 +19,8 @@ import sys
 import time
 
 PAYLOAD = b"x" * 200
+TIKF_AGAIN = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "examples/estimators/tikf_again.py") \
+    + ":TikfAgain"  # the built-in run again as a given estimator
 
 
 def put_costs(n: int = 3000) -> dict:
@@ -71,10 +75,12 @@ def gc_pause_ms() -> float:
     return (time.perf_counter() - t) * 1e3
 
 
-def tick_us(n: int = 3000) -> float:
+def tick_us(n: int = 3000, estimators: tuple[str, ...] = ()) -> float:
+    """Wall time per tick (µs) of the estimator's lane over ``n`` ticks, with the given ``estimators`` beside it."""
     import msgpack
 
     from tikf.data.source import select_trial
+    from tikf.estimators import load
     from tikf.model import load_full
     from tikf_services import wire
     from tikf_services.patient_estimator import EstimatorConfig, EstimatorCore, Lane, LocalService
@@ -86,8 +92,9 @@ def tick_us(n: int = 3000) -> float:
     trial = select_trial(duration_s=n / 30 + 5)
     kin, now = trial.kin, time.time_ns()
     cfg, svc = EstimatorConfig(session="s"), LocalService()
-    core = EstimatorCore(cfg, load_full(None), svc.counters)  # both instruments, position, orientation, jaw
-    lane = Lane(cfg, svc, core, Pub())
+    # both instruments, position, orientation, jaw
+    core = EstimatorCore(cfg, load_full(None), svc.counters, [load(e) for e in estimators])
+    lane = Lane(cfg, svc, core, Pub(), Pub())
     core.on_control(wire.TrialControl(session="s", event="start", trial=trial.name, rate_hz=30.0, n_samples=len(kin),
                                       start_time_ns=now, publish_time_ns=now, initial_mtm=kin[0, :38].tolist(),
                                       initial_psm=kin[0, 38:].tolist()))
@@ -207,6 +214,12 @@ def main() -> int:
     if sys.argv[1:] == ["foxglove"]:
         print(f"foxglove_view_tick_us {foxglove_tick_us():8.2f}")
         return 0
+    if sys.argv[1:] == ["tick"]:
+        tick_us(300)  # warm
+        for _ in range(3):
+            alone, given = tick_us(), tick_us(estimators=(TIKF_AGAIN,))
+            print(f"estimator_tick_us {alone:8.2f}   with tikf_again beside it {given:8.2f}")
+        return 0
     if sys.argv[1:] == ["reconnect"]:  # tikf's reconnect_max_ms default against Zenoh's own retry
         for label, ms in (("tikf (reconnect_max_ms 500)", 500.0), ("Zenoh default (1 s, doubling to 4 s)", None)):
             runs = [reconnect_s(ms) for _ in range(3)]
@@ -214,6 +227,7 @@ def main() -> int:
                   + ", ".join(f"{r:.2f}" for r in runs) + " s")
         return 0
     res = {**put_costs(), "full_gc_ms": gc_pause_ms(), "estimator_tick_us": tick_us(),
+           "estimator_tick_with_given_us": tick_us(estimators=(TIKF_AGAIN,)),
            "timer_wake_late_us": timer_late_us(), "foxglove_view_tick_us": foxglove_tick_us()}
     print(f"micro costs — {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     for k, v in res.items():
