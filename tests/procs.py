@@ -175,3 +175,25 @@ def check_metrics(text: str) -> None:
     for name, kind in types.items():
         assert kind != "counter" or name.endswith("_total"), name
         assert not re.search(r"(^|_)(ms|mm|counter|gauge)(_|$)", name), name
+
+
+def replay_fit(folder, trial, model, profile: str = "paper") -> float:
+    """tikf's position fit % of the offline replay of a live run through the links it realized — the monitor's
+    ``in-force.json`` in ``folder`` (the robot's command in force per tick, each feedback sample's arrival, when the
+    estimator ran each tick and the newest sample it held) — at the services' default condition,
+    seeds and tick phases: what the live estimator's figures equal whatever the host's own hops added."""
+    from pathlib import Path
+
+    from tikf.evaluate import evaluate
+    from tikf.network import Condition
+    from tikf_services.patient_estimator import EstimatorConfig
+    from tikf_services.patient_robot import RobotConfig
+    from tikf_services.tools.demo import realized_of
+
+    rz = realized_of(Path(folder) / "in-force.json", len(trial))
+    assert rz is not None, f"no plausible in-force.json in {folder}"
+    ev = evaluate(model, [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
+                  profile=profile, tick_phase=EstimatorConfig().tick_phase, robot_phase=RobotConfig().robot_phase,
+                  in_force=rz["in_force"], arrival_ns=rz["arrival_ns"],
+                  tick_ns=rz["tick_ns"], newest=rz["newest"])
+    return ev.runs[0].fit["tikf"]

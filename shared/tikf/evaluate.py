@@ -334,7 +334,8 @@ def _run(pr: _Prepared, cond: Condition, seeds: tuple[int, int], su: _Setup,
     sc, example = {}, {}
     for ins in pr.instruments:
         now = run.truth_now(ins.Z)
-        den_now = ins.den if su.profile == "paper" else np.linalg.norm(now - now.mean(axis=0), axis=0)
+        den_now = ins.den if su.profile == "paper" and su.in_force is None else \
+            np.linalg.norm(now - now.mean(axis=0), axis=0)
         sc[ins.side] = {"position": None}
         sc[ins.side]["position"], ys = _position_scores(ins, ests, now, den_now)
         if ins.R is not None:
@@ -410,7 +411,7 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
     :class:`tikf.model.Model` (position, orientation and jaw of each instrument) or a position model alone.
     ``arm``: ``left``, ``right``, or ``both``/None — every instrument the model has. ``latency_ms`` (backward,
     forward): a transport latency added to every packet's drawn delay (to match a live run's own hops). ``in_force``
-    (one trial, two-way): the commands in force per tick as a live robot executed them, replacing the forward draws
+    (one trial): the commands in force per tick as a live robot executed them, replacing the forward draws
     (:func:`tikf.loop.simulate`); ``arrival_ns`` likewise for the backward link (each sample's arrival, ns after the
     trial's start, −1 never), used at the first tick that ran after it (``tick_ns``: when each ran; ``newest``: the
     newest sample the estimator held at each tick; :func:`tikf.loop.realized_deliveries`).
@@ -434,8 +435,6 @@ def evaluate(models: Callable[[Trial], StateSpaceModel] | StateSpaceModel, trial
                 None if arrival_ns is None else np.asarray(arrival_ns, dtype=np.int64),
                 None if tick_ns is None else np.asarray(tick_ns, dtype=np.int64),
                 None if newest is None else np.asarray(newest, dtype=np.int64))
-    if in_force is not None and profile != "two-way":
-        raise ValueError("in_force replays a live robot: the two-way profile")
     if (in_force is not None or arrival_ns is not None) and len(trials) != 1:
         raise ValueError("in_force / arrival_ns replay one live run: one trial")
     ev = Evaluation(conditions, base_seed=base_seed, n_seeds=n_seeds, schedule=schedule, profile=profile,

@@ -120,10 +120,11 @@ def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], p
     ``condition``, or the forward one with ``forward`` when given; the ``paper`` profile keeps the forward link
     perfect). ``schedule`` ``paper`` replaces the backward packet draws by Algorithm 1's per-tick index draw.
     ``latency_ns`` (backward, forward): a transport latency added to every packet's drawn delay (the live pipeline's
-    own hops, when a live run is to be matched). ``in_force`` (two-way profile): the command in force at each tick as
-    a live robot executed it, in place of the forward link's draws (the forward link as it was realized, hops and
-    host included: how ``tikf demo`` replays its own run). ``arrival_ns``: likewise the backward link as realized,
-    each sample's arrival at the surgeon side in ns after the trial's start (−1: never), in place of its draws, used
+    own hops, when a live run is to be matched). ``in_force``: the command in force at each tick as a live robot
+    executed it, in place of the forward link's draws (the forward link as it was realized, hops and host included:
+    how ``tikf demo`` replays its own run; with the ``paper`` profile, its perfect link's own hops). ``arrival_ns``:
+    likewise the backward link as realized, each sample's arrival at the surgeon side in ns after the trial's start
+    (−1: never), in place of its draws, used
     at the first estimator tick that ran at or after it: ``tick_ns`` (when each tick ran, ns after the start; −1:
     on time, at (k + tick_phase)·dt), ``newest`` (the newest sample the estimator held at each tick) settling the
     rest (:func:`realized_deliveries`)."""
@@ -132,11 +133,11 @@ def simulate(N: int, dt_ns: int, condition: Condition, seeds: tuple[int, int], p
     if profile == "two-way":
         lost_f, delay_f = LinkModel(forward or condition, seeds[1]).packets(N)
         c = commands_in_force(delay_f + int(latency_ns[1]), lost_f, dt_ns, robot_phase)
-        if in_force is not None:
-            c = realized_in_force(in_force, N)
         f_lost = float(np.mean(lost_f[1:])) if N > 1 else 0.0
     else:
         c, f_lost = np.arange(N, dtype=np.int64), 0.0
+    if in_force is not None:  # a live robot's: with the paper profile, the hops of its perfect link included
+        c = realized_in_force(in_force, N)
     if arrival_ns is not None:
         a = np.asarray(arrival_ns, dtype=np.int64)
         if a.shape != (N,):

@@ -26,7 +26,7 @@ import time
 from collections import Counter
 
 import zenoh
-from procs import Pipeline
+from procs import Pipeline, replay_fit
 
 from tikf_services import wire
 
@@ -144,26 +144,13 @@ def _deltas(p: Pipeline, before: dict, timeout_s: float = 8.0) -> dict:
         time.sleep(0.2)
 
 
-def _offline_fit() -> float:
-    from tikf.data.source import select_trial
-    from tikf.evaluate import evaluate
-    from tikf.model import default_model
-    from tikf.network import Condition
-    from tikf_services.patient_estimator import EstimatorConfig
-    from tikf_services.patient_robot import RobotConfig
-
-    off = evaluate(default_model(), [select_trial(duration_s=TRIAL_S)], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)],
-                   n_seeds=1, base_seed=0, tick_phase=EstimatorConfig().tick_phase,
-                   robot_phase=RobotConfig().robot_phase)
-    return off.runs[0].fit["tikf"]
-
-
 def test_well_formed_forgeries_are_counted_by_their_receivers_and_change_nothing(tmp_path):
     """During a trial, well-formed forgeries of every message type (see the module's docstring): no service
     freezes (estimates keep coming at ~30 Hz, every heartbeat advances, none is stuck), the trial runs to its last
     sample (the forged end is refused), every forgery is counted by reason by each service that received it, the
     accounting shows them as excess and duplicates (nothing negative), and the accuracy is within 0.5 pp of the
-    offline evaluation of the same trial, seeds and tick phases."""
+    offline replay of the same trial, seeds and tick phases through the links the run realized (a CI run on a
+    saturated machine: transport p99 41 ms, 2.3 pp from the draws)."""
     p = Pipeline(tmp_path, SESSION)
     try:
         p.start("router", "router")
@@ -208,4 +195,8 @@ def test_well_formed_forgeries_are_counted_by_their_receivers_and_change_nothing
     fb, fw = report["accounting"], report["accounting"]["forward"]
     assert (fb["unaccounted"], fb["excess"], fb["duplicates"]) == (0, 3, 2), fb
     assert (fw["unaccounted"], fw["excess"], fw["duplicates"]) == (0, 1, 2), fw
-    assert abs(report["accuracy"]["fit_percent"] - _offline_fit()) <= 0.5
+    from tikf.data.source import select_trial
+    from tikf.model import default_model
+
+    replay = replay_fit(tmp_path, select_trial(duration_s=TRIAL_S), default_model())
+    assert abs(report["accuracy"]["fit_percent"] - replay) <= 0.5, (report["accuracy"], replay)

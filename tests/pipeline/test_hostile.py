@@ -10,7 +10,7 @@ import time
 import msgpack
 import numpy as np
 import zenoh
-from procs import Pipeline, until
+from procs import Pipeline, replay_fit, until
 
 from tikf_services import wire
 from tikf_services.launch import free_port
@@ -65,13 +65,10 @@ def payloads(n: int, seed: int) -> list[bytes]:
 def test_ten_thousand_hostile_payloads_per_key(tmp_path):
     """With a trial running, 10,000 random and crafted payloads on each of the 9 subscribed keys: no service
     crashes, every payload is counted as rejected by every service that receives it, and the live accuracy
-    still matches the offline evaluation of the same trial, condition and seed."""
+    is within 0.5 pp of the offline replay of the same trial, condition and seed through the links the run realized
+    (the stream of rejects costs CPU on a 2-core machine: ticks and hops run late, and the replay has them)."""
     from tikf.data.source import select_trial
-    from tikf.evaluate import evaluate
     from tikf.model import default_model
-    from tikf.network import Condition
-    from tikf_services.patient_estimator import EstimatorConfig
-    from tikf_services.patient_robot import RobotConfig
 
     p = Pipeline(tmp_path, SESSION)
 
@@ -113,12 +110,8 @@ def test_ten_thousand_hostile_payloads_per_key(tmp_path):
         report = json.loads((tmp_path / "report.json").read_text())
     finally:
         p.close()
-    trial = select_trial(duration_s=duration)
-    off = evaluate(default_model(), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
-                   tick_phase=EstimatorConfig().tick_phase, robot_phase=RobotConfig().robot_phase)
-    # the stream of rejects costs CPU on a 2-core machine: ticks run late, a little accuracy with them (offline
-    # 99.6 %, live 98.7 % in one run on this VM)
-    assert abs(report["accuracy"]["fit_percent"] - off.runs[0].fit["tikf"]) <= 1.5
+    replay = replay_fit(tmp_path, select_trial(duration_s=duration), default_model())
+    assert abs(report["accuracy"]["fit_percent"] - replay) <= 0.5, (report["accuracy"], replay)
     assert report["accounting"]["unaccounted"] == 0
 
 

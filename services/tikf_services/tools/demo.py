@@ -156,7 +156,7 @@ def offline(cfg: DemoConfig, trial, model, tick_phase: float, robot_phase: float
         try:
             ev = evaluate(model, [trial], [cond], n_seeds=1, base_seed=cfg.net_seed, profile=cfg.profile,
                           tick_phase=tick_phase, robot_phase=robot_phase, arm=cfg.arm, latency_ms=latency_ms,
-                          estimators=specs, in_force=rz.get("in_force") if cfg.profile == "two-way" else None,
+                          estimators=specs, in_force=rz.get("in_force"),
                           arrival_ns=rz.get("arrival_ns"), tick_ns=rz.get("tick_ns"), newest=rz.get("newest"))
             break
         except EstimatorError as e:
