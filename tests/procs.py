@@ -179,9 +179,10 @@ def check_metrics(text: str) -> None:
 
 def replay_fit(folder, trial, model, profile: str = "paper") -> float:
     """tikf's position fit % of the offline replay of a live run through the links it realized — the monitor's
-    ``in-force.json`` in ``folder`` (the robot's command in force per tick, each feedback sample's arrival, when the
-    estimator ran each tick and the newest sample it held) — at the services' default condition,
-    seeds and tick phases: what the live estimator's figures equal whatever the host's own hops added."""
+    ``in-force.json`` in ``folder``, or that file itself (a soak's ``in-force-<run>.json``): the robot's command in
+    force per tick, each feedback sample's arrival, when the estimator ran each tick and the newest sample it held —
+    at the services' default condition and tick phases (the draws replaced by what was realized: no seed matters):
+    what the live estimator's figures equal, whatever the host's own hops added."""
     from pathlib import Path
 
     from tikf.evaluate import evaluate
@@ -190,8 +191,9 @@ def replay_fit(folder, trial, model, profile: str = "paper") -> float:
     from tikf_services.patient_robot import RobotConfig
     from tikf_services.tools.demo import realized_of
 
-    rz = realized_of(Path(folder) / "in-force.json", len(trial))
-    assert rz is not None, f"no plausible in-force.json in {folder}"
+    path = Path(folder) / "in-force.json" if Path(folder).is_dir() else Path(folder)
+    rz = realized_of(path, len(trial))
+    assert rz is not None, f"{path}: absent or not plausible"
     ev = evaluate(model, [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=1, base_seed=0,
                   profile=profile, tick_phase=EstimatorConfig().tick_phase, robot_phase=RobotConfig().robot_phase,
                   in_force=rz["in_force"], arrival_ns=rz["arrival_ns"],

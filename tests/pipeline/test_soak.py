@@ -5,25 +5,9 @@ from __future__ import annotations
 import json
 import subprocess
 
+from procs import replay_fit
+
 from tikf_services.launch import TIKF
-
-
-def _offline_fits(trial_s: float, runs: int) -> list[float]:
-    """tikf's fit % offline for soak runs 0 … runs-1: the services' default trial cut to ``trial_s``, the soak's
-    condition, each run's network seeds (the shaper's, by run number) and the services' tick phases."""
-    from tikf.data.source import select_trial
-    from tikf.evaluate import evaluate
-    from tikf.model import load_full
-    from tikf.network import Condition
-    from tikf_services.patient_estimator import EstimatorConfig
-    from tikf_services.patient_robot import RobotConfig
-
-    robot = RobotConfig()
-    trial = select_trial(None, robot.task, None, robot.seed, trial_s, None)
-    ev = evaluate(load_full(None), [trial], [Condition(delay_ms=7, jitter_ms=5, loss=0.2)], n_seeds=runs,
-                  base_seed=0, profile="two-way", tick_phase=EstimatorConfig().tick_phase,
-                  robot_phase=robot.robot_phase)
-    return [r.fit["tikf"] for r in ev.runs]
 
 
 def test_soak_of_two_sessions(tmp_path):
@@ -47,16 +31,19 @@ def test_soak_of_two_sessions(tmp_path):
     assert sum(t["accounting"]["forward"]["dropped_by_shaper"] for t in res["per_trial"]) > 0
     a = res["accounting"]
     assert a["published"] == a["delivered"] + a["dropped_by_shaper"] + a["rejected"] > 0
-    # every trial accurate (two-way: now lags the commands in flight; the paper profile's hour-long soak's worst
-    # trial, docs/soak-1h.json: 98.92 %), and each as accurate as the offline evaluation of the same trial, run seeds
-    # and tick phases, as the demo is
+    # every trial accurate (two-way: now lags the commands in flight; the hour-long soak's worst trial,
+    # docs/soak-1h.json: 95.61 %), and each as accurate as the offline replay of the same trial through the links it
+    # realized (the monitor's in-force-<run>.json), as the demo is
     assert res["fit_percent"]["min"] > 95.0
-    offline = _offline_fits(15.0, max(t["run"] for t in res["per_trial"]) + 1)
-    gaps = [t["fit_percent"] - offline[t["run"]] for t in res["per_trial"]]
-    # (two-way: the hops' own latency, which the offline loop does not model, has the live robot execute a few
-    # commands a tick later — live 0.1–0.4 points below offline in the demos, more with 11 processes on 2 cores)
-    # (against the draws, not a replay: with the unit tests beside it on a 2-core machine the tails are longer)
-    assert all(abs(g) <= 1.5 for g in gaps) and abs(sum(gaps) / len(gaps)) <= 0.75, (gaps, offline)
+    from tikf.data.source import select_trial
+    from tikf.model import load_full
+    from tikf_services.patient_robot import RobotConfig
+
+    robot, model = RobotConfig(), load_full(None)
+    trial = select_trial(None, robot.task, None, robot.seed, 15.0, None)
+    gaps = [t["fit_percent"] - replay_fit(tmp_path / t["session"] / f"in-force-{t['run']}.json", trial, model,
+                                          "two-way") for t in res["per_trial"]]
+    assert all(abs(g) <= 0.5 for g in gaps), gaps
     mem = json.loads((tmp_path / "soak.json").read_text())["memory"]
     assert len(mem) >= 10 and all(v is not None for v in mem[-1]["rss_mb"].values())
     assert set(res["exit_codes"].values()) <= {0}
