@@ -26,7 +26,7 @@ import time
 from collections import Counter
 
 import zenoh
-from procs import Pipeline, replay_fit
+from procs import Pipeline, replay_fit, until
 
 from tikf_services import wire
 
@@ -177,7 +177,9 @@ def test_well_formed_forgeries_are_counted_by_their_receivers_and_change_nothing
             pubs[stream].put(payload)
         deltas = _deltas(p, before)
         p.check()
-        assert all(p.stats[svc].heartbeat > beats[svc] for svc in beats), "a service's loop stopped"
+        # each service's next stats (the monitor's may come after the others' deltas: a CI run) show its loop on
+        until(lambda: all(p.stats[svc].heartbeat > beats[svc] for svc in beats), 10,
+              f"a service's loop stopped (heartbeats before the forgeries: {beats})")
         assert p.wait("monitor", TRIAL_S + 30) == 0, p.logs("monitor")
         report = json.loads((tmp_path / "report.json").read_text())
     finally:
